@@ -1,0 +1,60 @@
+"""The `flowreel` command line: a thin dispatcher over `flowcore.commands.*`.
+
+Each command module exposes `register(subparsers) -> None`, which adds its parser and sets
+`func=callable(args) -> int` as the parser default. Errors that are the user's fault derive from
+`flowcore.errors.FlowreelError` and are printed without a traceback (exit code 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from flowcore import __version__
+from flowcore.errors import FlowreelError
+
+# Order is the order shown in `flowreel --help`.
+COMMAND_MODULES = [
+    "run", "validate", "generate", "edit", "retarget", "render", "check_render",
+    "convert", "data", "train", "eval", "study",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flowreel",
+        description="Generate, edit and retarget character motion with one conditional flow model; "
+        "render videos, comparison pages and user-study stimuli headlessly.",
+    )
+    parser.add_argument("--version", action="version", version=f"flowreel {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"flowcore.commands.{name}")
+        except ModuleNotFoundError as exc:  # a command not built yet
+            if exc.name == f"flowcore.commands.{name}":
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except FlowreelError as exc:
+        print(f"flowreel {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"flowreel {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

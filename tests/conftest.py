@@ -1,0 +1,32 @@
+"""Shared fixtures. Real data lives in ../shared/data (or $FLOWREEL_DATA_ROOT); tests that need it
+skip with a clear reason when it is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA_ROOT = Path(os.environ.get("FLOWREEL_DATA_ROOT", REPO.parent / "shared" / "data"))
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+
+@pytest.fixture(scope="session")
+def data_root() -> Path:
+    if not (DATA_ROOT / "bandai2").is_dir() or not (DATA_ROOT / "mixamo").is_dir():
+        pytest.skip(f"real mocap data not found at {DATA_ROOT} (set FLOWREEL_DATA_ROOT or place shared/data beside the repo)")
+    return DATA_ROOT
+
+
+@pytest.fixture(scope="session")
+def bandai_files(data_root: Path) -> list[Path]:
+    return sorted((data_root / "bandai2" / "data").glob("*.bvh.gz"))
+
+
+@pytest.fixture(scope="session")
+def mixamo_characters(data_root: Path) -> list[str]:
+    return sorted(p.name for p in (data_root / "mixamo").iterdir() if p.is_dir() and p.name != "tpose")
