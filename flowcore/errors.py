@@ -30,3 +30,11 @@ class BVHError(InputError):
 
 class JobError(InputError):
     """Invalid job file: names file, line and column, and what was expected."""
+
+
+class SamplingError(FlowreelError):
+    """Sampling or editing produced non-finite values; `step` is the 1-based solver step."""
+
+    def __init__(self, message: str, step: int | None = None):
+        self.step = step
+        super().__init__(message)

@@ -12,7 +12,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-from flowcore.rotations import axis_angle_to_matrix
+from flowcore.rotations import rotation_between
 
 Tensor = torch.Tensor
 
@@ -48,42 +48,74 @@ def global_to_local(global_rot: Tensor, parents: Sequence[int]) -> Tensor:
     return local
 
 
+def _perp_unit(v: Tensor, d: Tensor, eps: float) -> tuple[Tensor, Tensor]:
+    """Component of v perpendicular to unit d, normalised; and its length before normalising."""
+    p = v - (v * d).sum(-1, keepdim=True) * d
+    n = p.norm(dim=-1, keepdim=True)
+    return p / n.clamp(min=eps), n
+
+
+def _any_perp(d: Tensor) -> Tensor:
+    """A unit vector perpendicular to unit d (for degenerate bend planes)."""
+    helper = torch.zeros_like(d)
+    helper[..., 0] = 1.0
+    alt = torch.zeros_like(d)
+    alt[..., 1] = 1.0
+    helper = torch.where(d[..., :1].abs() < 0.9, helper, alt)
+    return F.normalize(torch.cross(d, helper, dim=-1), dim=-1)
+
+
 def two_bone_ik(
     a: Tensor, b: Tensor, c: Tensor, target: Tensor, pole: Tensor | None = None, eps: float = 1e-6
 ) -> tuple[Tensor, Tensor]:
     """Analytic two-bone IK (hip a -> knee b -> ankle c), all [..., 3] world positions (cm).
 
-    Returns (R_a, R_b): world-space rotation deltas [..., 3, 3] to apply to the upper bone (about a)
-    and, after it, to the lower bone (about the new b) so that c reaches `target` when reachable
-    (otherwise the chain points straight at it). Bone lengths are preserved exactly. `pole` is a
-    direction that keeps the bend plane (default: the current bend plane), so knees keep bending
-    the way they did.
+    Returns (R_a, R_b): world-space rotation deltas [..., 3, 3]. Apply R_a to the upper bone's global
+    rotation (about a); its children follow; then apply R_b to the lower bone's global rotation
+    (about the new b): G_a' = R_a @ G_a, G_b' = R_b @ R_a @ G_b. Then c lands on `target` when it is
+    reachable (|lab - lcb| <= |target - a| <= lab + lcb); otherwise the chain points straight at it
+    (fully stretched) or folds as far as it can. Bone lengths are preserved exactly (rotations only).
+
+    The middle joint ends in the half-plane spanned by the a->target line and the bend direction:
+    `pole` [..., 3] (a world direction the knee/elbow should point to, e.g. the character's forward
+    for knees) when given, else the current bend direction (b's offset from the a-c line), so knees
+    keep bending the way they did. Degenerate bend directions (pole parallel to a->target, or a
+    straight chain without pole) fall back to the current bend, then to an arbitrary perpendicular.
+
+    Numerics: the knee's height above the a-target line comes from Heron's formula in Kahan's
+    stable form, the rotations from atan2 of cross/dot products (no acos), so targets near full
+    extension are reached to float precision.
     """
     lab = (b - a).norm(dim=-1, keepdim=True)
     lcb = (c - b).norm(dim=-1, keepdim=True)
-    lat = (target - a).norm(dim=-1, keepdim=True).clamp(min=eps)
-    lat = torch.minimum(lat, (lab + lcb) * (1 - 1e-5))
-    lat = torch.maximum(lat, (lab - lcb).abs() * (1 + 1e-5) + eps)
+    to_t = target - a
+    dist = to_t.norm(dim=-1, keepdim=True)
+    # direction to the target; for a target on top of a, keep the current a->c direction
+    tiny = 16 * torch.finfo(a.dtype).eps * (lab + lcb)  # below this, the target sits on a
+    cur = torch.where((c - a).norm(dim=-1, keepdim=True) > tiny, c - a, b - a)
+    d = torch.where(dist > tiny, to_t / dist.clamp(min=torch.finfo(a.dtype).tiny), F.normalize(cur, dim=-1))
+    L = torch.minimum(torch.maximum(dist, (lab - lcb).abs()), lab + lcb)  # reachable distance
 
-    def _angle(u: Tensor, v: Tensor) -> Tensor:
-        return torch.acos(((F.normalize(u, dim=-1)) * F.normalize(v, dim=-1)).sum(-1, keepdim=True).clamp(-1, 1))
+    # triangle (lab, lcb, L): height h of the knee above the a-target line (Kahan's Heron formula)
+    s3 = torch.sort(torch.cat([lab, lcb, L], dim=-1), dim=-1, descending=True).values
+    x, y, z = s3[..., 0:1], s3[..., 1:2], s3[..., 2:3]
+    q = (x + (y + z)) * (z - (x - y)) * (z + (x - y)) * (x + (y - z))
+    area = 0.25 * torch.sqrt(q.clamp(min=0.0))
+    h = 2.0 * area / L.clamp(min=eps)
+    along = (lab**2 + L**2 - lcb**2) / (2.0 * L.clamp(min=eps))
 
-    # current interior angles
-    ac_ab_0 = _angle(c - a, b - a)
-    ba_bc_0 = _angle(a - b, c - b)
-    # desired interior angles from the law of cosines
-    ac_ab_1 = torch.acos(((lcb**2 - lab**2 - lat**2) / (-2 * lab * lat)).clamp(-1, 1))
-    ba_bc_1 = torch.acos(((lat**2 - lab**2 - lcb**2) / (-2 * lab * lcb)).clamp(-1, 1))
+    # bend direction: pole, else the current bend, else any perpendicular
+    p_cur, n_cur = _perp_unit(b - a, d, eps)
+    if pole is not None:
+        p_pole, n_pole = _perp_unit(pole.to(a.dtype), d, eps)
+        p_cur = torch.where(n_pole > eps * (1 + pole.norm(dim=-1, keepdim=True)), p_pole, p_cur)
+        n_cur = torch.maximum(n_cur, n_pole)
+    p_dir = torch.where(n_cur > eps * (1 + lab), p_cur, _any_perp(d))
 
-    # bend axis: normal of the current chain plane, or of (a->c, pole) when a pole is given
-    axis0 = torch.cross(c - a, (b - a) if pole is None else pole, dim=-1)
-    axis0 = F.normalize(axis0 + eps * torch.tensor([1.0, 0.0, 0.0], dtype=a.dtype, device=a.device), dim=-1)
-    r0 = axis_angle_to_matrix(axis0 * (ac_ab_1 - ac_ab_0))
-    r1 = axis_angle_to_matrix(axis0 * (ba_bc_1 - ba_bc_0))
-    # swing the whole chain so that a->c points at the target
-    c_new = a + (r0 @ ((b - a)[..., None]))[..., 0] + (r0 @ r1 @ ((c - b)[..., None]))[..., 0]
-    axis1 = torch.cross(c_new - a, target - a, dim=-1)
-    s = axis1.norm(dim=-1, keepdim=True)
-    ang = torch.atan2(s, ((c_new - a) * (target - a)).sum(-1, keepdim=True))
-    r2 = axis_angle_to_matrix(torch.where(s > eps, axis1 / s.clamp(min=eps), torch.zeros_like(axis1)) * ang)
-    return r2 @ r0, r2 @ r0 @ r1 @ (r2 @ r0).transpose(-1, -2)
+    b_goal = a + along * d + h * p_dir
+    c_goal = a + L * d
+    r_a = rotation_between(b - a, b_goal - a)
+    b_new = a + (r_a @ (b - a)[..., None])[..., 0]
+    lower = (r_a @ (c - b)[..., None])[..., 0]
+    r_b = rotation_between(lower, c_goal - b_new)
+    return r_a, r_b

@@ -54,48 +54,37 @@ def euler_to_matrix(angles: Tensor, order: str) -> Tensor:
 def matrix_to_euler(m: Tensor, order: str) -> Tensor:
     """[..., 3, 3] -> Euler angles [..., 3] (radians) such that euler_to_matrix(result, order) == m.
 
-    Handles Tait-Bryan (three distinct axes) and proper Euler orders (first == last axis).
-    At gimbal lock the third angle is set to zero.
+    Handles Tait-Bryan (three distinct axes; middle angle in [-pi/2, pi/2]) and proper Euler orders
+    (first == last axis; middle angle in [0, pi]); the other two angles are in (-pi, pi]. These are
+    scipy's ranges. At gimbal lock the third angle is set to zero.
+
+    Numerics (Shoemake / Day, "Euler angle extraction"): the third angle c comes from row i of m,
+    then the first angle a from a column of m @ R_k(c)^T that is well conditioned for every b, so
+    the angles reproduce m to machine precision even next to gimbal lock (float32 and float64).
+    No data-dependent Python branches: works on any device, including 'meta'.
     """
     order = _check_order(order)
-    i, j, k = (_AXES[a] for a in order)
-    if i == k:  # proper Euler, e.g. "ZXZ": use the third, unused axis
-        return _matrix_to_proper_euler(m, order)
+    i, j = _AXES[order[0]], _AXES[order[1]]
+    k = 3 - i - j  # the axis not in {i, j}
     # Parity of the permutation (i, j, k): +1 for cyclic (XYZ, YZX, ZXY), -1 otherwise.
     sign = 1.0 if (j - i) % 3 == 1 else -1.0
-    # For R = Ri(a) Rj(b) Rk(c): R[i,k] = sign * sin(b).
-    # R[i,i] = cos b cos c and R[i,j] = -sign cos b sin c give cos b accurately near the lock.
-    sb = (sign * m[..., i, k]).clamp(-1.0, 1.0)
-    cb = torch.hypot(m[..., i, i], m[..., i, j])
-    b = torch.atan2(sb, cb)
-    a = torch.atan2(-sign * m[..., j, k], m[..., k, k])
-    c = torch.atan2(-sign * m[..., i, j], m[..., i, i])
-    lock = cb < 1e-10
-    if lock.any():
-        # c := 0, a absorbs the remaining rotation: R = Ri(a) Rj(+-pi/2).
-        a_lock = torch.atan2(sign * m[..., k, j], m[..., j, j])
-        a = torch.where(lock, a_lock, a)
-        c = torch.where(lock, torch.zeros_like(c), c)
-    return torch.stack([a, b, c], dim=-1)
-
-
-def _matrix_to_proper_euler(m: Tensor, order: str) -> Tensor:
-    """Proper Euler (first axis == last axis) via a generic numerical route: solve with the
-    remaining axis k' so that R = Ri(a) Rj(b) Ri(c)."""
-    i, j = _AXES[order[0]], _AXES[order[1]]
-    k = 3 - i - j
-    sign = 1.0 if (j - i) % 3 == 1 else -1.0
-    cb = m[..., i, i].clamp(-1.0, 1.0)
-    sb = torch.hypot(m[..., i, j], m[..., i, k])  # = sin b >= 0, accurate near b = 0 and pi
-    b = torch.atan2(sb, cb)
-    a = torch.atan2(m[..., j, i], -sign * m[..., k, i])
-    c = torch.atan2(m[..., i, j], sign * m[..., i, k])
-    lock = sb < 1e-10
-    if lock.any():
-        # b in {0, pi}: R = Ri(a +- c) (Rj(pi) for b = pi); set c = 0.
-        a_lock = torch.atan2(sign * m[..., k, j] * torch.sign(cb + 0.5), m[..., j, j])
-        a = torch.where(lock, a_lock, a)
-        c = torch.where(lock, torch.zeros_like(c), c)
+    eps = torch.finfo(m.dtype).eps if m.dtype.is_floating_point else 1e-12
+    if order[0] != order[2]:
+        # Tait-Bryan R = Ri(a) Rj(b) Rk(c): row i = (cos b cos c, -sign cos b sin c, sign sin b)
+        cb = torch.hypot(m[..., i, i], m[..., i, j])
+        b = torch.atan2(sign * m[..., i, k], cb)
+        c = torch.atan2(-sign * m[..., i, j], m[..., i, i])
+        lock = cb < 8 * eps
+    else:
+        # proper Euler R = Ri(a) Rj(b) Ri(c): row i = (cos b, sin b sin c, sign sin b cos c) at (i, j, k)
+        sb = torch.hypot(m[..., i, j], m[..., i, k])
+        b = torch.atan2(sb, m[..., i, i])
+        c = torch.atan2(m[..., i, j], sign * m[..., i, k])
+        lock = sb < 8 * eps
+    c = torch.where(lock, torch.zeros_like(c), c)
+    # m @ R_last(c)^T = Ri(a) Rj(b), whose column j is Ri(a) e_j = (.., cos a at j, sign * sin a at k)
+    m2 = m @ _axis_matrix(order[2], c).transpose(-1, -2)
+    a = torch.atan2(sign * m2[..., k, j], m2[..., j, j])
     return torch.stack([a, b, c], dim=-1)
 
 
@@ -211,12 +200,16 @@ def rotation_between(a: Tensor, b: Tensor) -> Tensor:
     a = F.normalize(a, dim=-1)
     b = F.normalize(b, dim=-1)
     axis = torch.cross(a, b, dim=-1)
-    s = axis.norm(dim=-1, keepdim=True)
     c = (a * b).sum(-1, keepdim=True)
-    angle = torch.atan2(s, c)
-    # antiparallel: pick any axis perpendicular to a
+    angle = torch.atan2(axis.norm(dim=-1, keepdim=True), c)
+    # Near-antiparallel inputs: the tiny cross product's direction is rounding noise and need not be
+    # perpendicular to a; project it onto the plane normal to a, and below a dtype-relative threshold
+    # use a fixed perpendicular of a (any one rotates a by pi onto -a).
+    axis = axis - (axis * a).sum(-1, keepdim=True) * a
+    s = axis.norm(dim=-1, keepdim=True)
     helper = torch.where(a[..., :1].abs() < 0.9, torch.tensor([1.0, 0, 0], dtype=a.dtype, device=a.device),
                          torch.tensor([0, 1.0, 0], dtype=a.dtype, device=a.device))
     perp = F.normalize(torch.cross(a, helper, dim=-1), dim=-1)
-    unit = torch.where(s > 1e-9, axis / s.clamp(min=1e-12), perp)
+    tiny = 64 * torch.finfo(a.dtype).eps
+    unit = torch.where(s > tiny, axis / s.clamp(min=tiny), perp)
     return axis_angle_to_matrix(unit * angle)

@@ -1,0 +1,196 @@
+"""Off-screen OpenGL contexts behind one small interface: EGL (default) or OSMesa (fallback).
+
+Why moderngl for both: measured on this kind of machine (docs/RENDERING.md), moderngl on EGL is ~8x
+faster than pyrender and needs no patches. glcontext (moderngl's context library) has no OSMesa
+backend, but moderngl accepts any object that can resolve GL function pointers, so the OSMesa path
+is a ~40-line ctypes binding of libOSMesa (`OSMesaCreateContextAttribs`, `OSMesaGetProcAddress`)
+instead of a second rendering engine: both platforms then run exactly the same drawing code.
+
+One context per process and platform (`get_backend` caches it): creating a context costs tens of
+milliseconds and Mesa leaks a little per context, so renders reuse it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from renderer.errors import GLUnavailableError
+
+Platform = Literal["auto", "egl", "osmesa"]
+PLATFORMS: tuple[str, ...] = ("auto", "egl", "osmesa")
+
+# Debian packages that provide each platform (named in error messages).
+EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
+OSMESA_PACKAGES = "libosmesa6"
+
+_GL_VERSION = 330
+_lock = threading.Lock()
+_cache: dict[str, "GLBackend"] = {}
+
+
+@dataclass
+class GLBackend:
+    """A live moderngl context plus what it runs on.
+
+    `platform` is "egl" or "osmesa"; `renderer` is GL_RENDERER (e.g. "llvmpipe ..." on CPU machines,
+    the GPU's name where EGL finds one); `max_samples` bounds MSAA.
+    """
+
+    platform: str
+    ctx: Any  # moderngl.Context
+    renderer: str
+    version: str
+    max_samples: int
+    max_size: int
+    _keepalive: list[Any] = field(default_factory=list, repr=False)
+
+    def make_current(self) -> None:
+        """Make this context current on the calling thread (needed only if several are alive)."""
+        self.ctx.__enter__()
+
+    def describe(self) -> dict[str, Any]:
+        return {"platform": self.platform, "renderer": self.renderer, "version": self.version,
+                "max_samples": self.max_samples, "max_size": self.max_size}
+
+
+class _OSMesaLoader:
+    """moderngl context loader over libOSMesa: resolves GL entry points with OSMesaGetProcAddress.
+
+    moderngl calls `load_opengl_function(name)` for every entry point and `__enter__` to make the
+    context current. We render into framebuffer objects only, so the OSMesa buffer is 1x1.
+    """
+
+    # Constants from GL/osmesa.h.
+    _FORMAT, _RGBA, _DEPTH_BITS, _STENCIL_BITS = 0x22, 0x1908, 0x30, 0x31
+    _PROFILE, _CORE_PROFILE, _MAJOR, _MINOR = 0x33, 0x34, 0x36, 0x37
+    _UNSIGNED_BYTE = 0x1401
+
+    def __init__(self, libname: str) -> None:
+        lib = ctypes.CDLL(libname)
+        lib.OSMesaCreateContextAttribs.restype = ctypes.c_void_p
+        lib.OSMesaCreateContextAttribs.argtypes = [ctypes.POINTER(ctypes.c_int), ctypes.c_void_p]
+        lib.OSMesaMakeCurrent.restype = ctypes.c_int
+        lib.OSMesaMakeCurrent.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int,
+                                          ctypes.c_int, ctypes.c_int]
+        lib.OSMesaGetProcAddress.restype = ctypes.c_void_p
+        lib.OSMesaGetProcAddress.argtypes = [ctypes.c_char_p]
+        lib.OSMesaDestroyContext.argtypes = [ctypes.c_void_p]
+        attrs = (ctypes.c_int * 13)(self._FORMAT, self._RGBA, self._DEPTH_BITS, 24,
+                                    self._STENCIL_BITS, 8, self._PROFILE, self._CORE_PROFILE,
+                                    self._MAJOR, 3, self._MINOR, 3, 0)
+        handle = lib.OSMesaCreateContextAttribs(attrs, None)
+        if not handle:
+            raise GLUnavailableError("OSMesaCreateContextAttribs failed to create a GL 3.3 core context")
+        self._lib, self._handle = lib, handle
+        self._buf = (ctypes.c_ubyte * 4)()
+        self.__enter__()
+
+    def load_opengl_function(self, name: str) -> int:
+        return self._lib.OSMesaGetProcAddress(name.encode("ascii")) or 0
+
+    def __enter__(self) -> None:
+        if not self._lib.OSMesaMakeCurrent(self._handle, self._buf, self._UNSIGNED_BYTE, 1, 1):
+            raise GLUnavailableError("OSMesaMakeCurrent failed")
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def release(self) -> None:
+        if self._handle:
+            self._lib.OSMesaDestroyContext(self._handle)
+            self._handle = None
+
+
+def _wrap(platform: str, ctx: Any, keep: list[Any]) -> GLBackend:
+    info = ctx.info
+    size = min(int(info.get("GL_MAX_TEXTURE_SIZE", 4096)), int(info.get("GL_MAX_RENDERBUFFER_SIZE", 4096)))
+    return GLBackend(platform=platform, ctx=ctx, renderer=str(info.get("GL_RENDERER", "?")),
+                     version=str(info.get("GL_VERSION", "?")), max_samples=int(ctx.max_samples),
+                     max_size=size, _keepalive=keep)
+
+
+def _create_egl() -> GLBackend:
+    import moderngl
+
+    if ctypes.util.find_library("EGL") is None:
+        raise GLUnavailableError(f"libEGL not found: install the Debian packages {EGL_PACKAGES}")
+    try:
+        ctx = moderngl.create_standalone_context(backend="egl", require=_GL_VERSION)
+    except Exception as exc:  # glcontext raises plain Exception with EGL's message
+        raise GLUnavailableError(f"EGL context creation failed ({exc}); on Debian install "
+                                 f"{EGL_PACKAGES} (Mesa's EGL and llvmpipe driver)") from exc
+    return _wrap("egl", ctx, [])
+
+
+def _create_osmesa() -> GLBackend:
+    import moderngl
+
+    libname = ctypes.util.find_library("OSMesa")
+    if libname is None:
+        for candidate in ("libOSMesa.so.8", "libOSMesa.so.6"):
+            try:
+                ctypes.CDLL(candidate)
+                libname = candidate
+                break
+            except OSError:
+                continue
+    if libname is None:
+        raise GLUnavailableError(f"libOSMesa not found: install the Debian package {OSMESA_PACKAGES}")
+    try:
+        loader = _OSMesaLoader(libname)
+        ctx = moderngl.create_context(standalone=True, require=_GL_VERSION, context=loader)
+    except GLUnavailableError:
+        raise
+    except Exception as exc:
+        raise GLUnavailableError(f"OSMesa context creation failed ({exc}); on Debian install "
+                                 f"{OSMESA_PACKAGES}") from exc
+    return _wrap("osmesa", ctx, [loader])
+
+
+def get_backend(platform: str = "auto") -> GLBackend:
+    """Return the process-wide context for `platform` ("auto" = EGL, else OSMesa), creating it once.
+
+    `$FLOWREEL_GL_PLATFORM` overrides "auto". Raises GLUnavailableError naming the Debian packages
+    to install when no platform works.
+    """
+    if platform not in PLATFORMS:
+        raise GLUnavailableError(f"unknown GL platform {platform!r}; expected one of {', '.join(PLATFORMS)}")
+    if platform == "auto":
+        platform = os.environ.get("FLOWREEL_GL_PLATFORM", "auto") or "auto"
+    with _lock:
+        wanted = ("egl", "osmesa") if platform == "auto" else (platform,)
+        for name in wanted:
+            if name in _cache:
+                _cache[name].make_current()
+                return _cache[name]
+        errors: list[str] = []
+        for name in wanted:
+            try:
+                backend = _create_egl() if name == "egl" else _create_osmesa()
+            except GLUnavailableError as exc:
+                errors.append(f"{name}: {exc}")
+                continue
+            _cache[name] = backend
+            backend.make_current()
+            return backend
+    if platform == "auto":
+        raise GLUnavailableError("no off-screen OpenGL available. " + " | ".join(errors)
+                                 + f". Install EGL ({EGL_PACKAGES}) or OSMesa ({OSMESA_PACKAGES}).")
+    raise GLUnavailableError(errors[0])
+
+
+def available_platforms() -> list[str]:
+    """Platforms that can create a context here (creates and caches them)."""
+    found = []
+    for name in ("egl", "osmesa"):
+        try:
+            get_backend(name)
+            found.append(name)
+        except GLUnavailableError:
+            pass
+    return found

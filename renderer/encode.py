@@ -1,0 +1,275 @@
+"""Video and image output through the ffmpeg binary shipped in imageio-ffmpeg.
+
+Frames are streamed as raw RGB into ffmpeg's stdin, so memory stays flat in the number of frames.
+Browser-safe H.264: `-c:v libx264 -pix_fmt yuv420p -movflags +faststart` (even sizes; without
+yuv420p x264 writes 4:4:4, which browsers refuse). WebM uses VP9. Files are written to a temporary
+name beside the target and renamed when ffmpeg has finished (atomic). Also: GIF / animated WebP
+thumbnails, PNG sequences, and `probe_video` to decode files back for tests.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import struct
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+from PIL import Image
+
+from renderer.errors import EncoderError, RenderInputError
+
+
+def ffmpeg_exe() -> str:
+    try:
+        import imageio_ffmpeg
+
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except Exception as exc:  # imageio-ffmpeg missing or binary missing
+        raise EncoderError(f"ffmpeg not available from imageio-ffmpeg ({exc}); pip install imageio-ffmpeg") from exc
+
+
+def _tmp_beside(path: Path, suffix: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
+    os.close(fd)
+    return Path(name)
+
+
+def encoder_args(codec: str, crf: int | None, preset: str, threads: int) -> list[str]:
+    if codec == "h264":
+        args = ["-c:v", "libx264", "-preset", preset, "-crf", str(20 if crf is None else crf),
+                "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4"]
+    elif codec == "vp9":
+        args = ["-c:v", "libvpx-vp9", "-b:v", "0", "-crf", str(34 if crf is None else crf),
+                "-deadline", "realtime", "-cpu-used", "8", "-row-mt", "1", "-pix_fmt", "yuv420p", "-f", "webm"]
+    else:
+        raise RenderInputError(f"codec={codec!r}; expected h264 or vp9")
+    if threads:
+        args = ["-threads", str(threads)] + args
+    return args
+
+
+class VideoWriter:
+    """Context manager: `with VideoWriter(path, w, h, fps) as vw: vw.write(frame)`.
+
+    frame: [H, W, 3] uint8 RGB, top row first. The output appears at `path` only on success.
+    """
+
+    def __init__(self, path: str | Path, width: int, height: int, fps: float, codec: str = "h264",
+                 crf: int | None = None, preset: str = "veryfast", threads: int = 0):
+        if width % 2 or height % 2:
+            raise RenderInputError(f"video size {width}x{height} must be even for yuv420p")
+        self.path = Path(path)
+        self.width, self.height, self.fps = width, height, fps
+        self.frames = 0
+        suffix = ".mp4" if codec == "h264" else ".webm"
+        self._tmp = _tmp_beside(self.path, suffix)
+        self._log = tempfile.TemporaryFile()
+        cmd = [ffmpeg_exe(), "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo",
+               "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-framerate", f"{fps:.6g}", "-i", "-", "-an",
+               *encoder_args(codec, crf, preset, threads), str(self._tmp)]
+        self.cmd = cmd
+        try:
+            self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                          stderr=self._log)
+        except OSError as exc:
+            self._cleanup()
+            raise EncoderError(f"cannot start ffmpeg: {exc}") from exc
+
+    def write(self, frame: np.ndarray) -> None:
+        if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
+            raise RenderInputError(f"frame must be uint8 [{self.height}, {self.width}, 3], got {frame.dtype} {frame.shape}")
+        try:
+            assert self._proc.stdin is not None
+            self._proc.stdin.write(memoryview(np.ascontiguousarray(frame)).cast("B"))
+        except (BrokenPipeError, OSError) as exc:
+            self._proc.wait()
+            msg = self._stderr_tail()
+            self._cleanup()
+            raise EncoderError(f"ffmpeg stopped while encoding {self.path}: {msg or exc}") from exc
+        self.frames += 1
+
+    def _stderr_tail(self) -> str:
+        self._log.seek(0)
+        return self._log.read().decode("utf-8", "replace").strip()[-2000:]
+
+    def close(self) -> Path:
+        assert self._proc.stdin is not None
+        try:
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        rc = self._proc.wait()
+        if rc != 0 or self.frames == 0:
+            msg = self._stderr_tail() or ("no frames written" if self.frames == 0 else f"exit code {rc}")
+            self._cleanup()
+            raise EncoderError(f"ffmpeg failed writing {self.path}: {msg}")
+        os.replace(self._tmp, self.path)
+        self._log.close()
+        return self.path
+
+    def abort(self) -> None:
+        try:
+            self._proc.kill()
+            self._proc.wait()
+        finally:
+            self._cleanup()
+
+    def _cleanup(self) -> None:
+        try:
+            self._tmp.unlink()
+        except FileNotFoundError:
+            pass
+        try:
+            self._log.close()
+        except Exception:
+            pass
+
+    def __enter__(self) -> "VideoWriter":
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def save_png(path: str | Path, img: np.ndarray) -> Path:
+    """Atomic PNG write of [H, W, 3|4] uint8."""
+    path = Path(path)
+    tmp = _tmp_beside(path, ".png")
+    try:
+        Image.fromarray(np.ascontiguousarray(img)).save(tmp, format="PNG", optimize=False, compress_level=6)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_png_sequence(frames: Iterable[np.ndarray], directory: str | Path, prefix: str = "frame") -> list[Path]:
+    """frame_00000.png ... into `directory` (created)."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    out = []
+    for k, f in enumerate(frames):
+        out.append(save_png(d / f"{prefix}_{k:05d}.png", f))
+    return out
+
+
+def write_thumbnail(frames: Iterable[np.ndarray], path: str | Path, fps: float, width: int | None = 256,
+                    frame_step: int = 1) -> Path:
+    """Animated GIF (palette per clip, via ffmpeg palettegen) or animated WebP, by suffix;
+    looped, downscaled to `width` px wide (keeps aspect)."""
+    path = Path(path)
+    kind = path.suffix.lower()
+    if kind not in (".gif", ".webp"):
+        raise RenderInputError(f"thumbnail must be .gif or .webp, got {path.name}")
+    it: Iterator[np.ndarray] = iter(frames)
+    first = next(it, None)
+    if first is None:
+        raise RenderInputError("no frames for the thumbnail")
+    H, W = first.shape[:2]
+    scale = f"scale={width}:-2:flags=lanczos" if width and width < W else "null"
+    out_fps = fps / max(1, frame_step)
+    tmp = _tmp_beside(path, kind)
+    if kind == ".gif":
+        vf = f"{scale},split[a][b];[a]palettegen=stats_mode=diff:max_colors=128[p];[b][p]paletteuse=dither=bayer:bayer_scale=4"
+        enc = ["-filter_complex", vf, "-loop", "0", "-f", "gif"]
+    else:
+        enc = ["-vf", scale, "-c:v", "libwebp_anim", "-lossless", "0", "-q:v", "70", "-loop", "0", "-f", "webp"]
+    log = tempfile.TemporaryFile()
+    cmd = [ffmpeg_exe(), "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+           "-s", f"{W}x{H}", "-framerate", f"{out_fps:.6g}", "-i", "-", *enc, str(tmp)]
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=log)
+    assert proc.stdin is not None
+    try:
+        for k, f in enumerate([first]):
+            proc.stdin.write(np.ascontiguousarray(f).tobytes())
+        for k, f in enumerate(it, start=1):
+            if k % max(1, frame_step) == 0:
+                proc.stdin.write(np.ascontiguousarray(f).tobytes())
+        proc.stdin.close()
+    except (BrokenPipeError, OSError):
+        pass
+    rc = proc.wait()
+    if rc != 0:
+        log.seek(0)
+        msg = log.read().decode("utf-8", "replace")[-2000:]
+        tmp.unlink(missing_ok=True)
+        raise EncoderError(f"ffmpeg failed writing {path}: {msg}")
+    os.replace(tmp, path)
+    return path
+
+
+_STREAM_RE = re.compile(r"Stream #\d+:\d+.*?: Video: (?P<codec>\w+)(?P<rest>.*)")
+
+
+def probe_video(path: str | Path) -> dict:
+    """Decode `path` completely with ffmpeg and report codec, pix_fmt, size, fps, frame count,
+    duration (s) and the MP4 top-level box order (to check +faststart: moov before mdat)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RenderInputError(f"{path}: no such video file")
+    proc = subprocess.run([ffmpeg_exe(), "-hide_banner", "-nostdin", "-i", str(path), "-map", "0:v:0",
+                           "-f", "null", "-"], capture_output=True, text=True)
+    err = proc.stderr
+    info: dict = {"path": str(path), "ok": proc.returncode == 0}
+    m = _STREAM_RE.search(err)
+    if m:
+        info["codec"] = m.group("codec")
+        rest = m.group("rest")
+        pf = re.search(r",\s*(yuv\w+|rgb\w+|gbr\w+|gray\w*|bgr\w+|pal8)", rest)
+        info["pix_fmt"] = pf.group(1) if pf else None
+        sz = re.search(r",\s*(\d{2,5})x(\d{2,5})", rest)
+        if sz:
+            info["width"], info["height"] = int(sz.group(1)), int(sz.group(2))
+        fr = re.search(r",\s*([\d.]+)\s*fps", rest)
+        info["fps"] = float(fr.group(1)) if fr else None
+    frames = re.findall(r"frame=\s*(\d+)", err)
+    info["frames"] = int(frames[-1]) if frames else 0
+    du = re.search(r"Duration:\s*(\d+):(\d+):([\d.]+)", err)
+    if du:
+        info["duration"] = int(du.group(1)) * 3600 + int(du.group(2)) * 60 + float(du.group(3))
+    if path.suffix.lower() in (".mp4", ".m4v", ".mov"):
+        info["boxes"] = mp4_top_level_boxes(path)
+    if not info["ok"]:
+        info["error"] = err[-2000:]
+    return info
+
+
+def mp4_top_level_boxes(path: str | Path) -> list[str]:
+    """Types of the top-level ISO-BMFF boxes in file order (e.g. ['ftyp', 'moov', 'free', 'mdat'])."""
+    out: list[str] = []
+    with open(path, "rb") as f:
+        size_total = os.fstat(f.fileno()).st_size
+        pos = 0
+        while pos + 8 <= size_total and len(out) < 64:
+            f.seek(pos)
+            hdr = f.read(8)
+            size, typ = struct.unpack(">I4s", hdr)
+            if size == 1:
+                size = struct.unpack(">Q", f.read(8))[0]
+            elif size == 0:
+                size = size_total - pos
+            out.append(typ.decode("latin-1"))
+            if size < 8:
+                break
+            pos += size
+    return out
+
+
+def read_video_frames(path: str | Path) -> Iterator[np.ndarray]:
+    """Decode a video back into uint8 RGB frames [H, W, 3] (for tests)."""
+    import imageio_ffmpeg
+
+    gen = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24")
+    meta = next(gen)
+    w, h = meta["size"]
+    for buf in gen:
+        yield np.frombuffer(buf, dtype=np.uint8).reshape(h, w, 3)

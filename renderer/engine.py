@@ -1,0 +1,514 @@
+"""The GL engine: programs, framebuffers and the per-frame draw (shadow pass, floor, trails,
+instanced figures, skinned meshes, ghosts, anti-aliasing resolve, read-back).
+
+Created once per (context, size, anti-aliasing) and reused for every frame; per frame it only
+writes instance data (a few kB) and uniforms. Shader features (shadows, fog, flat shading) are
+compiled in or out (llvmpipe would otherwise pay for both sides of a uniform branch); programs are
+cached per feature set. Knows nothing about motions: it draws a `DrawList`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from renderer import shaders
+from renderer.backend import GLBackend
+from renderer.camera import Camera, look_at, orthographic
+from renderer.geometry import INSTANCE_FLOATS, unit_capsule
+from renderer.settings import RenderSettings
+
+
+def _m(mat: np.ndarray) -> bytes:
+    """numpy 4x4 (row-major maths) -> GLSL column-major float32 bytes."""
+    return np.ascontiguousarray(mat.T, dtype=np.float32).tobytes()
+
+
+@dataclass
+class TrailGPU:
+    """A ribbon on the floor: vertex buffer [2N, 4] (xyz, frame index); revealed up to the frame."""
+
+    vbo: Any
+    n_vertices: int
+    color: tuple[float, float, float, float]
+    span: float
+    vaos: dict = field(default_factory=dict)
+
+    def release(self) -> None:
+        for v in self.vaos.values():
+            v.release()
+        self.vbo.release()
+
+
+@dataclass
+class MeshGPU:
+    """A skinned mesh: buffers plus a bone-matrix texture (4 RGBA32F texels per joint)."""
+
+    vbo: Any
+    jbo: Any
+    wbo: Any
+    ibo: Any
+    n_joints: int
+    bones_tex: Any
+    vaos: dict = field(default_factory=dict)
+
+    def release(self) -> None:
+        for v in self.vaos.values():
+            v.release()
+        for b in (self.vbo, self.jbo, self.wbo, self.ibo, self.bones_tex):
+            b.release()
+
+
+@dataclass
+class MeshDraw:
+    mesh: MeshGPU
+    bones: np.ndarray          # [J, 4, 4] world transforms (rest pose -> current pose)
+    color: tuple[float, float, float, float]
+
+
+@dataclass
+class DrawList:
+    """Everything drawn in one frame. Instance arrays are [N, 24] float32 (see geometry.py)."""
+
+    camera: Camera
+    groups: list[tuple[str, int, np.ndarray]]   # (kind: opaque|ghost|marker, mesh segments, [N, 24])
+    focus: np.ndarray                     # [3] centre of the shadow casters
+    shadow_radius: float                  # cm; bounding radius of all casters about `focus`
+    floor_y: float
+    frame: int = 0
+    trails: list[TrailGPU] = field(default_factory=list)
+    meshes: list[MeshDraw] = field(default_factory=list)
+    ghost_meshes: list[MeshDraw] = field(default_factory=list)
+
+
+@dataclass
+class _Programs:
+    lit: Any
+    skin: Any
+    trail: Any
+    floor: Any
+    floor_shadow: Any
+    floor_vao: Any = None
+    floor_shadow_vao: Any = None
+
+
+class Engine:
+    """Renders DrawLists to uint8 RGB arrays [H, W, 3] (top row first)."""
+
+    def __init__(self, backend: GLBackend, width: int, height: int, aa: str = "msaa", msaa_samples: int = 4,
+                 shadow_map_size: int = 1024):
+        import moderngl
+
+        self.backend = backend
+        self.ctx = ctx = backend.ctx
+        backend.make_current()
+        self.width, self.height = width, height
+        self._mgl = moderngl
+        self.aa = aa
+        self.scale = 2 if aa == "ssaa" else 1
+        samples = min(msaa_samples, backend.max_samples) if aa == "msaa" else 0
+        self.samples = samples if samples >= 2 else 0
+        rw, rh = width * self.scale, height * self.scale
+        if max(rw, rh) > backend.max_size:
+            raise ValueError(f"{rw}x{rh} exceeds the GL limit {backend.max_size}")
+        self.rw, self.rh = rw, rh
+
+        quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], dtype=np.float32)
+        self.quad_vbo = ctx.buffer(quad.tobytes())
+        self.p_depth = ctx.program(vertex_shader=shaders.DEPTH_VS, fragment_shader=shaders.DEPTH_FS)
+        self.p_skin_depth = ctx.program(vertex_shader=shaders.SKINNED_DEPTH_VS, fragment_shader=shaders.DEPTH_FS)
+        self._programs: dict[tuple, _Programs] = {}
+        self.variant: tuple = ()
+
+        self._lods: dict[int, tuple[Any, Any]] = {}   # capsule segments -> (vbo, ibo)
+        self._inst: dict[tuple, list[Any]] = {}   # (kind, lod) -> [buffer, capacity, {variant: vao}, depth vao]
+        self.footprint_vbo = ctx.buffer(reserve=4 * 3 * 4, dynamic=True)
+        self.p_down = None
+        if self.scale > 1:
+            self.p_down = ctx.program(vertex_shader=shaders.DOWNSAMPLE_VS, fragment_shader=shaders.DOWNSAMPLE_FS)
+            self.p_down["u_src"].value = 2
+            self.down_vao = ctx.vertex_array(self.p_down, [(self.quad_vbo, "2f", "in_pos")])
+
+        if self.samples:
+            # Resolved by a shader pass (texelFetch of every sample): ~2x cheaper than a blit on llvmpipe.
+            self.ms_tex = ctx.texture((rw, rh), 4, samples=self.samples)
+            self.fbo = ctx.framebuffer(color_attachments=[self.ms_tex],
+                                       depth_attachment=ctx.depth_renderbuffer((rw, rh), samples=self.samples))
+            self.p_resolve = ctx.program(vertex_shader=shaders.DOWNSAMPLE_VS,
+                                         fragment_shader=shaders.RESOLVE_FS.replace("NSAMPLES", str(self.samples)))
+            self.p_resolve["u_src"].value = 3
+            self.resolve_vao = ctx.vertex_array(self.p_resolve, [(self.quad_vbo, "2f", "in_pos")])
+        elif self.scale > 1:
+            self.big_tex = ctx.texture((rw, rh), 4)
+            self.big_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            self.big_tex.repeat_x = self.big_tex.repeat_y = False
+            self.fbo = ctx.framebuffer(color_attachments=[self.big_tex],
+                                       depth_attachment=ctx.depth_renderbuffer((rw, rh)))
+        else:
+            self.fbo = None
+        self.out_fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((width, height), 4)],
+                                       depth_attachment=ctx.depth_renderbuffer((width, height)))
+        if self.fbo is None:
+            self.fbo = self.out_fbo
+
+        self.shadow_size = shadow_map_size
+        self.shadow_tex = ctx.depth_texture((shadow_map_size, shadow_map_size))
+        self.shadow_tex.compare_func = "<="
+        self.shadow_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.shadow_tex.repeat_x = self.shadow_tex.repeat_y = False
+        self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
+        self._readbuf = bytearray(width * height * 3)
+        self.settings = RenderSettings()
+        self.figure_height = 170.0
+        self.light_dir = np.array([0.0, 1.0, 0.0])
+        self._config: tuple | None = None
+
+    @staticmethod
+    def key(backend: GLBackend, settings: RenderSettings, width: int, height: int) -> tuple:
+        """Engines are cached by what their GL resources depend on."""
+        return (backend.platform, width, height, settings.aa, settings.msaa_samples, settings.shadow_map_size)
+
+    # -- programs --------------------------------------------------------------------------------
+    @staticmethod
+    def _variant_of(s: RenderSettings) -> tuple:
+        flat = s.shading == "flat"
+        return (bool(s.shadows and not flat), flat, bool(s.fog and not flat))
+
+    def _progs(self) -> _Programs:
+        v = self.variant
+        p = self._programs.get(v)
+        if p is None:
+            shadows, flat, fog = v
+            d = dict(shadows=shadows, flat=flat, fog=fog)
+            ctx = self.ctx
+            p = _Programs(
+                lit=ctx.program(vertex_shader=shaders.INSTANCED_VS, fragment_shader=shaders.variant(shaders.LIT_FS, **d)),
+                skin=ctx.program(vertex_shader=shaders.SKINNED_VS, fragment_shader=shaders.variant(shaders.LIT_FS, **d)),
+                trail=ctx.program(vertex_shader=shaders.TRAIL_VS, fragment_shader=shaders.variant(shaders.TRAIL_FS, fog=fog)),
+                floor=ctx.program(vertex_shader=shaders.FLOOR_VS,
+                                  fragment_shader=shaders.variant(shaders.FLOOR_FS, flat=flat, fog=fog)),
+                floor_shadow=ctx.program(vertex_shader=shaders.FLOOR_SHADOW_VS,
+                                         fragment_shader=shaders.variant(shaders.FLOOR_SHADOW_FS, shadows=True, fog=fog)))
+            p.floor_vao = ctx.vertex_array(p.floor, [(self.quad_vbo, "2f", "in_pos")])
+            p.floor_shadow_vao = ctx.vertex_array(p.floor_shadow, [(self.footprint_vbo, "3f", "in_pos")])
+            self._programs[v] = p
+        return p
+
+    def _set(self, prog: Any, name: str, value: Any) -> None:
+        if name in prog:
+            u = prog[name]
+            if isinstance(value, (bytes, bytearray)):
+                u.write(value)
+            else:
+                u.value = value
+
+    def configure(self, settings: RenderSettings, figure_height: float) -> None:
+        """Select the shader variant and set per-render uniforms (colours, light, figure scale)."""
+        self.backend.make_current()
+        cfg = (id(settings), float(figure_height))
+        if cfg == self._config:
+            return
+        self._config = cfg
+        self.settings = s = settings
+        self.figure_height = float(figure_height)
+        la, le = math.radians(s.light_azimuth_deg), math.radians(s.light_elevation_deg)
+        self.light_dir = np.array([math.sin(la) * math.cos(le), math.sin(le), math.cos(la) * math.cos(le)])
+        self.variant = self._variant_of(s)
+        p = self._progs()
+        for prog in (p.lit, p.skin, p.trail, p.floor, p.floor_shadow):
+            self._set(prog, "u_shadow_map", 0)
+            self._set(prog, "u_shadow_strength", float(s.shadow_strength))
+            self._set(prog, "u_shadow_texel", 1.0 / self.shadow_size)
+            self._set(prog, "u_bg", tuple(float(v) for v in s.background))
+            self._set(prog, "u_light_dir", tuple(float(v) for v in self.light_dir))
+            self._set(prog, "u_normal_bias", 0.004 * self.figure_height)
+        self._set(p.skin, "u_bones", 1)
+        self._set(self.p_skin_depth, "u_bones", 1)
+        self._set(p.floor, "u_c0", tuple(float(v) for v in s.floor_colors[0]))
+        self._set(p.floor, "u_c1", tuple(float(v) for v in s.floor_colors[1]))
+        self._set(p.floor, "u_tile", float(s.checker_size or max(10.0, 0.3 * self.figure_height)))
+
+    # -- buffers -------------------------------------------------------------------------------------
+    def _lod(self, segments: int) -> tuple[Any, Any]:
+        m = self._lods.get(segments)
+        if m is None:
+            verts, faces = unit_capsule(segments, max(4, segments // 2))
+            m = (self.ctx.buffer(verts.tobytes()), self.ctx.buffer(faces.astype(np.uint32).tobytes()))
+            self._lods[segments] = m
+        return m
+
+    def _instance_vaos(self, key: tuple, n: int) -> tuple[Any, Any, Any]:
+        """(buffer, lit vao, depth vao) for `key` = (kind, lod) with capacity >= n instances."""
+        vbo, ibo = self._lod(key[1])
+        cur = self._inst.get(key)
+        if cur is None or cur[1] < n:
+            if cur is not None:
+                for v in cur[2].values():
+                    v.release()
+                cur[3].release()
+                cur[0].release()
+            cap = max(64, 1 << int(math.ceil(math.log2(max(n, 1)))))
+            buf = self.ctx.buffer(reserve=cap * INSTANCE_FLOATS * 4, dynamic=True)
+            depth = self.ctx.vertex_array(self.p_depth, [(vbo, "4f", "in_vert"),
+                                                         (buf, "16f 16x 4f/i", "i_model", "i_extra")],
+                                          index_buffer=ibo, index_element_size=4)
+            cur = [buf, cap, {}, depth]
+            self._inst[key] = cur
+        vao = cur[2].get(self.variant)
+        if vao is None:
+            vao = self.ctx.vertex_array(self._progs().lit, [(vbo, "4f", "in_vert"),
+                                                            (cur[0], "16f 4f 4f/i", "i_model", "i_color", "i_extra")],
+                                        index_buffer=ibo, index_element_size=4)
+            cur[2][self.variant] = vao
+        return cur[0], vao, cur[3]
+
+    def upload_instances(self, key: tuple, inst: np.ndarray) -> tuple[Any, Any, int]:
+        n = int(inst.shape[0])
+        buf, lit, depth = self._instance_vaos(key, n)
+        if n:
+            buf.write(np.ascontiguousarray(inst, dtype=np.float32).tobytes())
+        return lit, depth, n
+
+    def make_trail(self, points: np.ndarray, width_cm: float, color: tuple[float, float, float, float],
+                   span_frames: float) -> TrailGPU:
+        """A flat ribbon along `points` [N, 3] (already on the floor); built once, revealed per frame."""
+        p = np.asarray(points, dtype=np.float64)
+        n = len(p)
+        d = np.gradient(p, axis=0) if n > 1 else np.zeros_like(p)
+        side = np.stack([-d[:, 2], np.zeros(n), d[:, 0]], axis=1)
+        ln = np.linalg.norm(side, axis=1, keepdims=True)
+        side = np.where(ln > 1e-9, side / np.maximum(ln, 1e-12), np.array([1.0, 0.0, 0.0]))
+        side *= 0.5 * width_cm
+        verts = np.empty((2 * n, 4), dtype=np.float32)
+        verts[0::2, :3] = p - side
+        verts[1::2, :3] = p + side
+        verts[0::2, 3] = verts[1::2, 3] = np.arange(n)
+        return TrailGPU(vbo=self.ctx.buffer(verts.tobytes()), n_vertices=2 * n, color=color, span=span_frames)
+
+    def _trail_vao(self, tr: TrailGPU) -> Any:
+        vao = tr.vaos.get(self.variant)
+        if vao is None:
+            vao = self.ctx.vertex_array(self._progs().trail, [(tr.vbo, "3f 1f", "in_pos", "in_t")])
+            tr.vaos[self.variant] = vao
+        return vao
+
+    def make_mesh(self, vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, joints: np.ndarray,
+                  weights: np.ndarray, n_joints: int) -> MeshGPU:
+        """Upload a skinned mesh: vertices/normals [V, 3] (rest pose, cm), joints [V, 4] int, weights [V, 4]."""
+        ctx = self.ctx
+        vf = np.concatenate([vertices, normals], axis=1).astype(np.float32)
+        tex = ctx.texture((4, n_joints), 4, dtype="f4")
+        tex.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
+        return MeshGPU(vbo=ctx.buffer(vf.tobytes()),
+                       jbo=ctx.buffer(np.ascontiguousarray(joints, dtype=np.int32).tobytes()),
+                       wbo=ctx.buffer(np.ascontiguousarray(weights, dtype=np.float32).tobytes()),
+                       ibo=ctx.buffer(np.ascontiguousarray(faces, dtype=np.uint32).tobytes()),
+                       n_joints=n_joints, bones_tex=tex)
+
+    def _mesh_vaos(self, m: MeshGPU) -> tuple[Any, Any]:
+        vao = m.vaos.get(self.variant)
+        if vao is None:
+            vao = self.ctx.vertex_array(self._progs().skin, [(m.vbo, "3f 3f", "in_pos", "in_normal"),
+                                                             (m.jbo, "4i", "in_joints"), (m.wbo, "4f", "in_weights")],
+                                        index_buffer=m.ibo, index_element_size=4)
+            m.vaos[self.variant] = vao
+        dvao = m.vaos.get("depth")
+        if dvao is None:
+            dvao = self.ctx.vertex_array(self.p_skin_depth, [(m.vbo, "3f 12x", "in_pos"), (m.jbo, "4i", "in_joints"),
+                                                             (m.wbo, "4f", "in_weights")],
+                                         index_buffer=m.ibo, index_element_size=4)
+            m.vaos["depth"] = dvao
+        return vao, dvao
+
+    # -- per frame -------------------------------------------------------------------------------
+    def light_frame(self, focus: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Orthographic light view-projection around `focus` (snapped to shadow texels, so shadows
+        do not shimmer as the figure moves) and the frustum's footprint on the floor [4, 3]."""
+        L = self.light_dir
+        reach = radius + 3.0 * self.figure_height
+        rot = look_at(np.zeros(3), -L)[:3, :3]                 # light orientation
+        c = rot @ focus
+        texel = 2.0 * radius / self.shadow_size
+        c[:2] = np.floor(c[:2] / texel) * texel
+        centre = rot.T @ c
+        v = look_at(centre + L * reach, centre)
+        p = orthographic(2.0 * radius, 1.0, max(1.0, reach - radius - 10.0), reach + radius + 4.0 * self.figure_height)
+        return p @ v, centre
+
+    def _footprint(self, centre: np.ndarray, radius: float, floor_y: float,
+                   casters: np.ndarray | None) -> np.ndarray:
+        """Floor quad [4, 3] covering where shadows can fall: the light-space bounding rectangle of
+        this frame's casters (instance start/end points, padded by their radius and the PCF kernel),
+        clipped to the shadow frustum and projected onto the floor along the light."""
+        L = self.light_dir
+        rot = look_at(np.zeros(3), -L)[:3, :3]
+        s_ax, u_ax = rot[0], rot[1]
+        lo, hi = np.array([-radius, -radius]), np.array([radius, radius])
+        if casters is not None and len(casters):
+            start = casters[:, 12:15].astype(np.float64)
+            axis = casters[:, 8:11].astype(np.float64)
+            an = np.linalg.norm(axis, axis=1, keepdims=True)
+            end = start + axis / np.maximum(an, 1e-9) * casters[:, 20:21]
+            pad = np.linalg.norm(casters[:, 0:3], axis=1).max(initial=0.0)
+            pad = max(pad, float(an.max(initial=0.0))) + 6.0 * radius / self.shadow_size + 0.5
+            pts = np.concatenate([start, end]) - centre
+            xy = np.stack([pts @ s_ax, pts @ u_ax], axis=1)
+            lo = np.maximum(lo, xy.min(axis=0) - pad)
+            hi = np.minimum(hi, xy.max(axis=0) + pad)
+            if (hi <= lo).any():
+                lo, hi = np.array([-radius, -radius]), np.array([radius, radius])
+        out = []
+        for x, y in ((lo[0], lo[1]), (hi[0], lo[1]), (lo[0], hi[1]), (hi[0], hi[1])):
+            q = centre + x * s_ax + y * u_ax
+            out.append(q + ((floor_y - q[1]) / L[1]) * L)
+        return np.asarray(out, dtype=np.float32)
+
+    def _bind_bones(self, md: MeshDraw) -> None:
+        cols = np.ascontiguousarray(np.transpose(md.bones, (0, 2, 1)), dtype=np.float32)  # columns per joint
+        md.mesh.bones_tex.write(cols.tobytes())
+        md.mesh.bones_tex.use(location=1)
+
+    def render(self, dl: DrawList) -> np.ndarray:
+        ctx, s, mgl = self.ctx, self.settings, self._mgl
+        self.backend.make_current()
+        P = self._progs()
+        shadows, flat, fog = self.variant
+        cam = dl.camera
+        vp = cam.view_proj(self.width / self.height)
+        draws: dict[str, list[tuple[Any, Any, int]]] = {"opaque": [], "ghost": [], "marker": []}
+        for i, (kind, lod, inst) in enumerate(dl.groups):
+            if len(inst):
+                draws[kind].append(self.upload_instances((kind, lod, i), inst))
+        casters = draws["opaque"] + draws["ghost"]
+        light_vp, light_centre = self.light_frame(dl.focus, dl.shadow_radius)
+
+        if shadows:
+            self.shadow_fbo.use()
+            ctx.viewport = (0, 0, self.shadow_size, self.shadow_size)
+            self.shadow_fbo.clear(depth=1.0)
+            ctx.enable(mgl.DEPTH_TEST | mgl.CULL_FACE)
+            ctx.disable(mgl.BLEND)
+            ctx.cull_face = "front"        # back faces into the map: no acne on lit surfaces
+            self.p_depth["u_view_proj"].write(_m(light_vp))
+            for _, dep, n in casters:
+                dep.render(mgl.TRIANGLES, instances=n)
+            if dl.meshes or dl.ghost_meshes:
+                self.p_skin_depth["u_view_proj"].write(_m(light_vp))
+                for md in dl.meshes + dl.ghost_meshes:
+                    self._bind_bones(md)
+                    self._mesh_vaos(md.mesh)[1].render(mgl.TRIANGLES)
+            ctx.cull_face = "back"
+            self.shadow_tex.use(location=0)
+
+        fbo = self.fbo
+        fbo.use()
+        ctx.viewport = (0, 0, self.rw, self.rh)
+        bg = s.background
+        fbo.clear(bg[0], bg[1], bg[2], 1.0, depth=1.0)
+        eye = tuple(float(v) for v in cam.eye)
+        dist = float(np.linalg.norm(np.asarray(cam.eye) - np.asarray(cam.target)))
+        if cam.projection == "orthographic":
+            dist = cam.ortho_height * 1.6
+        fog_k = s.fog_density / (2.2 * dist)
+        vpb, lvb = _m(vp), _m(light_vp)
+        focus_xz = (float(cam.target[0]), float(cam.target[2]))   # the floor fades around the view centre
+        fade = (1.6 * dist, 3.6 * dist)
+        for prog in (P.lit, P.floor, P.floor_shadow, P.trail, P.skin):
+            self._set(prog, "u_view_proj", vpb)
+            self._set(prog, "u_light_vp", lvb)
+            self._set(prog, "u_eye", eye)
+            self._set(prog, "u_fog_k", float(fog_k))
+            self._set(prog, "u_focus", focus_xz)
+            self._set(prog, "u_fade", fade)
+
+        ctx.enable(mgl.DEPTH_TEST)
+        ctx.disable(mgl.CULL_FACE | mgl.BLEND)
+        if s.floor:
+            self._set(P.floor, "u_center", focus_xz)
+            self._set(P.floor, "u_half", max(4.0 * dist, 8.0 * self.figure_height))
+            self._set(P.floor, "u_floor_y", float(dl.floor_y))
+            P.floor_vao.render(mgl.TRIANGLE_STRIP)
+            if shadows:
+                # Shadows on the floor: multiply the frustum's footprint only (few pixels pay for PCF).
+                cast = [inst for kind, _, inst in dl.groups if kind != "marker" and len(inst)]
+                cast_arr = np.concatenate(cast) if cast and not (dl.meshes or dl.ghost_meshes) else None
+                self.footprint_vbo.write(self._footprint(light_centre, dl.shadow_radius, dl.floor_y,
+                                                         cast_arr).tobytes())
+                ctx.disable(mgl.DEPTH_TEST)
+                ctx.enable(mgl.BLEND)
+                ctx.blend_func = mgl.DST_COLOR, mgl.ZERO
+                P.floor_shadow_vao.render(mgl.TRIANGLE_STRIP)
+                ctx.enable(mgl.DEPTH_TEST)
+
+        ctx.enable(mgl.BLEND)
+        ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
+        fbo.depth_mask = False
+        for tr in dl.trails:
+            self._set(P.trail, "u_now", float(dl.frame))
+            self._set(P.trail, "u_span", float(tr.span))
+            self._set(P.trail, "u_color", tr.color)
+            n = min(tr.n_vertices, 2 * (dl.frame + 1))
+            if n >= 4:
+                self._trail_vao(tr).render(mgl.TRIANGLE_STRIP, vertices=n)
+        for lit, _, n in draws["marker"]:
+            lit.render(mgl.TRIANGLES, instances=n)
+        fbo.depth_mask = True
+        ctx.disable(mgl.BLEND)
+
+        ctx.enable(mgl.CULL_FACE)
+        for lit, _, n in draws["opaque"]:
+            lit.render(mgl.TRIANGLES, instances=n)
+        for md in dl.meshes:
+            self._set(P.skin, "u_color", md.color)
+            self._bind_bones(md)
+            self._mesh_vaos(md.mesh)[0].render(mgl.TRIANGLES)
+
+        if draws["ghost"] or dl.ghost_meshes:
+            # Ghosts: depth pre-pass, then colour only the nearest surface (no inner faces show).
+            fbo.color_mask = (False, False, False, False)
+            self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
+            fbo.color_mask = (True, True, True, True)
+            ctx.depth_func = "<="
+            ctx.enable(mgl.BLEND)
+            fbo.depth_mask = False
+            self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
+            fbo.depth_mask = True
+            ctx.depth_func = "<"
+            ctx.disable(mgl.BLEND)
+        ctx.disable(mgl.CULL_FACE)
+
+        if self.samples:
+            self.out_fbo.use()
+            ctx.viewport = (0, 0, self.width, self.height)
+            ctx.disable(mgl.DEPTH_TEST)
+            self.ms_tex.use(location=3)
+            self.resolve_vao.render(mgl.TRIANGLE_STRIP)
+        elif self.scale > 1:
+            self.out_fbo.use()
+            ctx.viewport = (0, 0, self.width, self.height)
+            ctx.disable(mgl.DEPTH_TEST)
+            self.big_tex.use(location=2)
+            self.down_vao.render(mgl.TRIANGLE_STRIP)
+        self.out_fbo.read_into(self._readbuf, components=3, alignment=1)
+        img = np.frombuffer(self._readbuf, dtype=np.uint8).reshape(self.height, self.width, 3)
+        return np.ascontiguousarray(img[::-1])
+
+    def _draw_ghosts(self, ghosts: list[tuple[Any, Any, int]], meshes: list[MeshDraw], P: _Programs) -> None:
+        mgl = self._mgl
+        for lit, _, n in ghosts:
+            lit.render(mgl.TRIANGLES, instances=n)
+        for md in meshes:
+            self._set(P.skin, "u_color", md.color)
+            self._bind_bones(md)
+            self._mesh_vaos(md.mesh)[0].render(mgl.TRIANGLES)
+
+    def release(self) -> None:
+        for cur in self._inst.values():
+            for v in cur[2].values():
+                v.release()
+            cur[3].release()
+            cur[0].release()
+        self._inst.clear()
