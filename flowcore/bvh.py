@@ -35,10 +35,13 @@ from flowcore.errors import BVHError
 
 MAX_JOINTS = 1024
 MAX_FRAMES = 10_000_000
-#: Largest (decompressed) BVH text we accept, bytes. Bounds memory for any input, incl. gzip bombs.
-MAX_BYTES = 1 << 30
+#: Largest (decompressed) BVH text we accept, bytes (~25 min of a 88-joint rig at 60 fps). Bounds
+#: memory for any input, incl. gzip bombs: peak use is about 4x this.
+MAX_BYTES = 512 << 20
 #: Largest HIERARCHY section, characters (1024 deeply indented joints fit easily).
 MAX_HIERARCHY_CHARS = 16 << 20
+#: Longest HIERARCHY line, characters.
+MAX_LINE_CHARS = 1 << 20
 
 _CHANNELS = {
     "xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition",
@@ -204,26 +207,48 @@ _MOTION_RE = re.compile(r"^[ \t]*MOTION[ \t]*$", re.M)
 _BRACES_RE = re.compile(r"([{}])")
 
 
+def _iter_lines(text: str, start_line: int = 1):
+    """(line number, line) without materialising a list of all lines (bounded memory)."""
+    pos, ln, n = 0, start_line, len(text)
+    while pos <= n:
+        nl = text.find("\n", pos)
+        if nl < 0:
+            nl = n
+        yield ln, text[pos:nl]
+        pos, ln = nl + 1, ln + 1
+
+
 class _Tokens:
-    """Whitespace tokens of the HIERARCHY section with their line numbers (braces split off)."""
+    """Whitespace tokens of the HIERARCHY section with their line numbers (braces split off),
+    produced one line at a time so that garbage input never builds a huge token list."""
 
     def __init__(self, text: str, path: Path):
         self.path = path
-        self.toks: list[tuple[str, int]] = []
-        for ln, line in enumerate(text.split("\n"), 1):
-            for t in _BRACES_RE.sub(r" \1 ", line).split():
-                self.toks.append((t, ln))
+        self.lines = _iter_lines(text)
+        self.buf: list[tuple[str, int]] = []
         self.i = 0
         self.last_line = max(1, text.count("\n") + 1)
 
+    def _fill(self) -> bool:
+        while self.i >= len(self.buf):
+            nxt = next(self.lines, None)
+            if nxt is None:
+                return False
+            ln, line = nxt
+            if len(line) > MAX_LINE_CHARS:
+                raise BVHError(f"HIERARCHY line longer than {MAX_LINE_CHARS} characters", self.path, ln)
+            self.buf = [(t, ln) for t in _BRACES_RE.sub(r" \1 ", line).split()]
+            self.i = 0
+        return True
+
     def peek(self) -> tuple[str, int] | None:
-        return self.toks[self.i] if self.i < len(self.toks) else None
+        return self.buf[self.i] if self._fill() else None
 
     def next(self, what: str) -> tuple[str, int]:
-        if self.i >= len(self.toks):
+        if not self._fill():
             hint = " (unbalanced braces?)" if "'}'" in what else ""
             raise BVHError(f"unexpected end of HIERARCHY, expected {what}{hint}", self.path, self.last_line)
-        t = self.toks[self.i]
+        t = self.buf[self.i]
         self.i += 1
         return t
 
@@ -234,9 +259,10 @@ class _Tokens:
         return ln
 
     def rest_of_line(self, line: int) -> list[str]:
+        """Remaining tokens of the current line (up to a brace): the buffer always holds one line."""
         out = []
-        while self.i < len(self.toks) and self.toks[self.i][1] == line and self.toks[self.i][0] not in "{}":
-            out.append(self.toks[self.i][0])
+        while self.i < len(self.buf) and self.buf[self.i][1] == line and self.buf[self.i][0] not in "{}":
+            out.append(self.buf[self.i][0])
             self.i += 1
         return out
 
@@ -245,9 +271,9 @@ class _Tokens:
         try:
             v = float(t)
         except ValueError:
-            raise BVHError(f"expected a number for {what}, found {t!r}", self.path, ln) from None
+            raise BVHError(f"expected a number for {what}, found {t[:40]!r}", self.path, ln) from None
         if not math.isfinite(v):
-            raise BVHError(f"{what} must be finite, found {t!r}", self.path, ln)
+            raise BVHError(f"{what} must be finite, found {t[:40]!r}", self.path, ln)
         return v
 
 
@@ -354,8 +380,10 @@ def _locate_data_error(rest: str, first_line: int, n_frames: int, n_ch: int, pat
     """Slow path, only on failure: find the first line that makes the MOTION data invalid."""
     count = 0
     last_ln = first_line
-    for k, line in enumerate(rest.split("\n")):
-        ln = first_line + k
+    max_len = 64 * (n_ch + 16)  # no real number needs 64 characters
+    for ln, line in _iter_lines(rest, first_line):
+        if len(line) > max_len:
+            return BVHError(f"MOTION line of {len(line)} characters is too long for {n_ch} values", path, ln)
         toks = line.split()
         if not toks:
             continue
@@ -420,16 +448,17 @@ def read_bvh(path: str | Path) -> BVH:
     fv, k = _header_line(head, 1, motion_line, "Frames:", path)
     if not re.fullmatch(r"[0-9]+", fv):
         raise BVHError(f"frame count must be a non-negative integer, found {fv[:40]!r}", path, motion_line + k)
+    frames_line = motion_line + k
     n_frames = int(fv) if len(fv) <= 18 else MAX_FRAMES + 1
     if n_frames > MAX_FRAMES:
-        raise BVHError(f"declared frame count {n_frames} exceeds the limit {MAX_FRAMES}", path, motion_line + k)
+        raise BVHError(f"declared frame count {fv[:40]} exceeds the limit {MAX_FRAMES}", path, motion_line + k)
     tv, k = _header_line(head, k + 1, motion_line, "Frame Time:", path)
     try:
         frame_time = float(tv)
     except ValueError:
         raise BVHError(f"frame time must be a number of seconds, found {tv[:40]!r}", path, motion_line + k) from None
     if not (math.isfinite(frame_time) and frame_time > 0):
-        raise BVHError(f"frame time must be a positive number of seconds, found {tv!r}", path, motion_line + k)
+        raise BVHError(f"frame time must be a positive number of seconds, found {tv[:40]!r}", path, motion_line + k)
     if k + 1 < len(head):
         data_start = pos + sum(len(s) + 1 for s in head[: k + 1])
     elif pos + 4096 >= len(text):  # the file ends on the Frame Time line
@@ -445,13 +474,16 @@ def read_bvh(path: str | Path) -> BVH:
     if n_frames * n_ch * 2 - 1 > len(rest):
         raise BVHError(f"truncated MOTION data: {n_frames} frames x {n_ch} channels declared, but only "
                        f"{len(rest)} characters of data follow", path, last_line)
-    if n_ch == 0 or n_frames == 0:
+    if n_ch == 0 and n_frames > 0:
+        raise BVHError(f"{n_frames} frames declared but no joint has CHANNELS", path, frames_line)
+    if n_frames == 0:
         if rest.strip():
             raise _locate_data_error(rest, first_data_line, n_frames, n_ch, path)
         motion = np.zeros((n_frames, n_ch))
     else:
         try:
-            motion = np.loadtxt(io.StringIO(rest), dtype=np.float64, comments=None, ndmin=2)
+            # a list of lines: faster than StringIO here and ~2x less peak memory
+            motion = np.loadtxt(rest.split("\n"), dtype=np.float64, comments=None, ndmin=2)
         except ValueError:
             raise _locate_data_error(rest, first_data_line, n_frames, n_ch, path) from None
         if motion.shape != (n_frames, n_ch) or not np.isfinite(motion).all():
@@ -480,6 +512,12 @@ def matrix_to_euler_deg(local_rot: np.ndarray, order: str) -> np.ndarray:
         warnings.simplefilter("ignore", UserWarning)  # "Gimbal lock detected"
         e = Rotation.from_matrix(flat).as_euler(order.upper(), degrees=True)
     return e.reshape(shape + (3,))
+
+
+def _fmt3(v: np.ndarray) -> str:
+    """Three numbers with %.6f, without '-0.000000'."""
+    v = np.where(np.abs(v) < 5e-7, 0.0, v)
+    return f"{v[0]:.6f} {v[1]:.6f} {v[2]:.6f}"
 
 
 def _check_name(name: str) -> None:
@@ -557,8 +595,7 @@ def write_bvh(
         file_order.append(j)
         lines.append(f"{ind}{'ROOT' if j == 0 else 'JOINT'} {names[j]}")
         lines.append(ind + "{")
-        o = offsets[j]
-        lines.append(f"{ind}\tOFFSET {o[0]:.6f} {o[1]:.6f} {o[2]:.6f}")
+        lines.append(f"{ind}\tOFFSET {_fmt3(offsets[j])}")
         if j == 0:
             lines.append(f"{ind}\tCHANNELS 6 Xposition Yposition Zposition {rot_names}")
         else:
@@ -568,9 +605,8 @@ def write_bvh(
             e = end_sites.get(j)
             if e is None:
                 e = 0.5 * offsets[j] if np.linalg.norm(offsets[j]) > 1e-6 else np.array([0.0, 1.0, 0.0])
-            e = np.asarray(e, dtype=np.float64)
-            lines += [f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}",
-                      f"{ind}\t}}"]
+            e = np.asarray(e, dtype=np.float64).reshape(3)
+            lines += [f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {_fmt3(e)}", f"{ind}\t}}"]
         for c in reversed(children[j]):
             stack.append((c, d + 1, True))
     lines += ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / fps:.8f}"]

@@ -517,6 +517,9 @@ def build_cache(data_root: str | Path, out: str | Path, fps: float = DEFAULT_FPS
                          data_root)
 
     mirror_sources = set(sources) if mirror is True else set(mirror or ())
+    if mirror_sources - set(sources):
+        raise InputError(f"--mirror names sources {sorted(mirror_sources - set(sources))} that are not built; "
+                         f"expected some of {', '.join(sources)}")
     jobs = [(s, float(fps), s.source in mirror_sources) for s in specs]
     records: list[dict[str, Any]] = []
     skipped: list[dict[str, str]] = []
@@ -555,7 +558,6 @@ def build_cache(data_root: str | Path, out: str | Path, fps: float = DEFAULT_FPS
     for r in records:
         if r["joint_names"] != records[0]["joint_names"] or r["parents"] != records[0]["parents"]:
             raise InputError(f"clip {r['name']} has a different topology than {records[0]['name']}")
-    C = len(records)
     lens = np.array([len(r["x"]) for r in records], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
     feats = np.empty((int(lens.sum()), layout.D), dtype=np.float32)
@@ -681,16 +683,22 @@ class MotionWindows(torch.utils.data.Dataset):
     Randomness is deterministic: the n-th draw of item i uses numpy's generator seeded with
     (seed, i, n), so the same seed and the same access order give the same data, while
     revisiting an item (next epoch) gives a new crop and phrasing.
-    `split`: train / val / test / all; `sources`: optional subset of {bandai, mixamo}.
+    `split`: train / val / test / all; `window`: frames (default: the build's --window);
+    `sources`: optional subset of {bandai, mixamo}.
     """
 
-    def __init__(self, cache_dir: str | Path, split: str = "train", window: int = DEFAULT_WINDOW, seed: int = 0,
+    def __init__(self, cache_dir: str | Path, split: str = "train", window: int | None = None, seed: int = 0,
                  sources: Sequence[str] | None = None):
         root = Path(cache_dir)
         if not (root / "clips.npz").is_file():
             raise InputError("not a data cache (clips.npz missing); build it with `flowreel data build`", root)
         if split not in SPLITS + ("all",):
             raise InputError(f"unknown split {split!r}; expected one of train, val, test, all")
+        if window is None:  # the build's --window
+            try:
+                window = int(json.loads((root / "summary.json").read_text(encoding="utf-8"))["window"])
+            except (OSError, ValueError, KeyError, TypeError):
+                window = DEFAULT_WINDOW
         if window < 1:
             raise InputError(f"window must be positive, got {window}")
         z = _open_npz(root / "clips.npz")

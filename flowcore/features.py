@@ -488,7 +488,9 @@ def decode_ret_fk(x_ret: Any, skeleton: "Skeleton", fps: float = 30.0, x_gen: An
     """x_ret [T, 12J] -> Motion on `skeleton` (the paper's rendering path): the predicted
     rotations are applied to the fixed skeleton by FK; the root translation comes from the root
     row (x, z integrated from its velocity, y = predicted root height). Bone lengths are the
-    skeleton's by construction. Exact (to float32 precision) for encoded motions."""
+    skeleton's by construction. Exact (to float32 precision) for encoded motions. With `x_gen`
+    ([T, 8+12J], denormalised) the end-effector rotations and the foot contacts come from it;
+    without, end effectors keep the T-pose and contacts are None."""
     from flowcore.motion import Motion
 
     x = _as_np(x_ret)
@@ -496,8 +498,9 @@ def decode_ret_fk(x_ret: Any, skeleton: "Skeleton", fps: float = 30.0, x_gen: An
         raise ValueError(f"decode_ret_fk expects [T, 12J], got shape {x.shape}")
     local, _ = ret_local_rotations(x, skeleton.parents, x_gen)
     root, _ = decode_ret_root(x)
+    contacts = None if x_gen is None else contacts_from_gen(x_gen)
     return Motion(skeleton=skeleton, local_rot=local, root_pos=root, fps=float(fps),
-                  meta=dict(meta or {}), contacts=None)
+                  meta=dict(meta or {}), contacts=contacts)
 
 
 def contacts_from_gen(x_gen: Any, threshold: float = 0.5) -> np.ndarray:

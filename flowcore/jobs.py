@@ -35,7 +35,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal, Mapping, Union
 
 import yaml
 from pydantic import (
@@ -893,10 +893,20 @@ class _Resolver:
         data, self.smap = load_yaml(self.text, self.file)
         if not isinstance(data, dict):
             raise self.err("a job file must be a mapping with at least a 'tasks' list")
+        vdata, placeholders = _with_sweep_placeholders(data)
         try:
-            spec = JobFile.model_validate(data)
+            spec = JobFile.model_validate(vdata)
         except ValidationError as exc:
-            raise self._pydantic_error(data, exc) from None
+            def remap(loc: tuple) -> tuple:
+                if len(loc) > 2 and loc[0] == "tasks" and isinstance(loc[1], int):
+                    rest = loc[2:]
+                    if rest and rest[0] in TASK_KINDS:
+                        rest = rest[1:]
+                    if rest and (loc[1], rest[0]) in placeholders:
+                        return ("tasks", loc[1], "sweep", rest[0], 0) + tuple(rest[1:])
+                return loc
+
+            raise self._pydantic_error(data, exc, remap=remap) from None
         self.data = data
         name = spec.name or self._name_from_file()
         output = self._output(spec.output, name)
@@ -1113,18 +1123,25 @@ class _Resolver:
             else:
                 f = self.file_path(src, base + ("source",), "source", suffixes=MOTION_SUFFIXES)
                 src_members = [("", MotionRef(file=str(f)))]
-        for suf, t in variants:
+        for (suf, t), (_, ov) in zip(variants, combos):
             samples = getattr(t, "samples", 1)
+            where = {k: base + ("sweep", k, sweep[k].index(v)) for k, v in ov.items()}
             for k in range(samples):
                 for inherited, ref in src_members:
                     tid = t.id + suf + (f"__sample-{k}" if samples > 1 else "") + inherited
                     if not _DERIVED_RE.match(tid):
                         raise self.err(f"derived id {tid!r} is not a valid id", base + ("id",))
-                    out.append(self._resolve_task(i, t, d, tid, k, ref))
+                    out.append(self._resolve_task(i, t, d, tid, k, ref, where))
         return out
 
-    def _resolve_task(self, i: int, t: Any, d: Defaults, tid: str, sample: int, ref: MotionRef | None) -> PlannedTask:
+    def _resolve_task(self, i: int, t: Any, d: Defaults, tid: str, sample: int, ref: MotionRef | None,
+                      swept: Mapping[str, tuple] | None = None) -> PlannedTask:
         base = ("tasks", i)
+        swept = swept or {}
+
+        def at(key: str) -> tuple:  # where a field's value is written: in the task or in its sweep list
+            return swept.get(key, base + (key,))
+
         render = d.render.model_dump()
         if t.render is not None:
             render.update({k: v for k, v in t.render.model_dump().items() if v is not None})
@@ -1134,7 +1151,7 @@ class _Resolver:
         if t.kind == "import":
             params = {"prompt": t.prompt, "topology": t.topology, "start": t.start, "seconds": t.seconds}
             if t.topology and self._looks_like_path(t.topology):
-                params["topology"] = str(self.file_path(t.topology, base + ("topology",), "topology",
+                params["topology"] = str(self.file_path(t.topology, at("topology"), "topology",
                                                         suffixes=(".yaml", ".yml")))
             return PlannedTask(id=tid, kind=t.kind, group=t.id, label=label, method=method, params=params,
                                render=render, source=ref, index=i, where=where)
@@ -1151,7 +1168,7 @@ class _Resolver:
         seed = pick("seed", d.seed) + sample
         common = {"seed": seed, "steps": pick("steps", d.steps), "solver": pick("solver", d.solver),
                   "postprocess": pick("postprocess", d.postprocess)}
-        model = self._model_path(t.model, base + ("model",)) if t.model else self._model_path(d.model, ("defaults", "model"))
+        model = self._model_path(t.model, at("model")) if t.model else self._model_path(d.model, ("defaults", "model"))
         skel = None
         deps: tuple[str, ...] = (ref.task,) if ref and ref.task else ()
         if t.kind == "generate":
@@ -1163,7 +1180,7 @@ class _Resolver:
             else:
                 params["seconds"] = pick("seconds", g.seconds)
             skel_value = t.skeleton or d.skeleton
-            skel_path = base + ("skeleton",) if t.skeleton else ("defaults", "skeleton")
+            skel_path = at("skeleton") if t.skeleton else ("defaults", "skeleton")
             skel = self.skeleton(skel_value, skel_path, "skeleton")
         elif t.kind == "edit":
             e = d.edit
@@ -1175,14 +1192,14 @@ class _Resolver:
             r = d.retarget
             params = {"prompt": t.prompt, **common, "tau_min": pick("tau_min", r.tau_min),
                       "w_skel": pick("w_skel", r.w_skel), "w_text": pick("w_text", r.w_text)}
-            skel = self.skeleton(t.target_skeleton, base + ("target_skeleton",), "target_skeleton")
+            skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton")
         else:  # edit_retarget: text weights and tau_min from `edit`, skeleton weight from `retarget`
             e, r = d.edit, d.retarget
             params = {"source_prompt": t.source_prompt, "prompt": t.prompt, **common,
                       "tau_min": pick("tau_min", e.tau_min), "w_src": pick("w_src", e.w_src),
                       "w_tgt": pick("w_tgt", e.w_tgt), "w_skel": pick("w_skel", r.w_skel),
                       "n_avg": pick("n_avg", e.n_avg)}
-            skel = self.skeleton(t.target_skeleton, base + ("target_skeleton",), "target_skeleton")
+            skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton")
         return PlannedTask(id=tid, kind=t.kind, group=t.id, label=label, method=method, params=params,
                            render=render, source=ref, skeleton=skel, model=model, deps=deps, index=i,
                            where=where)
@@ -1271,6 +1288,28 @@ class _Resolver:
                             attention_criteria=list(att))
 
 
+def _with_sweep_placeholders(data: dict) -> tuple[dict, set[tuple[int, str]]]:
+    """A shallow copy of the document in which a task field given only in `sweep:` holds the
+    sweep's first value, so that required fields (e.g. target_skeleton) may be swept. Every swept
+    value is validated later, per expanded task."""
+    tasks = data.get("tasks")
+    if not isinstance(tasks, list):
+        return data, set()
+    out_tasks, marks = [], set()
+    for i, t in enumerate(tasks):
+        sweep = t.get("sweep") if isinstance(t, dict) else None
+        model = _TASK_MODELS.get(t.get("kind")) if isinstance(t, dict) else None
+        if isinstance(sweep, dict) and model is not None:
+            t = dict(t)
+            for k, values in sweep.items():
+                if (k in model.model_fields and k not in _UNSWEEPABLE and k not in t
+                        and isinstance(values, list) and values):
+                    t[k] = values[0]
+                    marks.add((i, k))
+        out_tasks.append(t)
+    return {**data, "tasks": out_tasks}, marks
+
+
 def _value_slug(v: Any) -> str:
     """A short, id-safe text for a swept value: 0.1 -> '0.1', True -> 'true', 'very sad' -> 'very-sad'."""
     if isinstance(v, bool):
@@ -1279,7 +1318,13 @@ def _value_slug(v: Any) -> str:
         return str(v)
     if isinstance(v, float):
         return repr(v).replace("e+", "e").replace("inf", "x")
-    s = re.sub(r"[^a-z0-9.]+", "-", str(v).lower()).strip("-.")[:32].strip("-.")
+    text = str(v)
+    if "/" in text or "\\" in text:  # a path: its last component without motion suffixes
+        text = re.split(r"[/\\]", text.rstrip("/\\"))[-1]
+        for suf in (".gz", ".bvh", ".npz"):
+            if text.lower().endswith(suf):
+                text = text[: -len(suf)]
+    s = re.sub(r"[^a-z0-9.]+", "-", text.lower()).strip("-.")[:32].strip("-.")
     return s or "x"
 
 

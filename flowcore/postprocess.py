@@ -148,9 +148,10 @@ def postprocess(
     fps: frames per second. blend_frames: fade length around each contact segment (default
     0.15 s); smooth_window: moving-average width in frames (odd; default ~0.1 s, at least 3).
     lock_height: "floor" pins at the joint's median contact height over the clip (a flat floor),
-    "segment" at its mean height over each segment, "free" pins horizontally only. repin: after smoothing, solve the legs once more
-    so planted feet stay planted (smoothing alone lets them drift a few mm). Bone lengths are
-    unchanged (rotations only).
+    "segment" at its mean height over each segment, "free" pins horizontally only (heels may rise
+    at heel-off; knees move less when contact labels include heel-off frames).
+    repin: after smoothing, solve the legs once more so planted feet stay planted (smoothing alone
+    lets them drift by up to ~1.5 cm/s of skate). Bone lengths are unchanged (rotations only).
     """
     local_rot = np.asarray(local_rot)
     out_dtype = local_rot.dtype if local_rot.dtype in (np.float32, np.float64) else np.float64
@@ -180,7 +181,9 @@ def postprocess(
             shift, wsum = np.zeros((T, 3)), np.zeros(T)
             for side, (_, _, ankle, _) in leg_chains.items():
                 ank_t, _, w = targets[side]
-                shift += w[:, None] * (ank_t - p[:, ankle]) * np.array([1.0, 0.0, 1.0])
+                # the correction is already faded by w in blend frames: sum(d) / max(sum(w), 1) is
+                # the w-weighted mean of the per-foot full corrections d / w
+                shift += (ank_t - p[:, ankle]) * np.array([1.0, 0.0, 1.0])
                 wsum += w
             root = root + shift / np.maximum(wsum, 1.0)[:, None]
 

@@ -915,7 +915,7 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
                     log_fh.write(json.dumps(last) + "\n")
                 if bar is not None:
                     bar.set_postfix(gen=f"{last['loss_gen']:.4f}", ret=f"{last['loss_ret']:.4f}", lr=f"{lr:.2e}",
-                                    sps=f"{last['samples_per_s']:.1f}", refresh=False)
+                                    samples_s=f"{last['samples_per_s']:.1f}", refresh=False)
                 acc.zero_()
                 acc_n = 0
                 t_log = time.perf_counter()

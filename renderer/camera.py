@@ -173,7 +173,7 @@ def camera_path(points: np.ndarray, fps: float, settings: RenderSettings, floor_
     stride = max(1, N // 600)
     pool = rel[::stride].reshape(-1, 3)
     # Joints are centres: pad for the body around them (head top, feet on the floor, limb radius).
-    pad = 0.1 * max(float(np.ptp(points[..., 1], axis=1).max()), 1.0)
+    pad = 0.16 * max(float(np.ptp(points[..., 1], axis=1).max()), 1.0)
     feet = pool.copy()
     feet[:, 1] = y_lo - targets[0, 1]
     top = pool.copy()

@@ -32,11 +32,27 @@ def ffmpeg_exe() -> str:
         raise EncoderError(f"ffmpeg not available from imageio-ffmpeg ({exc}); pip install imageio-ffmpeg") from exc
 
 
-def _tmp_beside(path: Path, suffix: str) -> Path:
+def tmp_beside(path: Path, suffix: str) -> Path:
+    """A fresh temporary file in the target's directory (same filesystem, so os.replace is atomic)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
     os.close(fd)
     return Path(name)
+
+
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
+
+
+def finalize(tmp: Path, path: Path) -> Path:
+    """Give the temporary file normal permissions (mkstemp makes 0600) and move it into place."""
+    os.chmod(tmp, 0o666 & ~_umask())
+    os.replace(tmp, path)
+    return path
+
+
 
 
 def encoder_args(codec: str, crf: int | None, preset: str, threads: int) -> list[str]:
@@ -67,7 +83,7 @@ class VideoWriter:
         self.width, self.height, self.fps = width, height, fps
         self.frames = 0
         suffix = ".mp4" if codec == "h264" else ".webm"
-        self._tmp = _tmp_beside(self.path, suffix)
+        self._tmp = tmp_beside(self.path, suffix)
         self._log = tempfile.TemporaryFile()
         cmd = [ffmpeg_exe(), "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo",
                "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-framerate", f"{fps:.6g}", "-i", "-", "-an",
@@ -108,7 +124,7 @@ class VideoWriter:
             msg = self._stderr_tail() or ("no frames written" if self.frames == 0 else f"exit code {rc}")
             self._cleanup()
             raise EncoderError(f"ffmpeg failed writing {self.path}: {msg}")
-        os.replace(self._tmp, self.path)
+        finalize(self._tmp, self.path)
         self._log.close()
         return self.path
 
@@ -142,10 +158,10 @@ class VideoWriter:
 def save_png(path: str | Path, img: np.ndarray) -> Path:
     """Atomic PNG write of [H, W, 3|4] uint8."""
     path = Path(path)
-    tmp = _tmp_beside(path, ".png")
+    tmp = tmp_beside(path, ".png")
     try:
         Image.fromarray(np.ascontiguousarray(img)).save(tmp, format="PNG", optimize=False, compress_level=6)
-        os.replace(tmp, path)
+        finalize(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -177,7 +193,7 @@ def write_thumbnail(frames: Iterable[np.ndarray], path: str | Path, fps: float, 
     H, W = first.shape[:2]
     scale = f"scale={width}:-2:flags=lanczos" if width and width < W else "null"
     out_fps = fps / max(1, frame_step)
-    tmp = _tmp_beside(path, kind)
+    tmp = tmp_beside(path, kind)
     if kind == ".gif":
         vf = f"{scale},split[a][b];[a]palettegen=stats_mode=diff:max_colors=128[p];[b][p]paletteuse=dither=bayer:bayer_scale=4"
         enc = ["-filter_complex", vf, "-loop", "0", "-f", "gif"]
@@ -203,7 +219,7 @@ def write_thumbnail(frames: Iterable[np.ndarray], path: str | Path, fps: float, 
         msg = log.read().decode("utf-8", "replace")[-2000:]
         tmp.unlink(missing_ok=True)
         raise EncoderError(f"ffmpeg failed writing {path}: {msg}")
-    os.replace(tmp, path)
+    finalize(tmp, path)
     return path
 
 

@@ -82,6 +82,7 @@ class DrawList:
     trails: list[TrailGPU] = field(default_factory=list)
     meshes: list[MeshDraw] = field(default_factory=list)
     ghost_meshes: list[MeshDraw] = field(default_factory=list)
+    bounds: tuple[np.ndarray, np.ndarray] | None = None   # world AABB of the figure layer (padded)
 
 
 @dataclass
@@ -403,11 +404,13 @@ class Engine:
             ctx.cull_face = "back"
             self.shadow_tex.use(location=0)
 
-        fbo = self.fbo
-        fbo.use()
+        # Base layer (background, floor, floor shadows, trails): drawn once per pixel at the output
+        # size (the floor is analytically anti-aliased), or at 2x for supersampling.
+        base = self.fbo if self.scale > 1 else self.out_fbo
+        base.use()
         ctx.viewport = (0, 0, self.rw, self.rh)
         bg = s.background
-        fbo.clear(bg[0], bg[1], bg[2], 1.0, depth=1.0)
+        base.clear(bg[0], bg[1], bg[2], 1.0, depth=1.0)
         eye = tuple(float(v) for v in cam.eye)
         dist = float(np.linalg.norm(np.asarray(cam.eye) - np.asarray(cam.target)))
         if cam.projection == "orthographic":
@@ -432,7 +435,7 @@ class Engine:
             self._set(P.floor, "u_floor_y", float(dl.floor_y))
             P.floor_vao.render(mgl.TRIANGLE_STRIP)
             if shadows:
-                # Shadows on the floor: multiply the frustum's footprint only (few pixels pay for PCF).
+                # Shadows on the floor: multiply the casters' footprint only (few pixels pay for PCF).
                 cast = [inst for kind, _, inst in dl.groups if kind != "marker" and len(inst)]
                 cast_arr = np.concatenate(cast) if cast and not (dl.meshes or dl.ghost_meshes) else None
                 self.footprint_vbo.write(self._footprint(light_centre, dl.shadow_radius, dl.floor_y,
@@ -442,10 +445,9 @@ class Engine:
                 ctx.blend_func = mgl.DST_COLOR, mgl.ZERO
                 P.floor_shadow_vao.render(mgl.TRIANGLE_STRIP)
                 ctx.enable(mgl.DEPTH_TEST)
-
         ctx.enable(mgl.BLEND)
         ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
-        fbo.depth_mask = False
+        base.depth_mask = False
         for tr in dl.trails:
             self._set(P.trail, "u_now", float(dl.frame))
             self._set(P.trail, "u_span", float(tr.span))
@@ -453,39 +455,61 @@ class Engine:
             n = min(tr.n_vertices, 2 * (dl.frame + 1))
             if n >= 4:
                 self._trail_vao(tr).render(mgl.TRIANGLE_STRIP, vertices=n)
-        for lit, _, n in draws["marker"]:
-            lit.render(mgl.TRIANGLES, instances=n)
-        fbo.depth_mask = True
-        ctx.disable(mgl.BLEND)
+        base.depth_mask = True
 
-        ctx.enable(mgl.CULL_FACE)
-        for lit, _, n in draws["opaque"]:
-            lit.render(mgl.TRIANGLES, instances=n)
-        for md in dl.meshes:
-            self._set(P.skin, "u_color", md.color)
-            self._bind_bones(md)
-            self._mesh_vaos(md.mesh)[0].render(mgl.TRIANGLES)
-
-        if draws["ghost"] or dl.ghost_meshes:
-            # Ghosts: depth pre-pass, then colour only the nearest surface (no inner faces show).
-            fbo.color_mask = (False, False, False, False)
-            self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
-            fbo.color_mask = (True, True, True, True)
-            ctx.depth_func = "<="
-            ctx.enable(mgl.BLEND)
-            fbo.depth_mask = False
-            self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
-            fbo.depth_mask = True
-            ctx.depth_func = "<"
-            ctx.disable(mgl.BLEND)
-        ctx.disable(mgl.CULL_FACE)
-
+        # Figure layer. With MSAA the figures go into a multisampled layer with a transparent
+        # background, limited (scissor) to their screen rectangle, and are composited over the base:
+        # MSAA then costs in proportion to the figures' area, not the frame's.
+        rect = None
+        layer = base
         if self.samples:
+            rect = self._screen_rect(dl, cam)
+            if rect is not None:
+                layer = self.fbo
+                layer.use()
+                ctx.viewport = (0, 0, self.rw, self.rh)
+                ctx.scissor = rect
+                layer.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=rect)
+        if rect is not None or not self.samples:
+            ctx.enable(mgl.BLEND)
+            # premultiplied-alpha "over" for the alpha channel (the layer is composited later)
+            ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA, mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
+            layer.depth_mask = False
+            for lit, _, n in draws["marker"]:
+                lit.render(mgl.TRIANGLES, instances=n)
+            layer.depth_mask = True
+            ctx.disable(mgl.BLEND)
+            ctx.enable(mgl.CULL_FACE)
+            for lit, _, n in draws["opaque"]:
+                lit.render(mgl.TRIANGLES, instances=n)
+            for md in dl.meshes:
+                self._set(P.skin, "u_color", md.color)
+                self._bind_bones(md)
+                self._mesh_vaos(md.mesh)[0].render(mgl.TRIANGLES)
+            if draws["ghost"] or dl.ghost_meshes:
+                # Ghosts: depth pre-pass, then colour only the nearest surface (no inner faces show).
+                layer.color_mask = (False, False, False, False)
+                self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
+                layer.color_mask = (True, True, True, True)
+                ctx.depth_func = "<="
+                ctx.enable(mgl.BLEND)
+                layer.depth_mask = False
+                self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
+                layer.depth_mask = True
+                ctx.depth_func = "<"
+                ctx.disable(mgl.BLEND)
+            ctx.disable(mgl.CULL_FACE)
+
+        if rect is not None:
             self.out_fbo.use()
             ctx.viewport = (0, 0, self.width, self.height)
             ctx.disable(mgl.DEPTH_TEST)
+            ctx.enable(mgl.BLEND)
+            ctx.blend_func = mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
             self.ms_tex.use(location=3)
             self.resolve_vao.render(mgl.TRIANGLE_STRIP)
+            ctx.disable(mgl.BLEND)
+            ctx.scissor = None
         elif self.scale > 1:
             self.out_fbo.use()
             ctx.viewport = (0, 0, self.width, self.height)
@@ -495,6 +519,25 @@ class Engine:
         self.out_fbo.read_into(self._readbuf, components=3, alignment=1)
         img = np.frombuffer(self._readbuf, dtype=np.uint8).reshape(self.height, self.width, 3)
         return np.ascontiguousarray(img[::-1])
+
+    def _screen_rect(self, dl: DrawList, cam: Camera) -> tuple[int, int, int, int] | None:
+        """GL scissor rectangle (x, y, w, h; bottom-left origin) around everything in the figure
+        layer, from the world box `dl.bounds` (+2 px); the full frame when the box reaches behind
+        the camera; None when nothing is visible."""
+        if dl.bounds is None:
+            return (0, 0, self.rw, self.rh)
+        lo, hi = dl.bounds
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        px, depth = cam.project(corners, self.rw, self.rh)
+        if (depth <= cam.near).any():
+            return (0, 0, self.rw, self.rh)
+        x0, y0 = np.floor(px.min(axis=0)) - 2
+        x1, y1 = np.ceil(px.max(axis=0)) + 2
+        x0, x1 = int(max(0, x0)), int(min(self.rw, x1))
+        gy0, gy1 = int(max(0, self.rh - y1)), int(min(self.rh, self.rh - y0))   # flip: GL y is up
+        if x1 <= x0 or gy1 <= gy0:
+            return None
+        return (x0, gy0, x1 - x0, gy1 - gy0)
 
     def _draw_ghosts(self, ghosts: list[tuple[Any, Any, int]], meshes: list[MeshDraw], P: _Programs) -> None:
         mgl = self._mgl

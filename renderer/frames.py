@@ -192,8 +192,7 @@ class FrameStream:
 
     def close(self) -> None:
         for tr in self._trails:
-            tr.vao.release()
-            tr.vbo.release()
+            tr.release()
         self._trails = []
         for m in self._meshes:
             if m is not None:

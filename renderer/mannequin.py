@@ -114,7 +114,7 @@ def build_segments(parents: np.ndarray, names: list[str] | None, sides: np.ndarr
             L = length[c]
             if part == "pelvis":
                 if parts[c] == "thigh":
-                    r = float(np.clip(0.42 * hip_w, 0.04 * h, 0.07 * h))
+                    r = float(np.clip(0.34 * hip_w, 0.035 * h, 0.055 * h))
                     segs.append(Segment(p, c, r, r, r))
                 else:
                     segs.append(Segment(p, c, 0.9 * torso_rx, 0.95 * torso_ry, 0.9 * torso_ry))

@@ -54,7 +54,7 @@ class RenderSettings:
     shading: str = "lit"                   # lit | flat (flat = unlit base colours, for tests/masks)
     background: RGB = (0.93, 0.94, 0.96)
     floor: bool = True
-    floor_colors: tuple[RGB, RGB] = ((0.86, 0.87, 0.89), (0.74, 0.76, 0.79))
+    floor_colors: tuple[RGB, RGB] = ((0.87, 0.88, 0.90), (0.77, 0.79, 0.82))
     checker_size: float | None = None      # cm per tile; None = ~0.3 x figure height
     floor_y: float | None = None           # None = 0 cm, lowered to the lowest joint if the motion goes below
     fog: bool = False

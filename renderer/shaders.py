@@ -295,12 +295,16 @@ void main() {
 
 RESOLVE_FS = """
 #version 330
-uniform sampler2DMS u_src;
+uniform sampler2DMS u_src;   // figure layer: colour with alpha, transparent background
 out vec4 f_color;
 void main() {
+    // average the samples as premultiplied colour; composited with blend (ONE, ONE_MINUS_SRC_ALPHA)
     ivec2 c = ivec2(gl_FragCoord.xy);
     vec4 acc = vec4(0.0);
-    for (int i = 0; i < NSAMPLES; i++) acc += texelFetch(u_src, c, i);
+    for (int i = 0; i < NSAMPLES; i++) {
+        vec4 t = texelFetch(u_src, c, i);
+        acc += vec4(t.rgb * t.a, t.a);
+    }
     f_color = acc / float(NSAMPLES);
 }
 """

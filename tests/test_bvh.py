@@ -317,6 +317,8 @@ MALFORMED = [
     ("comma data", _sub("0 7 0 8", "0 7 0,8"), "0 7 0,8", "non-numeric"),
     ("nan data", _sub("0 7 0 8", "0 nan 0 8"), "0 nan 0 8", "non-finite"),
     ("inf data", _sub("0 7 0 8", "0 1e999 0 8"), "1e999", "non-finite"),
+    ("frames without channels", "HIERARCHY\nROOT r\n{\nOFFSET 0 0 0\n}\nMOTION\nFrames: 10000000\nFrame Time: 1\n",
+     "Frames:", "no joint has CHANNELS"),
     ("extra frame", TINY + "1 2 3 0 90 0   0 90 0  90 -1 0 -2   45\n", "1 2 3 0 90", "more MOTION data"),
 ]
 

@@ -108,6 +108,9 @@ def test_encode_decode_exact_on_synthetic_motion():
     # with x_gen, even the end-effector rotations (absent from x_ret) come back
     local, _ = F.ret_local_rotations(xr, m.skeleton.parents, x_gen=xg)
     assert np.abs(local - canon.motion.local_rot[:-1]).max() < 1e-4
+    full = F.decode_ret_fk(xr, m.skeleton, fps=m.fps, x_gen=xg)
+    assert np.abs(np.asarray(full.local_rot) - canon.motion.local_rot[:-1]).max() < 1e-4
+    assert np.array_equal(full.contacts, xg[:, lay.gen_contacts] > 0.5) and fk.contacts is None
     leaves = [j for j in range(J22) if not m.skeleton.children(j)]
     assert sorted(m.skeleton.joint_names[j] for j in leaves) == sorted(
         ["Head", "LeftHand", "RightHand", "LeftToeBase", "RightToeBase"])

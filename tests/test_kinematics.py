@@ -4,7 +4,6 @@ unreachable targets, precision near the reach limits, float32, 'meta' device).""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -233,3 +232,24 @@ def test_two_bone_ik_float32_and_meta_device() -> None:
     assert ra.shape == rb.shape == (2, 7, 3, 3) and ra.device.type == "meta"
     ra, rb = two_bone_ik(*m[:4])
     assert ra.shape == (2, 7, 3, 3)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_cuda_matches_cpu() -> None:
+    """Rotations, FK and IK give the CPU results on CUDA (float32)."""
+    from flowcore import rotations as R
+
+    parents = [-1, 0, 1, 2, 0, 4]
+    rot = torch.from_numpy(Rotation.random(32 * 6, random_state=7).as_matrix().reshape(32, 6, 3, 3)).float()
+    root = torch.randn(32, 3)
+    off = torch.randn(6, 3) * 20
+    outs = {}
+    for dev in ("cpu", "cuda"):
+        r, rp, o = rot.to(dev), root.to(dev), off.to(dev)
+        g, p = forward_kinematics(r, rp, o, parents)
+        e = R.matrix_to_euler(r, "ZXY")
+        q = R.matrix_to_quat(r)
+        ra, rb = two_bone_ik(p[:, 1], p[:, 2], p[:, 3], p[:, 3] + 1.0)
+        outs[dev] = [x.cpu() for x in (g, p, e, q, ra, rb)]
+    for a, b in zip(outs["cpu"], outs["cuda"]):
+        assert (a - b).abs().max().item() < 1e-3

@@ -9,6 +9,7 @@ are scalar-last (x, y, z, w); ours are (w, x, y, z).
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -81,7 +82,9 @@ def test_euler_to_matrix_matches_scipy(order: str, ang: np.ndarray) -> None:
 @given(q=quat_batches)
 def test_matrix_to_euler_round_trip_and_scipy_angles(order: str, q: np.ndarray) -> None:
     m = _mats(q)
-    ref = Rotation.from_matrix(m).as_euler(order)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # scipy: "Gimbal lock detected" (checked below)
+        ref = Rotation.from_matrix(m).as_euler(order)
     for dt in DTYPES:
         e = R.matrix_to_euler(_t(m, dt), order)
         _close(R.euler_to_matrix(e, order), m, 4 * TOL[dt])
@@ -186,7 +189,7 @@ def test_rot6d_round_trip(q: np.ndarray) -> None:
 def test_rot6d_to_matrix_is_a_rotation_for_any_input(x: np.ndarray) -> None:
     a1, a2 = x[:, :3], x[:, 3:]
     n1 = np.linalg.norm(a1, axis=1)
-    perp = a2 - (a2 * a1).sum(1, keepdims=True) * a1 / np.maximum(n1, 1e-300)[:, None] ** 2
+    perp = a2 - (a2 * a1).sum(1, keepdims=True) * a1 / np.maximum(n1, 1e-6)[:, None] ** 2
     keep = (n1 > 1e-3) & (np.linalg.norm(perp, axis=1) > 1e-3)  # non-degenerate network outputs
     if not keep.any():
         return

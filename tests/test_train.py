@@ -328,3 +328,22 @@ def test_overfit_one_clip_and_sample_it(one_clip_cache, tmp_path):
           f"joint position error {[round(c, 2) for c in cm.tolist()]} cm")
     assert err.median() < 0.15 * base
     assert cm.median() < 5.0
+
+
+def test_flowreel_train_command(tiny_cache, tmp_path, capsys):
+    from flowcore.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(f"data: {tiny_cache}\nsteps: 3\nwindow: 60\nbatchsize: 4\n")
+    assert main(["train", "--config", str(bad)]) == 2
+    assert f"{bad}:4: unknown key 'batchsize'" in capsys.readouterr().err
+    out = tmp_path / "cli"
+    assert main(["train", "--config", str(TINY), "--out", str(out), f"data={tiny_cache}", "steps=3",
+                 "log_every=1"]) == 0
+    err = capsys.readouterr().err
+    assert "step 3/3" in err and "samples_s=" in err  # progress bar with per-block losses and throughput
+    assert "gen=" in err and "ret=" in err
+    assert [r["step"] for r in _records(out)] == [1, 2, 3] and (out / "config.yaml").is_file()
+    assert main(["train", "--config", str(TINY), "--out", str(out), f"data={tiny_cache}", "steps=5",
+                 "log_every=1", "--resume"]) == 0
+    assert [r["step"] for r in _records(out)] == [1, 2, 3, 4, 5]

@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="model frame rate; every clip is resampled to it (default 30: Bandai's native rate, "
                         "exactly half of Mixamo's 60)")
     b.add_argument("--window", type=int, default=120,
-                   help="training window in frames, recorded in the summary and used by MotionWindows (default 120)")
+                   help="training window in frames, recorded in the summary as MotionWindows' default (default 120)")
     b.add_argument("--limit", type=int, default=None, metavar="N",
                    help="small build: at most N Bandai clips and N Mixamo motions (on every selected character)")
     b.add_argument("--mirror", nargs="?", const="bandai,mixamo", default="", type=str, metavar="SOURCES",

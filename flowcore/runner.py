@@ -1,0 +1,998 @@
+"""Run a job: model tasks, rendering, pages, user studies, and the `run.json` manifest.
+
+How it runs:
+- Model tasks run in this process, dependencies first (the job plan is already in run order); the
+  callables come from an `Executor` (by default `flowcore.api.TASKS`), which loads each checkpoint
+  and text encoder once. `import` tasks are run here (flowcore.motion.load_motion + crop).
+- Rendering runs in a pool of worker processes (`jobs` > 1, spawn context: no forked torch/GL
+  state) while later model tasks continue, or inline with jobs == 1.
+- Cache: each task's motion is keyed by sha256(resolved spec, its input's key or file hash,
+  skeleton file hashes, checkpoint id, model-code version); its renders by sha256(motion key,
+  render settings, label, render-code version). A task is skipped when `tasks/<id>/task.json`
+  holds the same key and every file it lists still has the recorded sha256, so a file from an
+  interrupted run (all writes are temp + rename, task.json last) is never trusted.
+- A lock file (`fcntl.flock`, released by the kernel even after kill -9) stops two runs writing one
+  output folder; shards take it shared plus their own shard lock exclusively.
+- `shard=(i, n)` (1-based) runs a deterministic share of the tasks: whole connected components of
+  the dependency graph, balanced greedily by size; `merge=True` then builds pages and studies
+  from all shards' outputs.
+
+Output layout under `<out root>/<job output>/` is `Layout` below.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+import flowcore
+from flowcore.errors import FlowreelError, InputError
+from flowcore.jobs import Job, PlannedTask, SkeletonRef, safe_output_path
+
+KEY_VERSION = 1
+MODEL_KINDS = ("generate", "edit", "retarget", "edit_retarget")
+
+
+# --------------------------------------------------------------------------------------------------
+# Layout
+# --------------------------------------------------------------------------------------------------
+
+class Layout:
+    """Paths of a job's outputs (every one checked to stay inside the job's output folder)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def _p(self, *parts: str) -> Path:
+        return safe_output_path(self.root, *parts)
+
+    def task_dir(self, tid: str) -> Path:
+        return self._p("tasks", tid)
+
+    def motion_npz(self, tid: str) -> Path:
+        return self._p("tasks", tid, "motion.npz")
+
+    def motion_bvh(self, tid: str) -> Path:
+        return self._p("tasks", tid, "motion.bvh")
+
+    def video(self, tid: str) -> Path:
+        return self._p("tasks", tid, "video.mp4")
+
+    def poster(self, tid: str) -> Path:
+        return self._p("tasks", tid, "poster.png")
+
+    def filmstrip(self, tid: str) -> Path:
+        return self._p("tasks", tid, "filmstrip.png")
+
+    def metrics(self, tid: str) -> Path:
+        return self._p("tasks", tid, "metrics.json")
+
+    def task_json(self, tid: str) -> Path:
+        return self._p("tasks", tid, "task.json")
+
+    def error_txt(self, tid: str) -> Path:
+        return self._p("tasks", tid, "error.txt")
+
+    @property
+    def index(self) -> Path:
+        return self._p("index.html")
+
+    @property
+    def assets(self) -> Path:
+        return self._p("assets")
+
+    def compare_page(self, cid: str) -> Path:
+        return self._p("compare", f"{cid}.html")
+
+    @property
+    def plots(self) -> Path:
+        return self._p("compare", "plots")
+
+    def study_dir(self, sid: str) -> Path:
+        return self._p("study", sid)
+
+    @property
+    def run_json(self) -> Path:
+        return self._p("run.json")
+
+    def shard_json(self, i: int, n: int) -> Path:
+        return self._p("shards", f"run-{i}-of-{n}.json")
+
+    @property
+    def lock(self) -> Path:
+        return self._p(".flowreel.lock")
+
+    def shard_lock(self, i: int, n: int) -> Path:
+        return self._p(f".flowreel.shard-{i}-of-{n}.lock")
+
+
+# --------------------------------------------------------------------------------------------------
+# Hashing, atomic JSON, code versions
+# --------------------------------------------------------------------------------------------------
+
+def _canonical(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+_FILE_HASHES: dict[tuple[str, int, int], str] = {}
+
+
+def sha256_file(path: str | Path) -> str:
+    """sha256 of a file's bytes (memoised on path, size and mtime within this process)."""
+    p = Path(path)
+    st = p.stat()
+    k = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if k not in _FILE_HASHES:
+        h = hashlib.sha256()
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+        _FILE_HASHES[k] = h.hexdigest()
+    return _FILE_HASHES[k]
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    from renderer.report import write_text_atomic
+
+    write_text_atomic(path, json.dumps(obj, indent=1, default=str) + "\n")
+
+
+def _tree_hash(root: Path, patterns: Sequence[str], exclude: set[str]) -> str:
+    h = hashlib.sha256()
+    for pat in patterns:
+        for f in sorted(root.glob(pat)):
+            if f.name in exclude or not f.is_file():
+                continue
+            h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def code_versions() -> dict[str, str]:
+    """Versions that enter cache keys: the model code (flowcore modules that shape motions) and
+    the render code (renderer modules that shape pixels). Pages/CLI/jobs code is excluded, so
+    editing them never invalidates motions or videos."""
+    pkg = Path(flowcore.__file__).resolve().parent
+    repo = pkg.parent
+    model = _tree_hash(pkg, ["*.py", "topologies/*.yaml", "prompts/*.yaml"],
+                       {"cli.py", "jobs.py", "runner.py", "study.py", "__main__.py"})
+    render = _tree_hash(repo / "renderer", ["*.py", "fonts/*", "assets/*"], {"report.py", "browser.py"})
+    return {"flowreel": flowcore.__version__, "model_code": model, "render_code": render}
+
+
+# --------------------------------------------------------------------------------------------------
+# Executor interface
+# --------------------------------------------------------------------------------------------------
+
+@dataclass
+class TaskRequest:
+    """What a model-task callable receives.
+
+    task.params holds the resolved parameters (prompt, seed, steps, solver, w_*, tau_min, frames or
+    seconds, ...); task.skeleton the skeleton (generate) or target skeleton (retarget kinds) as a
+    SkeletonRef (default | preset | bvh | character). `source` is the input motion for edit and
+    retarget kinds. `progress(step, total)` may be called for a per-task progress bar.
+    """
+
+    task: PlannedTask
+    source: Any | None  # flowcore.motion.Motion
+    model: str  # "default" or an absolute checkpoint path
+    progress: Callable[[int, int], None] | None = None
+
+
+@dataclass
+class Executor:
+    """The model and render functions a run uses.
+
+    model: task kind -> callable(TaskRequest) -> Motion (flowcore.api.TASKS).
+    checkpoint_id: model ("default" or a path) -> a content id (e.g. sha256 of the weights), part of
+        the cache key of every model task.
+    render: a top-level (picklable) function(dict) -> dict run in worker processes; see render_task.
+    """
+
+    model: Mapping[str, Callable[[TaskRequest], Any]]
+    checkpoint_id: Callable[[str], str]
+    render: Callable[[dict], dict] | None = None
+
+
+def default_executor() -> Executor:
+    """flowcore.api's task callables and checkpoint ids, and the renderer (see render_task).
+
+    Without flowcore.api (or its TASKS), jobs made only of `import` tasks still run; model tasks
+    fail with a message saying what is missing."""
+    try:
+        from flowcore import api
+
+        return Executor(model=api.TASKS, checkpoint_id=api.checkpoint_id, render=render_task)
+    except (ImportError, AttributeError) as exc:
+        reason = f"the model API is not available ({exc})"
+
+        def no_model(model: str) -> str:
+            raise FlowreelError(reason)
+
+        return Executor(model={}, checkpoint_id=no_model, render=render_task)
+
+
+# --------------------------------------------------------------------------------------------------
+# Render worker (runs in a separate process; loads arrays, calls the renderer)
+# --------------------------------------------------------------------------------------------------
+
+def _npz_arrays(path: str | Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in ("positions", "parents", "fps", "contacts", "joint_names") if k in z}
+
+
+def render_task(req: dict) -> dict:
+    """Render one task's motion: video (H.264 MP4), poster (PNG of the middle frame) and filmstrip.
+
+    req: {"motion": npz path, "video": path, "poster": path or None, "filmstrip": path or None,
+          "filmstrip_frames": int, "render": RenderSpec dict, "label": str, "caption": str or None}.
+    Returns {"files": [paths written], "seconds": float, "frames": int, "fps": float}.
+    """
+    import renderer
+    from renderer.settings import RenderSettings
+
+    t0 = time.perf_counter()
+    a = _npz_arrays(req["motion"])
+    spec = dict(req["render"])
+    settings = RenderSettings(width=spec["width"], height=spec["height"], fps=spec.get("fps"),
+                              camera=spec["camera"], shadows=spec["shadows"], floor=spec["floor"],
+                              caption=req.get("caption"))
+    char = renderer.Character(positions=a["positions"], parents=a["parents"], fps=float(a["fps"]),
+                              joint_names=[str(n) for n in a.get("joint_names", [])] or None,
+                              label=req.get("label") or "", contacts=a.get("contacts"))
+    files = []
+    render_video = getattr(renderer, "render_video", None)
+    if render_video is None:
+        raise RuntimeError("renderer.render_video is not available yet")
+    scene = renderer.Scene([char]) if hasattr(renderer, "Scene") else [char]
+    render_video(scene, settings, req["video"])
+    files.append(req["video"])
+    frames = _video_frames(req["video"])
+    if req.get("poster"):
+        _save_png(req["poster"], frames[len(frames) // 2])
+        files.append(req["poster"])
+    if req.get("filmstrip") and req.get("filmstrip_frames", 0) > 0:
+        _save_png(req["filmstrip"], filmstrip_image(frames, req["filmstrip_frames"]))
+        files.append(req["filmstrip"])
+    fps = float(spec.get("fps") or a["fps"])
+    return {"files": files, "seconds": time.perf_counter() - t0, "frames": len(frames), "fps": fps}
+
+
+def _video_frames(path: str | Path) -> list[np.ndarray]:
+    import imageio_ffmpeg
+
+    gen = imageio_ffmpeg.read_frames(str(path))
+    meta = next(gen)
+    w, h = meta["size"]
+    return [np.frombuffer(b, np.uint8).reshape(h, w, 3) for b in gen]
+
+
+def filmstrip_image(frames: Sequence[np.ndarray], n: int, height: int = 160) -> np.ndarray:
+    """n evenly spaced frames, scaled to `height` px, side by side with a 4 px white gap."""
+    from PIL import Image
+
+    idx = np.linspace(0, len(frames) - 1, num=min(n, len(frames))).round().astype(int)
+    tiles = []
+    for i in idx:
+        im = Image.fromarray(frames[i])
+        w = max(2, round(im.width * height / im.height))
+        tiles.append(np.asarray(im.resize((w, height), Image.BILINEAR)))
+    gap = np.full((height, 4, 3), 255, np.uint8)
+    out = [tiles[0]]
+    for t in tiles[1:]:
+        out += [gap, t]
+    return np.concatenate(out, axis=1)
+
+
+def _save_png(path: str | Path, img: np.ndarray) -> None:
+    import io
+
+    from PIL import Image
+
+    from renderer.report import _atomic_write_bytes
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(img, np.uint8)).save(buf, format="PNG")
+    _atomic_write_bytes(Path(path), buf.getvalue())
+
+
+# --------------------------------------------------------------------------------------------------
+# Metrics (plain numpy on positions/contacts: cheap, shown on pages)
+# --------------------------------------------------------------------------------------------------
+
+def motion_metrics(positions: np.ndarray, contacts: np.ndarray | None, fps: float,
+                   foot_joints: Sequence[int] | None = None) -> dict[str, float]:
+    """Frames, seconds, root travel (cm), mean root speed (cm/s), mean joint acceleration
+    (cm/s^2, a jitter indicator), contact fraction, and foot skate: mean horizontal speed (cm/s) of
+    the heel/toe joints on frames where they are in contact (foot_joints = [L heel(ankle), L toe,
+    R heel(ankle), R toe] indices matching the contact columns)."""
+    p = np.asarray(positions, np.float64)
+    T = len(p)
+    out: dict[str, float] = {"frames": float(T), "seconds": T / fps}
+    root = p[:, 0]
+    step = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=-1)
+    out["root travel (cm)"] = float(step.sum())
+    out["root speed (cm/s)"] = float(step.mean() * fps) if T > 1 else 0.0
+    if T > 2:
+        acc = np.linalg.norm(np.diff(p, n=2, axis=0), axis=-1) * fps * fps
+        out["joint accel (cm/s²)"] = float(acc.mean())
+    if contacts is not None and len(contacts) == T:
+        c = np.asarray(contacts, bool)
+        out["contact fraction"] = float(c.mean())
+        if foot_joints is not None and T > 1:
+            v = np.linalg.norm(np.diff(p[:, list(foot_joints)][:, :, [0, 2]], axis=0), axis=-1) * fps
+            on = c[1:] & c[:-1]
+            out["foot skate (cm/s)"] = float(v[on].mean()) if on.any() else 0.0
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Locks and shards
+# --------------------------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _flock(path: Path, shared: bool, what: str) -> Iterator[None]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                raise
+            try:
+                holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip()
+            except OSError:
+                holder = ""
+            raise InputError(f"another flowreel run is writing {what}" + (f" ({holder})" if holder else "")
+                             + "; wait for it to finish", path.parent) from None
+        if not shared:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()} on {platform.node()}".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+@contextlib.contextmanager
+def run_lock(layout: Layout, shard: tuple[int, int] | None = None) -> Iterator[None]:
+    """Exclusive lock on the output folder; a shard holds it shared plus its own shard lock."""
+    if shard is None:
+        with _flock(layout.lock, False, str(layout.root)):
+            yield
+    else:
+        with _flock(layout.lock, True, str(layout.root)), \
+                _flock(layout.shard_lock(*shard), False, f"shard {shard[0]}/{shard[1]} of {layout.root}"):
+            yield
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'i/n' with 1 <= i <= n (1-based, like cluster array indices)."""
+    try:
+        i_s, n_s = text.split("/")
+        i, n = int(i_s), int(n_s)
+    except ValueError:
+        raise InputError(f"--shard expects i/n such as 1/4, got {text!r}") from None
+    if not (n >= 1 and 1 <= i <= n):
+        raise InputError(f"--shard {text}: expected 1 <= i <= n (shards are numbered from 1)")
+    return i, n
+
+
+def shard_assignment(job: Job, n: int) -> dict[str, int]:
+    """Task id -> shard (1..n). Tasks linked by sources stay together (connected components);
+    components go, largest first (ties by first id), to the least-loaded shard. Deterministic."""
+    parent: dict[str, str] = {t: t for t in job.tasks}
+
+    def find(x: str) -> str:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for t in job.tasks.values():
+        for d in t.deps:
+            parent[find(t.id)] = find(d)
+    comps: dict[str, list[str]] = {}
+    for tid in job.tasks:
+        comps.setdefault(find(tid), []).append(tid)
+    order = sorted(comps.values(), key=lambda c: (-len(c), c[0]))
+    load = [0] * n
+    out: dict[str, int] = {}
+    for comp in order:
+        k = min(range(n), key=lambda s: (load[s], s))
+        load[k] += len(comp)
+        for tid in comp:
+            out[tid] = k + 1
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------------
+
+@dataclass
+class TaskRecord:
+    id: str
+    status: str = "pending"  # done | cached | failed | blocked | missing | skipped
+    error: str | None = None
+    motion_key: str | None = None
+    render_key: str | None = None
+    model_s: float | None = None
+    render_s: float | None = None
+    frames: int | None = None
+    fps: float | None = None
+    files: dict[str, str] = field(default_factory=dict)  # name -> sha256
+
+
+@dataclass
+class RunResult:
+    out_dir: Path
+    index: Path | None
+    records: dict[str, TaskRecord]
+    manifest: Path
+
+    @property
+    def ok(self) -> bool:
+        return all(r.status in ("done", "cached", "skipped") for r in self.records.values())
+
+
+class Runner:
+    """One run of one job. See the module docstring."""
+
+    def __init__(self, job: Job, out_root: str | Path, executor: Executor | None = None, jobs: int = 1,
+                 force: Sequence[str] | None = None, shard: tuple[int, int] | None = None, merge: bool = False,
+                 only: Sequence[str] | None = None, progress: bool | None = None, pages: bool = True):
+        self.job = job
+        self.layout = Layout(job.output_dir(out_root))
+        self.executor = executor
+        self.jobs = max(1, int(jobs))
+        self.shard = shard
+        self.merge = merge
+        self.pages = pages
+        self.progress = progress
+        self.codes = code_versions()
+        self._ckpt: dict[str, str] = {}
+        self._motions: dict[str, Any] = {}
+        self.records: dict[str, TaskRecord] = {t: TaskRecord(t) for t in job.tasks}
+        for ids, what in ((force or [], "--force"), (only or [], "--only")):
+            unknown = [i for i in ids if i not in job.tasks and i not in job.groups]
+            if unknown:
+                raise InputError(f"{what}: unknown task id(s) {', '.join(unknown)}", job.file)
+        self.force_all = force is not None and len(force) == 0
+        self.force = set(self._expand_ids(force or []))
+        self.selected = self._select(only)
+
+    # ---- selection
+    def _expand_ids(self, ids: Sequence[str]) -> list[str]:
+        out = []
+        for i in ids:
+            out.extend(self.job.groups.get(i, [i]) if i not in self.job.tasks else [i])
+        return out
+
+    def _select(self, only: Sequence[str] | None) -> list[str]:
+        ids = list(self.job.tasks)
+        if only:
+            want: set[str] = set()
+            stack = self._expand_ids(only)
+            while stack:
+                t = stack.pop()
+                if t not in want:
+                    want.add(t)
+                    stack.extend(self.job.tasks[t].deps)
+            ids = [t for t in ids if t in want]
+        if self.shard is not None:
+            assign = shard_assignment(self.job, self.shard[1])
+            ids = [t for t in ids if assign[t] == self.shard[0]]
+        return [] if self.merge else ids
+
+    # ---- keys
+    def checkpoint(self, model: str) -> str:
+        if model not in self._ckpt:
+            if self.executor is None:
+                raise FlowreelError("no model executor available for model tasks")
+            self._ckpt[model] = self.executor.checkpoint_id(model)
+        return self._ckpt[model]
+
+    @staticmethod
+    def _skeleton_key(ref: SkeletonRef | None) -> Any:
+        if ref is None:
+            return None
+        d = {"kind": ref.kind, "name": ref.name}
+        if ref.kind == "bvh" and ref.path:
+            d["sha256"] = sha256_file(ref.path)
+        if ref.kind == "character":
+            d["tpose_sha256"] = sha256_file(ref.tpose) if ref.tpose else None
+            if ref.path:
+                d["files"] = sorted(p.name for p in Path(ref.path).glob("*.bvh*"))[:50]
+        return d
+
+    def motion_key(self, t: PlannedTask) -> str:
+        src: Any = None
+        if t.source is not None:
+            src = ({"task": self.records[t.source.task].motion_key} if t.source.task
+                   else {"file_sha256": sha256_file(t.source.file)})
+        ckpt = self.checkpoint(t.model) if t.kind in MODEL_KINDS else None
+        return sha256_bytes(_canonical({
+            "v": KEY_VERSION, "kind": t.kind, "params": t.params, "source": src,
+            "skeleton": self._skeleton_key(t.skeleton), "checkpoint": ckpt,
+            "code": self.codes["model_code"] if t.kind in MODEL_KINDS or t.kind == "import" else None}))
+
+    def render_key(self, t: PlannedTask, mkey: str) -> str:
+        return sha256_bytes(_canonical({"v": KEY_VERSION, "motion": mkey, "render": t.render, "label": t.label,
+                                        "caption": t.params.get("prompt"), "code": self.codes["render_code"]}))
+
+    # ---- cache
+    def _read_task_json(self, tid: str) -> dict | None:
+        p = self.layout.task_json(tid)
+        try:
+            return json.loads(p.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def _verified(self, tid: str, files: Mapping[str, str]) -> bool:
+        d = self.layout.task_dir(tid)
+        for name, sha in files.items():
+            f = d / name
+            try:
+                if not f.is_file() or sha256_file(f) != sha:
+                    return False
+            except OSError:
+                return False
+        return True
+
+    def _motion_files(self, t: PlannedTask) -> list[str]:
+        return ["motion.npz", "motion.bvh", "metrics.json"]
+
+    def _render_files(self, t: PlannedTask) -> list[str]:
+        r = t.render
+        if not r.get("video", True):
+            return []
+        names = ["video.mp4"]
+        if r.get("poster", True):
+            names.append("poster.png")
+        if r.get("filmstrip", 0) > 0:
+            names.append("filmstrip.png")
+        return names
+
+    def _write_task_json(self, t: PlannedTask, rec: TaskRecord) -> None:
+        write_json_atomic(self.layout.task_json(t.id), {
+            "format": "flowreel-task", "version": 1, "id": t.id, "kind": t.kind, "group": t.group,
+            "label": t.label, "method": t.method, "spec": t.spec(), "status": rec.status,
+            "motion_key": rec.motion_key, "render_key": rec.render_key, "files": rec.files,
+            "frames": rec.frames, "fps": rec.fps, "model_s": rec.model_s, "render_s": rec.render_s,
+            "code": self.codes, "checkpoint": self._ckpt.get(t.model) if t.model else None,
+            "written": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+
+    # ---- model phase
+    def _load_motion(self, tid: str):
+        from flowcore.motion import Motion
+
+        if tid not in self._motions:
+            if len(self._motions) > 16:
+                self._motions.pop(next(iter(self._motions)))
+            self._motions[tid] = Motion.load(self.layout.motion_npz(tid))
+        return self._motions[tid]
+
+    def _make_motion(self, t: PlannedTask, bar) -> Any:
+        from flowcore.motion import Motion, load_motion
+
+        if t.kind == "import":
+            topo = t.params.get("topology")
+            kwargs: dict[str, Any] = {}
+            if topo is None:
+                kwargs["topology"] = "flowreel22"
+            elif topo.endswith((".yaml", ".yml")):
+                kwargs["topology_map"] = topo
+            elif topo != "full":
+                kwargs["topology"] = topo
+            m = load_motion(t.source.file, **kwargs)
+            a = int(round(t.params.get("start", 0.0) * m.fps))
+            b = m.n_frames if t.params.get("seconds") is None else a + int(round(t.params["seconds"] * m.fps))
+            if a >= m.n_frames:
+                raise InputError(f"start={t.params['start']} s is past the end of the motion ({m.duration:.2f} s)",
+                                 t.source.file)
+            b = min(b, m.n_frames)
+            c = m.contacts[a:b] if m.contacts is not None else None
+            return Motion(m.skeleton, m.local_rot[a:b], m.root_pos[a:b], m.fps, dict(m.meta), c)
+        if self.executor is None or t.kind not in self.executor.model:
+            raise FlowreelError(f"no model function for task kind '{t.kind}' (flowcore.api.TASKS)")
+        source = self._load_motion(t.source.task) if (t.source and t.source.task) else None
+        if t.source and t.source.file:
+            source = load_motion(t.source.file, topology="flowreel22")
+
+        def progress(step: int, total: int) -> None:
+            if bar is not None:
+                bar.set_postfix_str(f"{t.id} {step}/{total}", refresh=False)
+
+        return self.executor.model[t.kind](TaskRequest(task=t, source=source, model=t.model or "default",
+                                                       progress=progress))
+
+    def _run_model(self, t: PlannedTask, rec: TaskRecord, bar) -> None:
+        from flowcore.motion import save_motion
+
+        t0 = time.perf_counter()
+        m = self._make_motion(t, bar)
+        if m.contacts is None:
+            m = m.with_contacts()
+        m.meta.update({"task": t.id, "kind": t.kind, "params": t.params, "motion_key": rec.motion_key,
+                       "flowreel": flowcore.__version__})
+        save_motion(m, self.layout.motion_npz(t.id))
+        save_motion(m, self.layout.motion_bvh(t.id))
+        pos = m.positions()
+        foot = None
+        try:
+            from flowcore.contacts import CONTACT_JOINTS
+
+            foot = [m.skeleton.index(r) for r in CONTACT_JOINTS]
+        except (ImportError, KeyError, ValueError):
+            foot = None
+        write_json_atomic(self.layout.metrics(t.id), motion_metrics(pos, m.contacts, m.fps, foot))
+        self._motions[t.id] = m
+        rec.model_s = time.perf_counter() - t0
+        rec.frames, rec.fps = m.n_frames, m.fps
+        rec.files = {n: sha256_file(self.layout.task_dir(t.id) / n) for n in self._motion_files(t)}
+
+    # ---- render phase
+    def _render_request(self, t: PlannedTask) -> dict:
+        lay = self.layout
+        r = t.render
+        return {"motion": str(lay.motion_npz(t.id)), "video": str(lay.video(t.id)),
+                "poster": str(lay.poster(t.id)) if r.get("poster", True) else None,
+                "filmstrip": str(lay.filmstrip(t.id)) if r.get("filmstrip", 0) > 0 else None,
+                "filmstrip_frames": r.get("filmstrip", 0), "render": r, "label": t.label,
+                "caption": t.params.get("prompt")}
+
+    def _finish_render(self, t: PlannedTask, rec: TaskRecord, result: dict) -> None:
+        rec.render_s = float(result.get("seconds", 0.0))
+        for n in self._render_files(t):
+            rec.files[n] = sha256_file(self.layout.task_dir(t.id) / n)
+
+    # ---- main
+    def run(self) -> RunResult:
+        from tqdm import tqdm
+
+        lay = self.layout
+        lay.root.mkdir(parents=True, exist_ok=True)
+        started = datetime.now(timezone.utc)
+        t_start = time.perf_counter()
+        with run_lock(lay, self.shard):
+            bar = tqdm(total=len(self.selected) * 2, desc=f"{self.job.name}", unit="step",
+                       disable=(not self.progress) if self.progress is not None else None, file=sys.stderr)
+            pool = None
+            pending: dict[cf.Future, tuple[PlannedTask, TaskRecord]] = {}
+            try:
+                for tid in self.selected:
+                    t = self.job.tasks[tid]
+                    rec = self.records[tid]
+                    blocked = [d for d in t.deps if self.records[d].status not in ("done", "cached")]
+                    if blocked:
+                        rec.status, rec.error = "blocked", f"needs {', '.join(blocked)}"
+                        bar.update(2)
+                        continue
+                    try:
+                        self._model_step(t, rec, bar)
+                    except KeyboardInterrupt:
+                        raise
+                    except Exception as exc:  # noqa: BLE001 - recorded per task, the run goes on
+                        self._fail(t, rec, exc)
+                        bar.update(2)
+                        continue
+                    bar.update(1)
+                    if not self._render_needed(t, rec):
+                        self._write_task_json(t, rec)
+                        bar.update(1)
+                        continue
+                    if self.executor is None or self.executor.render is None:
+                        self._fail(t, rec, FlowreelError("no renderer available"))
+                        bar.update(1)
+                        continue
+                    req = self._render_request(t)
+                    if self.jobs > 1:
+                        if pool is None:
+                            import multiprocessing as mp
+
+                            pool = cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"))
+                        pending[pool.submit(self.executor.render, req)] = (t, rec)
+                        self._collect(pending, bar, block=False)
+                    else:
+                        self._render_inline(t, rec, req, bar)
+                self._collect(pending, bar, block=True)
+            except BaseException:
+                if pool is not None:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    pool = None
+                raise
+            finally:
+                if pool is not None:
+                    pool.shutdown(wait=True)
+                bar.close()
+            self._load_unselected()
+            index = None
+            if self.shard is None and self.pages:
+                index = self.build_pages()
+                self.build_studies()
+            manifest = self._manifest(started, time.perf_counter() - t_start)
+        return RunResult(out_dir=lay.root, index=index, records=self.records, manifest=manifest)
+
+    def _model_step(self, t: PlannedTask, rec: TaskRecord, bar) -> None:
+        rec.motion_key = self.motion_key(t)
+        old = self._read_task_json(t.id)
+        forced = self.force_all or t.id in self.force
+        names = self._motion_files(t)
+        if (not forced and old and old.get("motion_key") == rec.motion_key
+                and all(n in old.get("files", {}) for n in names)
+                and self._verified(t.id, {n: old["files"][n] for n in names})):
+            rec.status = "cached"
+            rec.files = {n: old["files"][n] for n in names}
+            rec.frames, rec.fps, rec.model_s = old.get("frames"), old.get("fps"), old.get("model_s")
+            rec.render_key = self.render_key(t, rec.motion_key)
+            rnames = self._render_files(t)
+            if (old.get("render_key") == rec.render_key and all(n in old["files"] for n in rnames)
+                    and self._verified(t.id, {n: old["files"][n] for n in rnames})):
+                rec.files.update({n: old["files"][n] for n in rnames})
+                rec.render_s = old.get("render_s")
+            else:
+                rec.render_key = None  # needs rendering
+            return
+        # Redo: drop the old manifest first so nothing from a half-finished redo is trusted.
+        with contextlib.suppress(FileNotFoundError):
+            self.layout.task_json(t.id).unlink()
+        self._run_model(t, rec, bar)
+        rec.status = "done"
+        rec.render_key = None
+        self._write_task_json(t, rec)  # the motion is trusted from now on, even if rendering is cut short
+
+    def _render_needed(self, t: PlannedTask, rec: TaskRecord) -> bool:
+        if not self._render_files(t):
+            return False
+        if rec.render_key is not None:  # cached render still valid
+            return False
+        return True
+
+    def _render_inline(self, t: PlannedTask, rec: TaskRecord, req: dict, bar) -> None:
+        try:
+            result = self.executor.render(req)
+            self._finish_render(t, rec, result)
+            rec.render_key = self.render_key(t, rec.motion_key)
+            if rec.status == "cached":
+                rec.status = "done"
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # noqa: BLE001
+            self._fail(t, rec, exc, phase="render")
+        self._write_task_json(t, rec)
+        bar.update(1)
+
+    def _collect(self, pending: dict, bar, block: bool) -> None:
+        if not pending:
+            return
+        done, _ = cf.wait(list(pending), timeout=None if block else 0,
+                          return_when=cf.ALL_COMPLETED if block else cf.FIRST_COMPLETED)
+        for fut in done:
+            t, rec = pending.pop(fut)
+            try:
+                result = fut.result()
+                self._finish_render(t, rec, result)
+                rec.render_key = self.render_key(t, rec.motion_key)
+                if rec.status == "cached":
+                    rec.status = "done"
+            except Exception as exc:  # noqa: BLE001
+                self._fail(t, rec, exc, phase="render")
+            self._write_task_json(t, rec)
+            bar.update(1)
+
+    def _fail(self, t: PlannedTask, rec: TaskRecord, exc: BaseException, phase: str = "model") -> None:
+        rec.status = "failed"
+        msg = str(exc) if isinstance(exc, FlowreelError) else f"{type(exc).__name__}: {exc}"
+        rec.error = f"{phase}: {msg}"
+        try:
+            from renderer.report import write_text_atomic
+
+            write_text_atomic(self.layout.error_txt(t.id),
+                              rec.error + "\n\n" + "".join(traceback.format_exception(exc)))
+        except OSError:
+            pass
+        with contextlib.suppress(FileNotFoundError):
+            self.layout.task_json(t.id).unlink()
+        print(f"flowreel run: task {t.id} failed ({rec.error})", file=sys.stderr)
+
+    def _load_unselected(self) -> None:
+        """Records of tasks this run did not touch (other shards, --only, --merge) from task.json."""
+        for tid, rec in self.records.items():
+            if rec.status != "pending":
+                continue
+            old = self._read_task_json(tid)
+            t = self.job.tasks[tid]
+            if old is None:
+                rec.status = "missing"
+                continue
+            if _canonical(old.get("spec")) != _canonical(t.spec()):
+                rec.status, rec.error = "missing", "outputs are from an older version of this task"
+                continue
+            names = self._motion_files(t) + self._render_files(t)
+            if all(n in old.get("files", {}) for n in names) and self._verified(tid, {n: old["files"][n] for n in names}):
+                rec.status = "cached"
+                rec.files = dict(old["files"])
+                rec.motion_key, rec.render_key = old.get("motion_key"), old.get("render_key")
+                rec.frames, rec.fps = old.get("frames"), old.get("fps")
+                rec.model_s, rec.render_s = old.get("model_s"), old.get("render_s")
+            else:
+                rec.status = "missing"
+
+    # ---- pages
+    def _clip(self, tid: str | None, page_dir: Path):
+        from renderer import report
+
+        if tid is None:
+            return None
+        t = self.job.tasks[tid]
+        rec = self.records[tid]
+        rel = lambda p: report.relpath(p, page_dir)  # noqa: E731
+        has = lambda n: n in rec.files  # noqa: E731
+        if rec.status not in ("done", "cached"):
+            return report.Clip(label=t.label, kind=t.kind, note=f"{rec.status}: {rec.error or ''}".strip(": "))
+        metrics = {}
+        with contextlib.suppress(OSError, ValueError):
+            metrics = {k: v for k, v in json.loads(self.layout.metrics(tid).read_text()).items()
+                       if k not in ("frames",)}
+        params = {k: v for k, v in t.params.items() if k not in ("prompt", "source_prompt") and v is not None}
+        if t.skeleton is not None:
+            params["skeleton" if t.kind == "generate" else "target"] = t.skeleton.name
+        links = {"BVH": rel(self.layout.motion_bvh(tid)), "npz": rel(self.layout.motion_npz(tid)),
+                 "metrics": rel(self.layout.metrics(tid))}
+        if has("video.mp4"):
+            links = {"MP4": rel(self.layout.video(tid)), **links}
+        return report.Clip(
+            label=t.label, kind=t.kind, fps=float(t.render.get("fps") or rec.fps or 30.0),
+            frames=int(round((rec.frames or 0) * (t.render.get("fps") or rec.fps or 30.0) / (rec.fps or 30.0))),
+            video=rel(self.layout.video(tid)) if has("video.mp4") else None,
+            poster=rel(self.layout.poster(tid)) if has("poster.png") else None,
+            filmstrip=rel(self.layout.filmstrip(tid)) if has("filmstrip.png") else None,
+            prompt=t.params.get("prompt") or None, source_prompt=t.params.get("source_prompt"),
+            params=params, metrics=metrics, links=links)
+
+    def build_pages(self) -> Path:
+        """Index page and one page per comparison (plots are cached by content)."""
+        from renderer import report
+
+        lay = self.layout
+        report.copy_assets(lay.assets)
+        links = []
+        used_plots: set[str] = set()
+        for c in self.job.comparisons:
+            page_path = lay.compare_page(c.id)
+            rows = []
+            for r, (label, cells) in enumerate(c.rows):
+                clips = [self._clip(tid, page_path.parent) for tid in cells]
+                plots = []
+                ok = [tid for tid in cells if tid and self.records[tid].status in ("done", "cached")]
+                if c.plots and ok:
+                    key = sha256_bytes(_canonical([c.plots, [(tid, self.records[tid].motion_key,
+                                                              self.job.tasks[tid].label) for tid in ok]]))[:12]
+                    name = f"{c.id}-r{r}-{key}"
+                    arrays = []
+                    for tid in ok:
+                        a = _npz_arrays(lay.motion_npz(tid))
+                        arrays.append((self.job.tasks[tid].label, a["positions"], a.get("contacts"), float(a["fps"])))
+                    existing = {k: lay.plots / f"{name}-{k}.png" for k in c.plots}
+                    if all(p.is_file() for p in existing.values()):
+                        titles = {"contacts": "Foot contacts", "trajectory": "Root trajectory", "speed": "Joint speed"}
+                        plots = [report.Plot(titles[k], report.relpath(p, page_path.parent), titles[k])
+                                 for k, p in existing.items()]
+                    else:
+                        plots = report.row_plots(lay.plots, page_path.parent, name, arrays, c.plots)
+                    used_plots |= {Path(p.src).name for p in plots}
+                rows.append(report.Row(label=label, clips=clips, plots=plots))
+            page = report.ComparisonPage(title=c.title, columns=c.columns, rows=rows, description=c.description,
+                                         job_title=self.job.title, index_href="../index.html")
+            report.write_comparison_page(page_path, page, assets="../assets")
+            n_missing = sum(1 for _, cells in c.rows for tid in cells
+                            if tid and self.records[tid].status not in ("done", "cached"))
+            links.append(report.IndexLink(c.title, report.relpath(page_path, lay.root),
+                                          f"{len(c.rows)} row(s)" + (f", {n_missing} missing" if n_missing else "")))
+        if lay.plots.is_dir():  # drop plots no page refers to any more
+            for p in lay.plots.glob("*.png"):
+                if p.name not in used_plots:
+                    p.unlink()
+        studies = []
+        for s in self.job.studies:
+            d = lay.study_dir(s.id)
+            studies.append(report.IndexLink(s.title, report.relpath(d / "participant" / "index.html", lay.root),
+                                            f"{len(s.items)} item(s), {s.sets} set(s); key in "
+                                            f"{report.relpath(d / 'private', lay.root)}/ (keep private)"))
+        tasks = []
+        for tid, t in self.job.tasks.items():
+            rec = self.records[tid]
+            rel = lambda p: report.relpath(p, lay.root)  # noqa: E731
+            tl = {}
+            if "video.mp4" in rec.files:
+                tl["MP4"] = rel(lay.video(tid))
+            if "motion.bvh" in rec.files:
+                tl.update({"BVH": rel(lay.motion_bvh(tid)), "npz": rel(lay.motion_npz(tid)),
+                           "metrics": rel(lay.metrics(tid))})
+            status = rec.status + (f": {rec.error}" if rec.error else "")
+            secs = None if rec.model_s is None and rec.render_s is None else (rec.model_s or 0) + (rec.render_s or 0)
+            tasks.append(report.IndexTask(id=tid, kind=t.kind, label=t.label, method=t.method,
+                                          prompt=t.params.get("prompt") or None, status=status,
+                                          poster=rel(lay.poster(tid)) if "poster.png" in rec.files else None,
+                                          links=tl, seconds=secs))
+        counts: dict[str, int] = {}
+        for rec in self.records.values():
+            counts[rec.status] = counts.get(rec.status, 0) + 1
+        info = {"flowreel": flowcore.__version__, "job file": str(self.job.file),
+                "tasks": ", ".join(f"{v} {k}" for k, v in sorted(counts.items())),
+                "model code": self.codes["model_code"], "render code": self.codes["render_code"],
+                "updated": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+        page = report.IndexPage(title=self.job.title, description=self.job.description, comparisons=links,
+                                studies=studies, tasks=tasks, info=info)
+        return report.write_index_page(lay.index, page)
+
+    def build_studies(self) -> None:
+        """Build each study's package unless its inputs are unchanged since the last build."""
+        from flowcore import study as S
+
+        study_code = _tree_hash(Path(__file__).resolve().parent, ["study.py"], set()) + _tree_hash(
+            Path(__file__).resolve().parents[1] / "templates", ["study_*.html", "assets/survey.js"], set())
+        for s in self.job.studies:
+            tids = sorted({t for it in s.items for t in (it.a, it.b, it.source) if t})
+            bad = [t for t in tids if "video.mp4" not in self.records[t].files]
+            if bad:
+                print(f"flowreel run: study {s.id} not built: no video for {', '.join(bad)}", file=sys.stderr)
+                continue
+            key = sha256_bytes(_canonical([s.to_dict(), [self.records[t].files["video.mp4"] for t in tids],
+                                           study_code]))
+            d = self.layout.study_dir(s.id)
+            stamp = d / "private" / "build.json"
+            with contextlib.suppress(OSError, ValueError):
+                if json.loads(stamp.read_text()).get("key") == key and (d / "participant" / "index.html").is_file():
+                    continue
+            S.build_study(s, {t: self.layout.video(t) for t in tids}, d, progress=bool(self.progress))
+            write_json_atomic(stamp, {"key": key})
+
+    # ---- manifest
+    def _manifest(self, started: datetime, seconds: float) -> Path:
+        versions = {"python": platform.python_version(), "platform": platform.platform(), "numpy": np.__version__}
+        for mod in ("torch", "scipy", "pydantic", "jinja2", "matplotlib", "imageio_ffmpeg"):
+            m = sys.modules.get(mod)
+            if m is not None:
+                versions[mod] = getattr(m, "__version__", "?")
+        man = {
+            "format": "flowreel-run", "version": 1, "job": self.job.name, "job_file": str(self.job.file),
+            "job_sha256": sha256_file(self.job.file) if Path(self.job.file).is_file() else None,
+            "started": started.isoformat(timespec="seconds"),
+            "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"), "seconds": seconds,
+            "shard": list(self.shard) if self.shard else None, "merge": self.merge, "code": self.codes,
+            "versions": versions, "checkpoints": self._ckpt,
+            "tasks": {tid: {"status": r.status, "error": r.error, "seed": self.job.tasks[tid].params.get("seed"),
+                            "motion_key": r.motion_key, "render_key": r.render_key, "files": r.files,
+                            "model_s": r.model_s, "render_s": r.render_s}
+                      for tid, r in self.records.items() if r.status != "pending"},
+            "resolved_job": self.job.to_dict(),
+        }
+        path = self.layout.shard_json(*self.shard) if self.shard else self.layout.run_json
+        write_json_atomic(path, man)
+        return path
+
+
+def run_job(job: Job, out_root: str | Path, executor: Executor | None = None, **kwargs: Any) -> RunResult:
+    """Convenience wrapper: Runner(job, out_root, executor, **kwargs).run()."""
+    return Runner(job, out_root, executor, **kwargs).run()

@@ -1,0 +1,90 @@
+# The demo job: generate a walk, edit it with text, retarget it to other skeletons, compare the
+# results on one page and package a small A/B user study.
+#
+#   flowreel run jobs/demo.yaml          # prints out/demo/index.html
+#
+# Runs on the shipped default (CPU) model in a few minutes on 2 cores: 50 RK4 steps instead of the
+# paper's 100, 384x384 videos. Every key is documented in README.md ("Job file reference").
+version: 1
+name: demo
+title: flowreel demo
+description: >-
+  One generated walk, edited with text (FlowEdit, two edit strengths), retargeted to a taller and
+  to a child-sized skeleton, and edited and retargeted at once.
+
+defaults:
+  model: default            # the shipped model; or a checkpoint folder / model.safetensors path
+  seed: 0
+  steps: 50
+  solver: rk4
+  render: {width: 384, height: 384, filmstrip: 6}
+
+tasks:
+  - id: walk
+    kind: generate
+    prompt: a person walks forward
+    seconds: 4
+
+  # Text edits of the generated walk. tau_min sets the edit strength (later start = closer to the source).
+  - id: walk-sad
+    kind: edit
+    source: walk            # source_prompt defaults to the source task's prompt
+    prompt: a person walks forward sadly with the head down
+    tau_min: 0.1
+    label: sad (tau_min 0.1)
+  - id: walk-sad-strong
+    kind: edit
+    source: walk
+    prompt: a person walks forward sadly with the head down
+    tau_min: 0.3
+    method: strong-edit     # a second "method" for the demo study
+    label: sad (tau_min 0.3)
+  - id: walk-happy
+    kind: edit
+    source: walk
+    prompt: a person walks forward happily, bouncing
+    tau_min: 0.1
+    label: happy (tau_min 0.1)
+  - id: walk-happy-strong
+    kind: edit
+    source: walk
+    prompt: a person walks forward happily, bouncing
+    tau_min: 0.3
+    method: strong-edit
+    label: happy (tau_min 0.3)
+
+  # Retargeting to skeleton presets (empty text on both FlowEdit branches, w_skel 0.8).
+  - id: walk-tall
+    kind: retarget
+    source: walk
+    target_skeleton: tall
+    label: retargeted (tall)
+  - id: walk-sad-child
+    kind: edit_retarget
+    source: walk
+    prompt: a person walks forward sadly with the head down
+    target_skeleton: child
+    label: sad + child skeleton
+
+comparisons:
+  - id: overview
+    title: Generate, edit, retarget
+    columns: [Generated, Edited, Retargeted, Edited and retargeted]
+    rows:
+      - {label: a person walks forward, cells: [walk, walk-sad, walk-tall, walk-sad-child]}
+  - id: edit-strength
+    title: Edit strength (tau_min)
+    columns: [Source, tau_min 0.1, tau_min 0.3]
+    rows:
+      - {label: sadly with the head down, cells: [walk, walk-sad, walk-sad-strong]}
+      - {label: "happily, bouncing", cells: [walk, walk-happy, walk-happy-strong]}
+
+study:
+  id: edit-strength
+  title: Which edit is better?
+  instructions: Each pair shows two edits of the source motion. Judge them against the target text.
+  sets: 2
+  seed: 1
+  items:
+    - {source: walk, a: walk-sad, b: walk-sad-strong}
+    - {source: walk, a: walk-happy, b: walk-happy-strong}

@@ -1,0 +1,77 @@
+# Retargeting gallery: one source motion onto every skeleton preset and onto the shared Mixamo
+# characters, next to Mixamo's own version of the same motion on each character (ground truth).
+# Character targets are folders (${data_root}/mixamo/<Char>; the T-pose comes from
+# ${data_root}/mixamo/tpose/<Char>.bvh.gz). Paper settings: w_skel 0.8, empty text, start step 5..40.
+#
+#   flowreel run jobs/retarget-gallery.yaml --data-root ../shared/data
+version: 1
+name: retarget-gallery
+title: Retargeting gallery
+defaults:
+  steps: 100
+  retarget: {w_skel: 0.8, tau_min: 0.2}
+  render: {width: 384, height: 384, filmstrip: 6}
+
+tasks:
+  - id: source
+    kind: import
+    source: "${data_root}/mixamo/Aj/Catwalk Walk.bvh.gz"
+    prompt: a person walks like a model on a catwalk
+    seconds: 4
+    label: Aj (source)
+    method: mocap
+
+  # Onto every skeleton preset.
+  - id: preset
+    kind: retarget
+    source: source
+    sweep:
+      target_skeleton: [tall, short, short_legs, long_legs, long_arms, short_arms, child, wide]
+
+  # Onto the other Mixamo characters (ids: to-char__target_skeleton-bigvegas, ...).
+  - id: to-char
+    kind: retarget
+    source: source
+    sweep:
+      target_skeleton:
+        - ${data_root}/mixamo/BigVegas
+        - ${data_root}/mixamo/Goblin_m
+        - ${data_root}/mixamo/Kaya
+        - ${data_root}/mixamo/Mremireh_m
+        - ${data_root}/mixamo/Vampire_m
+
+  # Mixamo's own retarget of the same motion on each character, for comparison.
+  - {id: gt-bigvegas, kind: import, source: "${data_root}/mixamo/BigVegas/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: BigVegas (Mixamo)}
+  - {id: gt-goblin, kind: import, source: "${data_root}/mixamo/Goblin_m/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: Goblin_m (Mixamo)}
+  - {id: gt-kaya, kind: import, source: "${data_root}/mixamo/Kaya/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: Kaya (Mixamo)}
+  - {id: gt-mremireh, kind: import, source: "${data_root}/mixamo/Mremireh_m/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: Mremireh_m (Mixamo)}
+  - {id: gt-vampire, kind: import, source: "${data_root}/mixamo/Vampire_m/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: Vampire_m (Mixamo)}
+
+  # A sweep of the start step (tau_min) for one character, as in the paper's retargeting sweep.
+  - id: kaya-sweep
+    kind: retarget
+    source: source
+    target_skeleton: ${data_root}/mixamo/Kaya
+    sweep:
+      tau_min: [0.05, 0.1, 0.2, 0.3, 0.4]
+
+comparisons:
+  - id: presets
+    title: Skeleton presets
+    columns: [Source, tall, short, short legs, long legs, long arms, short arms, child, wide]
+    rows:
+      - [source, preset]
+  - id: characters
+    title: Mixamo characters (ours vs Mixamo's retarget)
+    columns: [Source (Aj), Ours, Mixamo]
+    rows:
+      - {label: BigVegas, cells: [source, to-char__target_skeleton-bigvegas, gt-bigvegas]}
+      - {label: Goblin_m, cells: [source, to-char__target_skeleton-goblin-m, gt-goblin]}
+      - {label: Kaya, cells: [source, to-char__target_skeleton-kaya, gt-kaya]}
+      - {label: Mremireh_m, cells: [source, to-char__target_skeleton-mremireh-m, gt-mremireh]}
+      - {label: Vampire_m, cells: [source, to-char__target_skeleton-vampire-m, gt-vampire]}
+  - id: start-step
+    title: Start step sweep on Kaya
+    columns: ["tau_min 0.05", "0.1", "0.2", "0.3", "0.4", Mixamo]
+    rows:
+      - [kaya-sweep, gt-kaya]
