@@ -251,7 +251,7 @@ class RenderSpec(_Model):
 
     width: Annotated[int, Field(ge=16, le=4096), AfterValidator(_even)] = 512
     height: Annotated[int, Field(ge=16, le=4096), AfterValidator(_even)] = 512
-    fps: Annotated[float, Field(gt=0, le=240)] | None = None  # None: the motion's own fps
+    fps: Annotated[float, Field(gt=0, le=240)] | None = 30.0  # null: the motion's own fps
     video: bool = True
     poster: bool = True
     filmstrip: Annotated[int, Field(ge=0, le=64)] = 8  # frames in the filmstrip; 0 = none

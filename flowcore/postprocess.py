@@ -301,3 +301,23 @@ def foot_skate(positions: np.ndarray, contacts: np.ndarray, foot_joints: Sequenc
         speeds.append(v[both])
     allv = np.concatenate(speeds) if speeds else np.zeros(0)
     return float(allv.mean()) if allv.size else float("nan")
+
+
+def leg_chains_of(skeleton) -> dict[str, tuple[int, int, int, int]]:
+    """(hip, knee, ankle, toe) joint indices per side from the skeleton's roles."""
+    return {side: tuple(skeleton.index(f"{side}_{r}") for r in ("hip", "knee", "ankle", "toe"))
+            for side in ("left", "right")}
+
+
+def postprocess_motion(motion, **kw):
+    """`postprocess` on a flowcore.motion.Motion whose contacts are set (e.g. predicted by the model);
+    returns a new Motion with `meta["postprocess"]` recording the options."""
+    from flowcore.motion import Motion
+
+    if motion.contacts is None:
+        motion = motion.with_contacts()
+    rot, root = postprocess(np.asarray(motion.local_rot, np.float64), motion.root_pos, np.asarray(motion.skeleton.offsets),
+                            list(motion.skeleton.parents), leg_chains_of(motion.skeleton), motion.contacts,
+                            motion.fps, **kw)
+    meta = dict(motion.meta) | {"postprocess": {"foot_lock": True, "ik": True, "smooth": True} | kw}
+    return Motion(motion.skeleton, rot, root, motion.fps, meta, motion.contacts)

@@ -235,84 +235,50 @@ def default_executor() -> Executor:
 # Render worker (runs in a separate process; loads arrays, calls the renderer)
 # --------------------------------------------------------------------------------------------------
 
-def _npz_arrays(path: str | Path) -> dict[str, np.ndarray]:
+def _npz_arrays(path: str | Path) -> dict[str, Any]:
+    """The arrays a render or a plot needs, read straight from a motion .npz (no pickles)."""
     with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in ("positions", "parents", "fps", "contacts", "joint_names") if k in z}
+        out: dict[str, Any] = {k: z[k] for k in ("positions", "parents", "fps", "contacts", "joint_names") if k in z}
+        roles = json.loads(str(z["roles"])) if "roles" in z else {}
+    names = [str(n) for n in out.get("joint_names", [])]
+    # contact columns (L heel, L toe, R heel, R toe) -> joint indices, for the renderer
+    cols = [roles.get(r) for r in ("left_ankle", "left_toe", "right_ankle", "right_toe")]
+    out["contact_joints"] = [names.index(c) for c in cols] if all(c in names for c in cols) else None
+    return out
 
 
 def render_task(req: dict) -> dict:
-    """Render one task's motion: video (H.264 MP4), poster (PNG of the middle frame) and filmstrip.
+    """Render one task's motion with the renderer: video (H.264 MP4), poster (middle frame PNG)
+    and filmstrip (poses over time in one PNG). Runs in worker processes.
 
     req: {"motion": npz path, "video": path, "poster": path or None, "filmstrip": path or None,
           "filmstrip_frames": int, "render": RenderSpec dict, "label": str, "caption": str or None}.
-    Returns {"files": [paths written], "seconds": float, "frames": int, "fps": float}.
+    Returns {"files": [paths written], "seconds": float, "frames": int, "fps": float, "notes": [...]}.
     """
     import renderer
-    from renderer.settings import RenderSettings
 
     t0 = time.perf_counter()
     a = _npz_arrays(req["motion"])
     spec = dict(req["render"])
-    settings = RenderSettings(width=spec["width"], height=spec["height"], fps=spec.get("fps"),
-                              camera=spec["camera"], shadows=spec["shadows"], floor=spec["floor"],
-                              caption=req.get("caption"))
+    settings = renderer.RenderSettings(width=spec["width"], height=spec["height"], fps=spec.get("fps"),
+                                       camera=spec["camera"], shadows=spec["shadows"], floor=spec["floor"])
+    contacts = a.get("contacts") if a.get("contact_joints") is not None else None
     char = renderer.Character(positions=a["positions"], parents=a["parents"], fps=float(a["fps"]),
                               joint_names=[str(n) for n in a.get("joint_names", [])] or None,
-                              label=req.get("label") or "", contacts=a.get("contacts"))
-    files = []
-    render_video = getattr(renderer, "render_video", None)
-    if render_video is None:
-        raise RuntimeError("renderer.render_video is not available yet")
-    scene = renderer.Scene([char]) if hasattr(renderer, "Scene") else [char]
-    render_video(scene, settings, req["video"])
-    files.append(req["video"])
-    frames = _video_frames(req["video"])
+                              label=req.get("label") or "", contacts=contacts,
+                              contact_joints=a.get("contact_joints") if contacts is not None else None)
+    scene = renderer.Scene([char], caption=req.get("caption") or None)
+    res = renderer.render_video(scene, settings, req["video"])
+    files = [req["video"]]
     if req.get("poster"):
-        _save_png(req["poster"], frames[len(frames) // 2])
+        renderer.render_poster(scene, settings, req["poster"])
         files.append(req["poster"])
     if req.get("filmstrip") and req.get("filmstrip_frames", 0) > 0:
-        _save_png(req["filmstrip"], filmstrip_image(frames, req["filmstrip_frames"]))
+        strip = settings.replace(height=min(settings.height, 320), width=min(settings.width, 320))
+        renderer.render_filmstrip(char, strip, req["filmstrip"], n_poses=int(req["filmstrip_frames"]))
         files.append(req["filmstrip"])
-    fps = float(spec.get("fps") or a["fps"])
-    return {"files": files, "seconds": time.perf_counter() - t0, "frames": len(frames), "fps": fps}
-
-
-def _video_frames(path: str | Path) -> list[np.ndarray]:
-    import imageio_ffmpeg
-
-    gen = imageio_ffmpeg.read_frames(str(path))
-    meta = next(gen)
-    w, h = meta["size"]
-    return [np.frombuffer(b, np.uint8).reshape(h, w, 3) for b in gen]
-
-
-def filmstrip_image(frames: Sequence[np.ndarray], n: int, height: int = 160) -> np.ndarray:
-    """n evenly spaced frames, scaled to `height` px, side by side with a 4 px white gap."""
-    from PIL import Image
-
-    idx = np.linspace(0, len(frames) - 1, num=min(n, len(frames))).round().astype(int)
-    tiles = []
-    for i in idx:
-        im = Image.fromarray(frames[i])
-        w = max(2, round(im.width * height / im.height))
-        tiles.append(np.asarray(im.resize((w, height), Image.BILINEAR)))
-    gap = np.full((height, 4, 3), 255, np.uint8)
-    out = [tiles[0]]
-    for t in tiles[1:]:
-        out += [gap, t]
-    return np.concatenate(out, axis=1)
-
-
-def _save_png(path: str | Path, img: np.ndarray) -> None:
-    import io
-
-    from PIL import Image
-
-    from renderer.report import _atomic_write_bytes
-
-    buf = io.BytesIO()
-    Image.fromarray(np.asarray(img, np.uint8)).save(buf, format="PNG")
-    _atomic_write_bytes(Path(path), buf.getvalue())
+    return {"files": files, "seconds": time.perf_counter() - t0, "frames": int(res.frames), "fps": float(res.fps),
+            "notes": list(res.notes)}
 
 
 # --------------------------------------------------------------------------------------------------

@@ -183,6 +183,9 @@ def compose_clip(out: str | Path, panels: Sequence[tuple[str | Path, str | None,
     patches = [(_label_patch(lbl, h) if lbl else None) for _, lbl, _ in panels]
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".mp4", dir=out.parent)
+    mask = os.umask(0)
+    os.umask(mask)
+    os.fchmod(fd, 0o666 & ~mask)
     os.close(fd)
     tmp = Path(tmp_name)
     writer = None

@@ -192,7 +192,8 @@ class Engine:
                 floor=ctx.program(vertex_shader=shaders.FLOOR_VS,
                                   fragment_shader=shaders.variant(shaders.FLOOR_FS, flat=flat, fog=fog)),
                 floor_shadow=ctx.program(vertex_shader=shaders.FLOOR_SHADOW_VS,
-                                         fragment_shader=shaders.variant(shaders.FLOOR_SHADOW_FS, shadows=True, fog=fog)))
+                                         fragment_shader=shaders.variant(shaders.FLOOR_SHADOW_FS, shadows=True,
+                                                                         soft_shadows=True, fog=fog)))
             p.floor_vao = ctx.vertex_array(p.floor, [(self.quad_vbo, "2f", "in_pos")])
             p.floor_shadow_vao = ctx.vertex_array(p.floor_shadow, [(self.footprint_vbo, "3f", "in_pos")])
             self._programs[v] = p

@@ -57,6 +57,12 @@ class FrameStream:
         self.cameras: list[Camera] = camera_path(allpts, self.fps, s, prep.floor_y, self.width, self.height)
         lo, hi = allpts.min(axis=1), allpts.max(axis=1)
         self._centres = 0.5 * (lo + hi)
+        # Per-frame world box of everything in the figure layer (bodies reach beyond the joints).
+        pad = max(0.2 * prep.height if any(c.source.style != "stick" for c in prep.characters) else 0.0,
+                  3.0 * max(c.joint_radius for c in prep.characters))
+        self._lo = lo - pad
+        self._hi = hi + pad
+        self._lo[:, 1] = np.minimum(self._lo[:, 1], prep.floor_y - 1.0)
         body_margin = 0.14 * prep.height
         self._shadow_radius = float(np.linalg.norm(allpts - self._centres[:, None, :], axis=-1).max()) + body_margin
 
@@ -101,7 +107,7 @@ class FrameStream:
             d = float(np.linalg.norm(np.asarray(cam0.eye) - np.asarray(cam0.target)))
             self._px_per_cm = self.height / (2.0 * 0.7 * d * np.tan(np.radians(cam0.fov_deg) / 2.0))
         self._lods = [self._lod_for(self._max_radius(pc, lay)) for pc, lay in zip(prep.characters, self._layouts)]
-        self._marker_lod = self._lod_for(1.7 * max(pc.joint_radius for pc in prep.characters))
+        self._marker_lod = min(16, self._lod_for(1.7 * max(pc.joint_radius for pc in prep.characters)))
 
     # -- sizes -----------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -145,8 +151,11 @@ class FrameStream:
                 groups.append((kind, lod, stick_instances(pos, lay, pc.joint_colors, pc.joint_radius,
                                                           pc.bone_radius, ch.opacity, contacts, cc)))
             if contacts is not None and s.floor:
-                groups.append(("marker", self._marker_lod,
-                               contact_disc_instances(pos, contacts, prep.floor_y, 1.7 * pc.joint_radius, cc)))
+                touching = np.nonzero(pc.contacts.any(axis=0))[0]   # only joints that ever touch
+                if len(touching):
+                    groups.append(("marker", self._marker_lod,
+                                   contact_disc_instances(pos[:, touching], contacts[:, touching], prep.floor_y,
+                                                          1.7 * pc.joint_radius, cc)))
         return groups
 
     def _instances(self, k: int) -> list[tuple[str, int, np.ndarray]]:
@@ -174,7 +183,8 @@ class FrameStream:
         return DrawList(camera=self.cameras[k], groups=self._instances(k),
                         focus=self._centres[k].copy(),
                         shadow_radius=self._shadow_radius, floor_y=self.prepared.floor_y, frame=k,
-                        trails=self._trails, meshes=meshes, ghost_meshes=ghost_meshes)
+                        trails=self._trails, meshes=meshes, ghost_meshes=ghost_meshes,
+                        bounds=(self._lo[k], self._hi[k]))
 
     def frame(self, k: int, text: bool = True) -> np.ndarray:
         """Output frame k as uint8 RGB [H, W, 3], top row first."""

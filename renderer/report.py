@@ -139,10 +139,19 @@ def make_environment(template_dir: str | Path | None = None) -> jinja2.Environme
     return env
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Temp file in the same folder + os.replace; the file gets the usual 0666 & ~umask mode
+    (mkstemp would leave it private, 0600, which breaks sharing a page folder)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         os.replace(tmp, path)
@@ -423,7 +432,9 @@ def write_comparison_page(path: str | Path, page: ComparisonPage, assets: str = 
     rows = []
     for i, r in enumerate(page.rows):
         fps = next((c.fps for c in r.clips if c is not None and c.video), 30.0)
-        frames = max([c.frames for c in r.clips if c is not None] or [0])
+        # the row's frame count in the row's fps (clips may have other rates: they sync by time)
+        frames = max([int(round(c.frames * fps / c.fps)) for c in r.clips if c is not None and c.video and c.fps]
+                     or [0])
         rows.append({"r": r, "i": i, "fps": fps, "frames": frames,
                      "clips": [_clip_context(c) for c in r.clips]})
     data = {"rows": [{"label": x["r"].label, "fps": x["fps"], "frames": x["frames"]} for x in rows]}

@@ -10,8 +10,9 @@ def variant(src: str, **defines: bool) -> str:
 
 
 COMMON = """
-vec3 to_lin(vec3 c) { return pow(max(c, vec3(0.0)), vec3(2.2)); }
-vec3 to_srgb(vec3 c) { return pow(max(c, vec3(0.0)), vec3(1.0 / 2.2)); }
+// gamma 2.0 instead of the sRGB curve: two multiplies instead of pow (llvmpipe shades every sample)
+vec3 to_lin(vec3 c) { return c * c; }
+vec3 to_srgb(vec3 c) { return sqrt(max(c, vec3(0.0))); }
 
 uniform sampler2DShadow u_shadow_map;
 uniform mat4 u_light_vp;
@@ -29,12 +30,17 @@ float shadow_at(vec3 p, vec3 n) {
     vec4 lp = u_light_vp * vec4(p + n * u_normal_bias, 1.0);
     vec3 c = lp.xyz / lp.w * 0.5 + 0.5;
     if (c.x < 0.0 || c.y < 0.0 || c.x > 1.0 || c.y > 1.0 || c.z > 1.0) return 1.0;
+#ifdef SOFT_SHADOWS
     // 3x3 taps of hardware 2x2 PCF, 1.5 texels apart: soft penumbra, no noise (deterministic).
     float s = 0.0;
     for (int i = -1; i <= 1; i++)
         for (int j = -1; j <= 1; j++)
             s += texture(u_shadow_map, vec3(c.xy + vec2(i, j) * (1.5 * u_shadow_texel), c.z - 0.0008));
     return s / 9.0;
+#else
+    // one tap of hardware 2x2 PCF: enough on curved bodies (the floor uses the soft variant)
+    return texture(u_shadow_map, vec3(c.xy, c.z - 0.0008));
+#endif
 #endif
 }
 
@@ -298,13 +304,11 @@ RESOLVE_FS = """
 uniform sampler2DMS u_src;   // figure layer: colour with alpha, transparent background
 out vec4 f_color;
 void main() {
-    // average the samples as premultiplied colour; composited with blend (ONE, ONE_MINUS_SRC_ALPHA)
+    // the layer holds premultiplied colour (opaque writes have alpha 1, blended writes use a
+    // premultiplied "over"); average the samples and composite with blend (ONE, ONE_MINUS_SRC_ALPHA)
     ivec2 c = ivec2(gl_FragCoord.xy);
     vec4 acc = vec4(0.0);
-    for (int i = 0; i < NSAMPLES; i++) {
-        vec4 t = texelFetch(u_src, c, i);
-        acc += vec4(t.rgb * t.a, t.a);
-    }
+    for (int i = 0; i < NSAMPLES; i++) acc += texelFetch(u_src, c, i);
     f_color = acc / float(NSAMPLES);
 }
 """
