@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import difflib
 import graphlib
-import itertools
 import json
 import math
 import os
@@ -1250,7 +1249,7 @@ class _Resolver:
         for k, it in enumerate(s.items):
             ipath = base + ("items", k)
 
-            def one(value: str | None, key: str) -> str | None:
+            def one(value: str | None, key: str, ipath: tuple = ipath) -> str | None:
                 if value is None:
                     return None
                 ids = self._ref(value, ipath + (key,), tasks, groups)

@@ -214,21 +214,80 @@ class Executor:
 
 
 def default_executor() -> Executor:
-    """flowcore.api's task callables and checkpoint ids, and the renderer (see render_task).
+    """The model tasks of flowcore.api (`api_executor`) and the renderer (`render_task`).
 
-    Without flowcore.api (or its TASKS), jobs made only of `import` tasks still run; model tasks
-    fail with a message saying what is missing."""
+    Without flowcore.api, jobs made only of `import` tasks still run; model tasks fail with a
+    message saying what is missing."""
     try:
-        from flowcore import api
-
-        return Executor(model=api.TASKS, checkpoint_id=api.checkpoint_id, render=render_task)
-    except (ImportError, AttributeError) as exc:
+        return api_executor()
+    except ImportError as exc:
         reason = f"the model API is not available ({exc})"
 
         def no_model(model: str) -> str:
             raise FlowreelError(reason)
 
         return Executor(model={}, checkpoint_id=no_model, render=render_task)
+
+
+def api_executor() -> Executor:
+    """Adapter from planned tasks to flowcore.api: one `Engine` (model + text encoder) per
+    checkpoint, loaded on first use and reused by every task of the run; skeletons through
+    `api.resolve_skeleton`; sources resampled to the model's fps. Parameter names follow the job
+    schema (w_src/w_tgt are text weights, w_skel the skeleton weight on both branches)."""
+    from flowcore import api
+
+    engines: dict[str, Any] = {}
+
+    def engine(model: str):
+        if model not in engines:
+            engines[model] = api.Engine.load(None if model == "default" else model)
+        return engines[model]
+
+    def checkpoint_id(model: str) -> str:
+        from flowcore.checkpoint import MODEL_SIDECAR, MODEL_WEIGHTS, resolve_checkpoint_dir
+
+        d = resolve_checkpoint_dir(api.DEFAULT_CHECKPOINT if model == "default" else model)
+        return api.file_digest([d / MODEL_WEIGHTS, d / MODEL_SIDECAR])
+
+    def skeleton(req: TaskRequest, eng):
+        ref = req.task.skeleton
+        if ref is None or ref.kind == "default":
+            return eng.skeleton
+        return api.resolve_skeleton(ref.name if ref.kind == "preset" else ref.path, eng.skeleton)
+
+    def source(req: TaskRequest, eng):
+        src = req.source
+        return src.resampled(eng.fps) if abs(src.fps - eng.fps) > 1e-6 else src
+
+    def common(p: dict) -> dict:
+        return {"seed": p["seed"], "postprocess": p["postprocess"]}
+
+    def generate(req: TaskRequest):
+        e, p = engine(req.model), req.task.params
+        return api.generate(e, p["prompt"], skeleton(req, e), frames=p.get("frames"), seconds=p.get("seconds"),
+                            samples=1, solver=p["solver"], steps=p["steps"], w_text=p["w_text"],
+                            w_skel=p["w_skel"], progress=req.progress, **common(p))[0]
+
+    def edit(req: TaskRequest):
+        e, p = engine(req.model), req.task.params
+        return api.transport(e, source(req, e), p["source_prompt"], p["prompt"], None, p["tau_min"], p["steps"],
+                             (p["w_skel"], p["w_src"]), (p["w_skel"], p["w_tgt"]), n_avg=p["n_avg"], task="edit",
+                             progress=req.progress, **common(p))
+
+    def retarget(req: TaskRequest):
+        e, p = engine(req.model), req.task.params
+        w = (p["w_skel"], p["w_text"])
+        return api.transport(e, source(req, e), p["prompt"], p["prompt"], skeleton(req, e), p["tau_min"], p["steps"],
+                             w, w, task="retarget", progress=req.progress, **common(p))
+
+    def edit_retarget(req: TaskRequest):
+        e, p = engine(req.model), req.task.params
+        return api.transport(e, source(req, e), p["source_prompt"], p["prompt"], skeleton(req, e), p["tau_min"],
+                             p["steps"], (p["w_skel"], p["w_src"]), (p["w_skel"], p["w_tgt"]), n_avg=p["n_avg"],
+                             task="edit_retarget", progress=req.progress, **common(p))
+
+    tasks = {"generate": generate, "edit": edit, "retarget": retarget, "edit_retarget": edit_retarget}
+    return Executor(model=getattr(api, "TASKS", None) or tasks, checkpoint_id=checkpoint_id, render=render_task)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -404,8 +463,10 @@ class TaskRecord:
     render_key: str | None = None
     model_s: float | None = None
     render_s: float | None = None
-    frames: int | None = None
+    frames: int | None = None  # motion frames and fps
     fps: float | None = None
+    video_frames: int | None = None  # what the renderer wrote
+    video_fps: float | None = None
     files: dict[str, str] = field(default_factory=dict)  # name -> sha256
 
 
@@ -544,7 +605,8 @@ class Runner:
             "format": "flowreel-task", "version": 1, "id": t.id, "kind": t.kind, "group": t.group,
             "label": t.label, "method": t.method, "spec": t.spec(), "status": rec.status,
             "motion_key": rec.motion_key, "render_key": rec.render_key, "files": rec.files,
-            "frames": rec.frames, "fps": rec.fps, "model_s": rec.model_s, "render_s": rec.render_s,
+            "frames": rec.frames, "fps": rec.fps, "video_frames": rec.video_frames, "video_fps": rec.video_fps,
+            "model_s": rec.model_s, "render_s": rec.render_s,
             "code": self.codes, "checkpoint": self._ckpt.get(t.model) if t.model else None,
             "written": datetime.now(timezone.utc).isoformat(timespec="seconds")})
 
@@ -587,7 +649,7 @@ class Runner:
 
         def progress(step: int, total: int) -> None:
             if bar is not None:
-                bar.set_postfix_str(f"{t.id} {step}/{total}", refresh=False)
+                bar.set_postfix_str(f"{t.id} step {step}/{total}")
 
         return self.executor.model[t.kind](TaskRequest(task=t, source=source, model=t.model or "default",
                                                        progress=progress))
@@ -629,6 +691,7 @@ class Runner:
 
     def _finish_render(self, t: PlannedTask, rec: TaskRecord, result: dict) -> None:
         rec.render_s = float(result.get("seconds", 0.0))
+        rec.video_frames, rec.video_fps = result.get("frames"), result.get("fps")
         for n in self._render_files(t):
             rec.files[n] = sha256_file(self.layout.task_dir(t.id) / n)
 
@@ -716,6 +779,7 @@ class Runner:
                     and self._verified(t.id, {n: old["files"][n] for n in rnames})):
                 rec.files.update({n: old["files"][n] for n in rnames})
                 rec.render_s = old.get("render_s")
+                rec.video_frames, rec.video_fps = old.get("video_frames"), old.get("video_fps")
             else:
                 rec.render_key = None  # needs rendering
             return
@@ -801,6 +865,7 @@ class Runner:
                 rec.motion_key, rec.render_key = old.get("motion_key"), old.get("render_key")
                 rec.frames, rec.fps = old.get("frames"), old.get("fps")
                 rec.model_s, rec.render_s = old.get("model_s"), old.get("render_s")
+                rec.video_frames, rec.video_fps = old.get("video_frames"), old.get("video_fps")
             else:
                 rec.status = "missing"
 
@@ -827,9 +892,10 @@ class Runner:
                  "metrics": rel(self.layout.metrics(tid))}
         if has("video.mp4"):
             links = {"MP4": rel(self.layout.video(tid)), **links}
+        vfps = float(rec.video_fps or t.render.get("fps") or rec.fps or 30.0)
+        vframes = rec.video_frames or int(round((rec.frames or 0) * vfps / (rec.fps or vfps)))
         return report.Clip(
-            label=t.label, kind=t.kind, fps=float(t.render.get("fps") or rec.fps or 30.0),
-            frames=int(round((rec.frames or 0) * (t.render.get("fps") or rec.fps or 30.0) / (rec.fps or 30.0))),
+            label=t.label, kind=t.kind, fps=vfps, frames=int(vframes),
             video=rel(self.layout.video(tid)) if has("video.mp4") else None,
             poster=rel(self.layout.poster(tid)) if has("poster.png") else None,
             filmstrip=rel(self.layout.filmstrip(tid)) if has("filmstrip.png") else None,

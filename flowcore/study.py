@@ -32,15 +32,15 @@ import random
 import re
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from flowcore.errors import InputError
-from flowcore.jobs import PlannedCriterion, PlannedItem, PlannedStudy
+from flowcore.jobs import PlannedItem, PlannedStudy
 
 KEY_FORMAT = "flowreel-study-key"
 RESPONSE_FORMAT = "flowreel-study-response"

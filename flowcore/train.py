@@ -89,7 +89,7 @@ class TrainConfig(BaseModel):
     lambda_ret: float = Field(1.0, ge=0)
     # bookkeeping
     seed: int = 0
-    out: str = "runs/tiny"
+    out: str = "runs/train"
     checkpoint_every: int = Field(500, ge=1)
     log_every: int = Field(10, ge=1)
     eval_every: int = Field(0, ge=0, description="validation loss every N steps (EMA weights, fixed noise); 0 = off")
@@ -642,6 +642,9 @@ def load_training_checkpoint(path: Path, model: nn.Module, ema: nn.Module, opt: 
         diffs = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed)
         raise InputError(f"cannot resume: config differs from the checkpoint's in {diffs} "
                          f"(only {sorted(RESUME_MUTABLE)} may change)", d / ckpt.STATE_JSON)
+    if old.get("steps") != new["steps"] and cfg.schedule == "cosine" and dist.is_main:
+        print(f"warning: steps changed {old.get('steps')} -> {new['steps']}: the cosine schedule is re-stretched "
+              "from here on (a constant schedule continues unchanged)", file=sys.stderr)
     t = ckpt.read_tensors(d / ckpt.STATE_TENSORS)
 
     def sub(prefix: str) -> dict[str, torch.Tensor]:
@@ -789,7 +792,8 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
           stop_after: int | None = None) -> TrainResult:
     """Run (or continue) training; returns the final step and checkpoint path.
 
-    resume: False (fresh; refuses an OUT with a checkpoint), True (OUT/checkpoint) or a checkpoint path.
+    resume: False (fresh; refuses an OUT that holds a checkpoint), True (continue OUT/checkpoint, or start
+    fresh if there is none yet, so a resumable job is one command), or a checkpoint path (must exist).
     components: the data/text/model to train (default: `build_components(cfg)`).
     stop_after: stop (with a checkpoint, as on SIGTERM) once this many steps are done - for tests/benchmarks.
     """
@@ -802,8 +806,14 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
     out = Path(cfg.out)
 
     resume_path: Path | None = None
-    if resume:
-        resume_path = ckpt.resolve_checkpoint_dir(out if resume is True else Path(resume))
+    if resume is True:  # OUT's own checkpoint; none yet (first session of a resumable job) -> start fresh
+        try:
+            resume_path = ckpt.resolve_checkpoint_dir(out)
+        except InputError:
+            if dist.is_main:
+                print(f"flowreel train: no checkpoint in {out} yet, starting at step 0", file=sys.stderr)
+    elif resume:
+        resume_path = ckpt.resolve_checkpoint_dir(Path(resume))
     else:
         try:
             existing = ckpt.resolve_checkpoint_dir(out)
@@ -867,7 +877,7 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
     t_log = time.perf_counter()
     t0 = t_log
     last: dict[str, Any] = {}
-    saved: Path | None = None
+    saved: Path | None = resume_path
     stop = 0
     net.train()
     it = iter(loader)

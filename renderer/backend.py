@@ -31,6 +31,7 @@ OSMESA_PACKAGES = "libosmesa6"
 _GL_VERSION = 330
 _lock = threading.Lock()
 _cache: dict[str, "GLBackend"] = {}
+_current: "GLBackend | None" = None
 
 
 @dataclass
@@ -50,8 +51,30 @@ class GLBackend:
     _keepalive: list[Any] = field(default_factory=list, repr=False)
 
     def make_current(self) -> None:
-        """Make this context current on the calling thread (needed only if several are alive)."""
+        """Make this context current on the calling thread.
+
+        With both platforms alive in one process, switching must first unbind the other one: the
+        EGL dispatcher (glvnd) skips eglMakeCurrent for a context it believes is still current, while
+        OSMesa has meanwhile pointed Mesa's dispatch at its own context.
+        """
+        global _current
+        if _current is not None and _current is not self and _current.platform != self.platform:
+            _current._unbind()
         self.ctx.__enter__()
+        _current = self
+
+    def _unbind(self) -> None:
+        if self.platform == "egl":
+            egl = ctypes.CDLL(os.environ.get("FLOWREEL_EGL_LIBRARY") or ctypes.util.find_library("EGL") or "libEGL.so.1")
+            egl.eglGetCurrentDisplay.restype = ctypes.c_void_p
+            egl.eglMakeCurrent.argtypes = [ctypes.c_void_p] * 4
+            dpy = egl.eglGetCurrentDisplay()
+            if dpy:
+                egl.eglMakeCurrent(dpy, None, None, None)
+        else:
+            for obj in self._keepalive:
+                if isinstance(obj, _OSMesaLoader):
+                    obj.unbind()
 
     def describe(self) -> dict[str, Any]:
         return {"platform": self.platform, "renderer": self.renderer, "version": self.version,
@@ -100,6 +123,9 @@ class _OSMesaLoader:
     def __exit__(self, *exc: object) -> None:
         pass
 
+    def unbind(self) -> None:
+        self._lib.OSMesaMakeCurrent(None, None, self._UNSIGNED_BYTE, 0, 0)
+
     def release(self) -> None:
         if self._handle:
             self._lib.OSMesaDestroyContext(self._handle)
@@ -117,10 +143,11 @@ def _wrap(platform: str, ctx: Any, keep: list[Any]) -> GLBackend:
 def _create_egl() -> GLBackend:
     import moderngl
 
-    if ctypes.util.find_library("EGL") is None:
+    lib = os.environ.get("FLOWREEL_EGL_LIBRARY") or ctypes.util.find_library("EGL")
+    if lib is None:
         raise GLUnavailableError(f"libEGL not found: install the Debian packages {EGL_PACKAGES}")
     try:
-        ctx = moderngl.create_standalone_context(backend="egl", require=_GL_VERSION)
+        ctx = moderngl.create_standalone_context(backend="egl", require=_GL_VERSION, libegl=lib)
     except Exception as exc:  # glcontext raises plain Exception with EGL's message
         raise GLUnavailableError(f"EGL context creation failed ({exc}); on Debian install "
                                  f"{EGL_PACKAGES} (Mesa's EGL and llvmpipe driver)") from exc
@@ -130,7 +157,7 @@ def _create_egl() -> GLBackend:
 def _create_osmesa() -> GLBackend:
     import moderngl
 
-    libname = ctypes.util.find_library("OSMesa")
+    libname = os.environ.get("FLOWREEL_OSMESA_LIBRARY") or ctypes.util.find_library("OSMesa")
     if libname is None:
         for candidate in ("libOSMesa.so.8", "libOSMesa.so.6"):
             try:
@@ -141,6 +168,10 @@ def _create_osmesa() -> GLBackend:
                 continue
     if libname is None:
         raise GLUnavailableError(f"libOSMesa not found: install the Debian package {OSMESA_PACKAGES}")
+    try:
+        ctypes.CDLL(libname)
+    except OSError as exc:
+        raise GLUnavailableError(f"cannot load {libname} ({exc}): install the Debian package {OSMESA_PACKAGES}") from exc
     try:
         loader = _OSMesaLoader(libname)
         ctx = moderngl.create_context(standalone=True, require=_GL_VERSION, context=loader)
@@ -155,8 +186,9 @@ def _create_osmesa() -> GLBackend:
 def get_backend(platform: str = "auto") -> GLBackend:
     """Return the process-wide context for `platform` ("auto" = EGL, else OSMesa), creating it once.
 
-    `$FLOWREEL_GL_PLATFORM` overrides "auto". Raises GLUnavailableError naming the Debian packages
-    to install when no platform works.
+    `$FLOWREEL_GL_PLATFORM` overrides "auto"; `$FLOWREEL_EGL_LIBRARY` / `$FLOWREEL_OSMESA_LIBRARY`
+    name the libraries to load (default: the system's). Raises GLUnavailableError naming the Debian
+    packages to install when no platform works.
     """
     if platform not in PLATFORMS:
         raise GLUnavailableError(f"unknown GL platform {platform!r}; expected one of {', '.join(PLATFORMS)}")

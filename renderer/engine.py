@@ -22,6 +22,25 @@ from renderer.geometry import INSTANCE_FLOATS, unit_capsule
 from renderer.settings import RenderSettings
 
 
+SHADOW_LOD = 8
+_SIZES = {"f": 4, "i": 4, "u": 4}
+
+
+def _content(prog: Any, buf: Any, parts: list[tuple[str, str]], per_instance: bool = False) -> tuple:
+    """A moderngl VAO content tuple for `buf` with (format, attribute) parts; attributes the shader
+    compiler removed (e.g. normals in the flat variant) become padding."""
+    fmts, names = [], []
+    for fmt, name in parts:
+        if name in prog:
+            fmts.append(fmt)
+            names.append(name)
+        else:
+            n = int(fmt[:-1]) * _SIZES[fmt[-1]]
+            fmts.append(f"{n}x")
+    layout = " ".join(fmts) + ("/i" if per_instance else "")
+    return (buf, layout, *names)
+
+
 def _m(mat: np.ndarray) -> bytes:
     """numpy 4x4 (row-major maths) -> GLSL column-major float32 bytes."""
     return np.ascontiguousarray(mat.T, dtype=np.float32).tobytes()
@@ -141,7 +160,8 @@ class Engine:
             self.p_resolve = ctx.program(vertex_shader=shaders.DOWNSAMPLE_VS,
                                          fragment_shader=shaders.RESOLVE_FS.replace("NSAMPLES", str(self.samples)))
             self.p_resolve["u_src"].value = 3
-            self.resolve_vao = ctx.vertex_array(self.p_resolve, [(self.quad_vbo, "2f", "in_pos")])
+            self.rect_vbo = ctx.buffer(reserve=8 * 4, dynamic=True)
+            self.rect_resolve_vao = ctx.vertex_array(self.p_resolve, [(self.rect_vbo, "2f", "in_pos")])
         elif self.scale > 1:
             self.big_tex = ctx.texture((rw, rh), 4)
             self.big_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
@@ -166,6 +186,8 @@ class Engine:
         self.figure_height = 170.0
         self.light_dir = np.array([0.0, 1.0, 0.0])
         self._config: tuple | None = None
+        self.profile: dict[str, float] | None = None   # set to {} to accumulate CPU seconds per stage
+        self._t = 0.0
 
     @staticmethod
     def key(backend: GLBackend, settings: RenderSettings, width: int, height: int) -> tuple:
@@ -210,8 +232,8 @@ class Engine:
     def configure(self, settings: RenderSettings, figure_height: float) -> None:
         """Select the shader variant and set per-render uniforms (colours, light, figure scale)."""
         self.backend.make_current()
-        cfg = (id(settings), float(figure_height))
-        if cfg == self._config:
+        cfg = (settings.replace(), float(figure_height))   # by value: ids of dead objects get reused
+        if self._config is not None and cfg == self._config:
             return
         self._config = cfg
         self.settings = s = settings
@@ -261,8 +283,10 @@ class Engine:
             self._inst[key] = cur
         vao = cur[2].get(self.variant)
         if vao is None:
-            vao = self.ctx.vertex_array(self._progs().lit, [(vbo, "4f", "in_vert"),
-                                                            (cur[0], "16f 4f 4f/i", "i_model", "i_color", "i_extra")],
+            prog = self._progs().lit
+            vao = self.ctx.vertex_array(prog, [(vbo, "4f", "in_vert"),
+                                               _content(prog, cur[0], [("16f", "i_model"), ("4f", "i_color"),
+                                                                       ("4f", "i_extra")], per_instance=True)],
                                         index_buffer=ibo, index_element_size=4)
             cur[2][self.variant] = vao
         return cur[0], vao, cur[3]
@@ -313,8 +337,9 @@ class Engine:
     def _mesh_vaos(self, m: MeshGPU) -> tuple[Any, Any]:
         vao = m.vaos.get(self.variant)
         if vao is None:
-            vao = self.ctx.vertex_array(self._progs().skin, [(m.vbo, "3f 3f", "in_pos", "in_normal"),
-                                                             (m.jbo, "4i", "in_joints"), (m.wbo, "4f", "in_weights")],
+            prog = self._progs().skin
+            vao = self.ctx.vertex_array(prog, [_content(prog, m.vbo, [("3f", "in_pos"), ("3f", "in_normal")]),
+                                               (m.jbo, "4i", "in_joints"), (m.wbo, "4f", "in_weights")],
                                         index_buffer=m.ibo, index_element_size=4)
             m.vaos[self.variant] = vao
         dvao = m.vaos.get("depth")
@@ -373,19 +398,40 @@ class Engine:
         md.mesh.bones_tex.write(cols.tobytes())
         md.mesh.bones_tex.use(location=1)
 
+    def _mark(self, stage: str) -> None:
+        """With `profile` on: finish GL work and book the CPU time since the last mark to `stage`
+        (process CPU time, so llvmpipe's threads count and other processes do not)."""
+        if self.profile is None:
+            return
+        import time
+
+        self.ctx.finish()
+        now = time.process_time()
+        self.profile[stage] = self.profile.get(stage, 0.0) + now - self._t
+        self._t = now
+
     def render(self, dl: DrawList) -> np.ndarray:
         ctx, s, mgl = self.ctx, self.settings, self._mgl
         self.backend.make_current()
+        if self.profile is not None:
+            import time
+
+            self.ctx.finish()
+            self._t = time.process_time()
         P = self._progs()
         shadows, flat, fog = self.variant
         cam = dl.camera
         vp = cam.view_proj(self.width / self.height)
         draws: dict[str, list[tuple[Any, Any, int]]] = {"opaque": [], "ghost": [], "marker": []}
+        casters: list[tuple[Any, Any, int]] = []
         for i, (kind, lod, inst) in enumerate(dl.groups):
             if len(inst):
                 draws[kind].append(self.upload_instances((kind, lod, i), inst))
-        casters = draws["opaque"] + draws["ghost"]
+                if kind != "marker":
+                    # shadows are soft anyway: casters use the coarsest tessellation
+                    casters.append(self.upload_instances(("caster", SHADOW_LOD, i), inst))
         light_vp, light_centre = self.light_frame(dl.focus, dl.shadow_radius)
+        self._mark("upload")
 
         if shadows:
             self.shadow_fbo.use()
@@ -404,6 +450,7 @@ class Engine:
                     self._mesh_vaos(md.mesh)[1].render(mgl.TRIANGLES)
             ctx.cull_face = "back"
             self.shadow_tex.use(location=0)
+            self._mark("shadow_map")
 
         # Base layer (background, floor, floor shadows, trails): drawn once per pixel at the output
         # size (the floor is analytically anti-aliased), or at 2x for supersampling.
@@ -435,6 +482,7 @@ class Engine:
             self._set(P.floor, "u_half", max(4.0 * dist, 8.0 * self.figure_height))
             self._set(P.floor, "u_floor_y", float(dl.floor_y))
             P.floor_vao.render(mgl.TRIANGLE_STRIP)
+            self._mark("floor")
             if shadows:
                 # Shadows on the floor: multiply the casters' footprint only (few pixels pay for PCF).
                 cast = [inst for kind, _, inst in dl.groups if kind != "marker" and len(inst)]
@@ -446,6 +494,7 @@ class Engine:
                 ctx.blend_func = mgl.DST_COLOR, mgl.ZERO
                 P.floor_shadow_vao.render(mgl.TRIANGLE_STRIP)
                 ctx.enable(mgl.DEPTH_TEST)
+                self._mark("floor_shadow")
         ctx.enable(mgl.BLEND)
         ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
         base.depth_mask = False
@@ -457,6 +506,7 @@ class Engine:
             if n >= 4:
                 self._trail_vao(tr).render(mgl.TRIANGLE_STRIP, vertices=n)
         base.depth_mask = True
+        self._mark("trails")
 
         # Figure layer. With MSAA the figures go into a multisampled layer with a transparent
         # background, limited (scissor) to their screen rectangle, and are composited over the base:
@@ -469,8 +519,9 @@ class Engine:
                 layer = self.fbo
                 layer.use()
                 ctx.viewport = (0, 0, self.rw, self.rh)
+                layer.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)   # a full clear is a memset: cheaper than scissored
                 ctx.scissor = rect
-                layer.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=rect)
+                self._mark("layer_clear")
         if rect is not None or not self.samples:
             ctx.enable(mgl.BLEND)
             # premultiplied-alpha "over" for the alpha channel (the layer is composited later)
@@ -488,38 +539,47 @@ class Engine:
                 self._bind_bones(md)
                 self._mesh_vaos(md.mesh)[0].render(mgl.TRIANGLES)
             if draws["ghost"] or dl.ghost_meshes:
-                # Ghosts: depth pre-pass, then colour only the nearest surface (no inner faces show).
-                layer.color_mask = (False, False, False, False)
-                self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
-                layer.color_mask = (True, True, True, True)
-                ctx.depth_func = "<="
+                # Ghosts: depth pre-pass (blend ZERO, ONE keeps the colour; moderngl's color_mask
+                # does not reach GL here), then colour only the nearest surface (no inner faces).
                 ctx.enable(mgl.BLEND)
+                ctx.blend_func = mgl.ZERO, mgl.ONE
+                self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
+                ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA, mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
+                ctx.depth_func = "<="
                 layer.depth_mask = False
                 self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
                 layer.depth_mask = True
                 ctx.depth_func = "<"
                 ctx.disable(mgl.BLEND)
             ctx.disable(mgl.CULL_FACE)
+            self._mark("figures")
 
         if rect is not None:
+            ctx.scissor = None
             self.out_fbo.use()
             ctx.viewport = (0, 0, self.width, self.height)
             ctx.disable(mgl.DEPTH_TEST)
             ctx.enable(mgl.BLEND)
             ctx.blend_func = mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
             self.ms_tex.use(location=3)
-            self.resolve_vao.render(mgl.TRIANGLE_STRIP)
+            x, y, w, h = rect     # a quad over the rectangle only
+            x0, x1 = 2.0 * x / self.rw - 1.0, 2.0 * (x + w) / self.rw - 1.0
+            y0, y1 = 2.0 * y / self.rh - 1.0, 2.0 * (y + h) / self.rh - 1.0
+            self.rect_vbo.write(np.array([x0, y0, x1, y0, x0, y1, x1, y1], dtype=np.float32).tobytes())
+            self.rect_resolve_vao.render(mgl.TRIANGLE_STRIP)
             ctx.disable(mgl.BLEND)
-            ctx.scissor = None
         elif self.scale > 1:
             self.out_fbo.use()
             ctx.viewport = (0, 0, self.width, self.height)
             ctx.disable(mgl.DEPTH_TEST)
             self.big_tex.use(location=2)
             self.down_vao.render(mgl.TRIANGLE_STRIP)
+        self._mark("resolve")
         self.out_fbo.read_into(self._readbuf, components=3, alignment=1)
         img = np.frombuffer(self._readbuf, dtype=np.uint8).reshape(self.height, self.width, 3)
-        return np.ascontiguousarray(img[::-1])
+        out = np.ascontiguousarray(img[::-1])
+        self._mark("readback")
+        return out
 
     def _screen_rect(self, dl: DrawList, cam: Camera) -> tuple[int, int, int, int] | None:
         """GL scissor rectangle (x, y, w, h; bottom-left origin) around everything in the figure

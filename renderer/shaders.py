@@ -104,8 +104,11 @@ void main() {
     vec3 hemi = mix(vec3(0.20, 0.19, 0.18), vec3(0.42, 0.45, 0.52), 0.5 + 0.5 * n.y);
     float fill = 0.18 * max(dot(n, normalize(vec3(-L.x, 0.3, -L.z))), 0.0);
     vec3 H = normalize(L + V);
-    float spec = 0.16 * pow(max(dot(n, H), 0.0), 48.0) * sh;
-    float rim = 0.10 * pow(1.0 - max(dot(n, V), 0.0), 3.0);
+    float x = max(dot(n, H), 0.0);
+    float x2 = x * x, x4 = x2 * x2, x8 = x4 * x4, x16 = x8 * x8;
+    float spec = 0.16 * x16 * x16 * x16 * sh;     // x^48 by squaring (pow is slow on llvmpipe)
+    float r = 1.0 - max(dot(n, V), 0.0);
+    float rim = 0.10 * r * r * r;
     vec3 col = base * (hemi + fill + vec3(1.0, 0.97, 0.92) * 0.95 * ndl * sh)
              + vec3(spec + rim) + base * v_emissive;
     col = apply_fog(col, v_world);

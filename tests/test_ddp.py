@@ -50,3 +50,23 @@ def test_two_process_ddp_ranks_stay_identical(cache, tmp_path):
     # the checkpoint loads for inference like any other
     model, side = ckpt.load_model(out)
     assert side.step == 6 and side.train_config["batch_size"] == 8
+
+
+def _torchrun(cache: Path, cwd: Path, out: Path, dump: Path, *extra: str, resume: bool = False) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "flowcore.train", "--config", str(REPO / "configs" / "tiny.yaml"), "--debug-dump", str(dump),
+           *(["--resume"] if resume else []), "--", f"data={cache}", f"out={out}", "batch_size=8",
+           "schedule=constant", *extra]
+    res = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_ddp_resume_is_exact(cache, tmp_path):
+    """2 processes: 6 steps straight == 3 steps + --resume to 6 (every rank restores its own RNG)."""
+    _torchrun(cache, tmp_path, tmp_path / "a", tmp_path / "da", "steps=6")
+    _torchrun(cache, tmp_path, tmp_path / "b", tmp_path / "db", "steps=3")
+    _torchrun(cache, tmp_path, tmp_path / "b", tmp_path / "db", "steps=6", resume=True)
+    digests = {json.loads((tmp_path / d / f"rank{r}.json").read_text())["sha256"] for d in ("da", "db") for r in (0, 1)}
+    assert len(digests) == 1

@@ -14,7 +14,8 @@ import pytest
 from PIL import Image
 
 from renderer import report
-from renderer.browser import Chromium, find_chromium
+from renderer.browser import find_chromium
+from renderer.devtools import Chromium
 
 FPS = 30.0
 

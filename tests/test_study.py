@@ -16,7 +16,8 @@ import pytest
 from flowcore import study as S
 from flowcore.errors import InputError
 from flowcore.jobs import parse_job
-from renderer.browser import Chromium, find_chromium
+from renderer.browser import find_chromium
+from renderer.devtools import Chromium
 
 FPS = 30.0
 W, H = 64, 48

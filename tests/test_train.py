@@ -278,11 +278,11 @@ def test_sigterm_saves_a_checkpoint_and_resume_matches(tiny_cache, tmp_path):
 
 def test_loss_decreases_on_real_clips(tiny_cache, tmp_path):
     out = tmp_path / "run"
-    T.train(_cfg(tiny_cache, out, "steps=150", "log_every=10", "checkpoint_every=1000"), progress=False)
+    T.train(_cfg(tiny_cache, out, "steps=100", "log_every=10", "checkpoint_every=1000"), progress=False)
     recs = _records(out)
     first, last = recs[0]["loss"], float(np.mean([r["loss"] for r in recs[-3:]]))
     print(f"tiny config, {recs[-1]['samples_per_s']:.0f} samples/s: loss {first:.3f} (steps 1-10) -> "
-          f"{last:.3f} (steps 121-150), gen {recs[0]['loss_gen']:.3f} -> {recs[-1]['loss_gen']:.3f}, "
+          f"{last:.3f} (steps 71-100), gen {recs[0]['loss_gen']:.3f} -> {recs[-1]['loss_gen']:.3f}, "
           f"ret {recs[0]['loss_ret']:.3f} -> {recs[-1]['loss_ret']:.3f}")
     assert last < 0.8 * first
     assert recs[-1]["loss_gen"] < recs[0]["loss_gen"] and recs[-1]["loss_ret"] < recs[0]["loss_ret"]
@@ -307,7 +307,7 @@ def test_overfit_one_clip_and_sample_it(one_clip_cache, tmp_path):
     from flowcore import flow
 
     out = tmp_path / "overfit"
-    cfg = _cfg(one_clip_cache, out, "window=32", "batch_size=8", "steps=250", "lr=3e-3", "warmup=10",
+    cfg = _cfg(one_clip_cache, out, "window=32", "batch_size=8", "steps=200", "lr=3e-3", "warmup=10",
                "schedule=constant", "p_both=0", "p_text=0", "ema_decay=0.99", "log_every=50",
                "checkpoint_every=1000", "model_overrides.d_hidden=88")
     comp = T.build_components(cfg)

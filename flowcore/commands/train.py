@@ -21,8 +21,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="YAML",
                    help="training config (see configs/tiny.yaml, configs/default.yaml); unknown keys are errors")
     p.add_argument("--resume", action="store_true",
-                   help="continue exactly from OUT/checkpoint (same data order, RNG, optimizer and EMA); without "
-                        "--resume an OUT that already holds a checkpoint is refused")
+                   help="continue exactly from OUT/checkpoint (same data order, RNG, optimizer and EMA), or start "
+                        "at step 0 if OUT has none yet; without --resume an OUT that already holds a checkpoint "
+                        "is refused")
     p.add_argument("--resume-from", default=None, metavar="CKPT",
                    help="continue from this checkpoint directory instead (implies --resume)")
     p.add_argument("--out", default=None, metavar="DIR", help="output directory (overrides the config's `out`)")
