@@ -214,22 +214,29 @@ def mpl_mdm_frames(P, parents, size):
 
 
 def mpl_best_frames(P, parents, size):
-    """matplotlib at its best: artists created once, updated with set_data_3d / set_verts."""
+    """matplotlib at its best: artists created once and updated per frame (set_data_3d, set_verts);
+    same content as flowreel's frame where matplotlib can draw it: checker floor around the
+    character (8 x 8 tiles of 50 cm), root trail, bones coloured per chain, joints (no shadows)."""
     import numpy as np
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     plt, fig, ax = _mpl_figure(size)
     data = P / 100.0
-    lo, hi = data.min(axis=(0, 1)), data.max(axis=(0, 1))
-    ax.view_init(elev=20, azim=-60)
+    ax.view_init(elev=15, azim=-60)
     ax.set_axis_off()
     chains = _chains(parents)
     colors = ["#2f6fd6", "#d6632f", "#1f8f4f", "#8f2f8f", "#b0a020"]
+    n, tile = 8, 0.5
+    ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    tcol = np.where(((ii + jj) % 2 == 0).reshape(-1, 1), [[0.87, 0.88, 0.9, 1.0]], [[0.77, 0.79, 0.82, 1.0]])
+    floor = Poly3DCollection([np.zeros((4, 3))] * (n * n), facecolors=tcol, edgecolors="none")
+    ax.add_collection3d(floor)
+    trail = ax.plot([], [], [], lw=1.5, color="#5b8fe0")[0]
     lines = [ax.plot([], [], [], lw=3.0, color=colors[i % len(colors)], solid_capstyle="round")[0]
              for i in range(len(chains))]
     pts = ax.plot([], [], [], "o", ms=4, color="#333333")[0]
-    plane = Poly3DCollection([np.zeros((4, 3))], facecolor=(0.7, 0.7, 0.72, 0.6))
-    ax.add_collection3d(plane)
+    base = np.stack([ii.ravel(), jj.ravel()], axis=1) * tile - n * tile / 2
+    quad = np.array([[0, 0], [tile, 0], [tile, tile], [0, tile]])
     r = 1.1
     try:
         for k in range(P.shape[0]):
@@ -238,8 +245,10 @@ def mpl_best_frames(P, parents, size):
             ax.set_xlim(c[0] - r, c[0] + r)
             ax.set_ylim(c[2] - r, c[2] + r)
             ax.set_zlim(0, 2 * r)
-            plane.set_verts([[(c[0] - r, c[2] - r, 0), (c[0] + r, c[2] - r, 0), (c[0] + r, c[2] + r, 0),
-                              (c[0] - r, c[2] + r, 0)]])
+            o = np.floor(c[[0, 2]] / (2 * tile)) * 2 * tile   # tiles fixed in the world, around the root
+            xy = base[:, None, :] + quad[None] + o
+            floor.set_verts(np.concatenate([xy, np.zeros(xy.shape[:2] + (1,))], axis=2))
+            trail.set_data_3d(data[:k + 1, 0, 0], data[:k + 1, 0, 2], np.zeros(k + 1))
             for line, ch in zip(lines, chains):
                 line.set_data_3d(p[ch, 0], p[ch, 2], p[ch, 1])
             pts.set_data_3d(p[:, 0], p[:, 2], p[:, 1])

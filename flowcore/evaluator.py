@@ -7,8 +7,8 @@ such model exists for our features and captions, so we train one on the TRAIN sp
 without the VAE/motion-synthesis branch, which the retrieval metrics do not use):
 
 - motion encoder: x_gen features (the SnapMoGen slice of flowcore.features, normalised with the
-  cache's statistics stored IN the evaluator) [B, T, D_gen] -> Linear -> + sinusoidal frame
-  positions -> a learned [CLS] token in front -> pre-norm Transformer encoder over frames (padding
+  cache's statistics stored IN the evaluator) [B, T, D_gen] -> pairs of frames concatenated and
+  projected (Linear; 15 tokens/s at 30 fps, cheap on a CPU) -> + sinusoidal token positions -> a learned [CLS] token in front -> pre-norm Transformer encoder over frames (padding
   masked) -> LayerNorm -> the [CLS] state -> Linear -> L2-normalised embedding [B, d_emb];
 - text head: frozen MiniLM (flowcore.textenc) token states mean-pooled over the real tokens (the
   sentence-transformers recipe of all-MiniLM-L6-v2) [B, 384] -> 2-layer MLP -> L2-normalised [B, d_emb];
@@ -203,11 +203,12 @@ class EvaluatorConfig:
     d_gen: int
     d_text: int = 384
     d_model: int = 128
-    n_layers: int = 4
+    n_layers: int = 3
     n_heads: int = 4
     d_ff: int = 256
     d_emb: int = 128
     dropout: float = 0.1
+    patch: int = 2  # frames per token (2 at 30 fps = 15 tokens/s; halves the sequence, quarters attention)
     max_frames: int = 512  # longest sequence the positional table covers
     temperature_init: float = 0.07
 
@@ -223,14 +224,16 @@ def _sinusoid(n: int, d: int) -> torch.Tensor:
 
 
 class MotionEncoder(nn.Module):
-    """x_gen (normalised) [B, T, d_gen] + mask [B, T] (True = frame) -> unit embedding [B, d_emb]."""
+    """x_gen (normalised) [B, T, d_gen] + mask [B, T] (True = frame) -> unit embedding [B, d_emb].
+    Frames are grouped into tokens of `patch` consecutive frames (concatenated, then projected)."""
 
     def __init__(self, cfg: EvaluatorConfig):
         super().__init__()
         self.cfg = cfg
-        self.inp = nn.Linear(cfg.d_gen, cfg.d_model)
+        self.inp = nn.Linear(cfg.patch * cfg.d_gen, cfg.d_model)
         self.cls = nn.Parameter(torch.zeros(1, 1, cfg.d_model))
-        self.register_buffer("pe", _sinusoid(cfg.max_frames + 1, cfg.d_model), persistent=False)
+        n_tok = -(-cfg.max_frames // cfg.patch)
+        self.register_buffer("pe", _sinusoid(n_tok + 1, cfg.d_model), persistent=False)
         layer = nn.TransformerEncoderLayer(cfg.d_model, cfg.n_heads, cfg.d_ff, cfg.dropout, activation="gelu",
                                            batch_first=True, norm_first=True)
         self.encoder = nn.TransformerEncoder(layer, cfg.n_layers, enable_nested_tensor=False)
@@ -242,9 +245,16 @@ class MotionEncoder(nn.Module):
         B, T, _ = x.shape
         if T > self.cfg.max_frames:
             raise ValueError(f"{T} frames exceed the evaluator's max_frames={self.cfg.max_frames}")
-        h = self.inp(x) + self.pe[1:T + 1]
-        h = torch.cat([self.cls.expand(B, -1, -1) + self.pe[:1], h], dim=1)  # [B, 1+T, d]
-        pad = torch.cat([torch.zeros(B, 1, dtype=torch.bool, device=x.device), ~mask.bool()], dim=1)
+        p = self.cfg.patch
+        n = -(-T // p)
+        if n * p != T:  # pad to whole patches (padding frames are masked)
+            x = torch.cat([x, x.new_zeros(B, n * p - T, x.shape[2])], dim=1)
+            mask = torch.cat([mask.bool(), mask.new_zeros(B, n * p - T, dtype=torch.bool)], dim=1)
+        x = x * mask[..., None].to(x.dtype)  # padding frames are zero whatever the caller put there
+        tok_mask = mask.bool().reshape(B, n, p).any(-1)  # [B, n]
+        h = self.inp(x.reshape(B, n, p * x.shape[2])) + self.pe[1:n + 1]
+        h = torch.cat([self.cls.expand(B, -1, -1) + self.pe[:1], h], dim=1)  # [B, 1+n, d]
+        pad = torch.cat([torch.zeros(B, 1, dtype=torch.bool, device=x.device), ~tok_mask], dim=1)
         h = self.encoder(h, src_key_padding_mask=pad)
         return nn.functional.normalize(self.out(self.norm(h[:, 0])), dim=-1)
 
@@ -456,8 +466,8 @@ def split_retrieval(ev: Evaluator, view: CacheView, split: str, max_frames: int 
 class EvaluatorTraining:
     """Training settings (defaults: ~10 minutes on 2 CPU cores for the full cache)."""
 
-    steps: int = 2000
-    batch_size: int = 128
+    steps: int = 1500
+    batch_size: int = 64
     lr: float = 5e-4
     min_lr_ratio: float = 0.1
     weight_decay: float = 1e-2
@@ -537,11 +547,11 @@ def train_evaluator(data: str | Path, out: str | Path | None = None, training: E
         if t.grad_clip > 0:
             nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
         opt.step()
-        run_loss += float(loss)
+        run_loss += float(loss.detach())
         if (step + 1) % t.log_every == 0 or step + 1 == t.steps:
             k = (step % t.log_every) + 1
             rec = {"step": step + 1, "loss": round(run_loss / k, 5), "lr": _lr(step, t),
-                   "temperature": round(float(1.0 / model.logit_scale.clamp(max=math.log(100.0)).exp()), 5),
+                   "temperature": round(float(1.0 / model.logit_scale.detach().clamp(max=math.log(100.0)).exp()), 5),
                    "wall_s": round(time.time() - t0, 1)}
             run_loss = 0.0
             history.append(rec)

@@ -263,7 +263,7 @@ def validate_sampling_args(solver: str, steps: int) -> None:
         raise InputError(f"steps must be >= 1, got {steps}")
 
 
-def sample(model: torch.nn.Module, cond: Condition, n_frames: int, frame_mask: torch.Tensor | None = None,
+def sample(model: torch.nn.Module, cond: Condition, n_frames: int, *, frame_mask: torch.Tensor | None = None,
            solver: str = "rk4", steps: int = 100, w_text: float = 2.0, w_skel: float = 1.0, seed: int = 0,
            generator: torch.Generator | None = None, progress: Callable[[int, int], None] | None = None,
            last_step: str = "x1", window_overlap: int | None = None, x0: torch.Tensor | None = None,
@@ -296,6 +296,8 @@ def sample(model: torch.nn.Module, cond: Condition, n_frames: int, frame_mask: t
         frame_mask = frame_mask.to(device=device, dtype=torch.bool)
         if frame_mask.shape != (B, n_frames):
             raise ValueError(f"frame_mask must be [{B}, {n_frames}], got {tuple(frame_mask.shape)}")
+    if x0 is not None and tuple(x0.shape) != (B, n_frames, D):
+        raise ValueError(f"x0 must be [{B}, {n_frames}, {D}], got {tuple(x0.shape)}")
     x = (noise((B, n_frames, D), seed, generator) if x0 is None else x0.float().clone()).to(device)
     h = 1.0 / steps
 

@@ -83,7 +83,7 @@ def flowedit(model: torch.nn.Module, x_src: torch.Tensor, cond_src: Condition, c
                 queries = []
                 for k in range(n_avg):
                     xs = (1 - t) * eps[k] + t * x  # [B, T, D] noised source
-                    xt = y + xs - x  # [B, T, D] target state on the shared noise
+                    xt = xs + (y - x)  # [B, T, D] target state on the shared noise (y - x: the edit so far)
                     queries += [GuidedQuery(xt, tau, ct, wt_text, wt_skel, fm),
                                 GuidedQuery(xs, tau, cs, ws_text, ws_skel, fm)]
                 out = guided_x1_many(model, queries, window_overlap=window_overlap)  # one forward
@@ -99,7 +99,7 @@ def flowedit(model: torch.nn.Module, x_src: torch.Tensor, cond_src: Condition, c
             else:
                 if z is None:  # enter the target-only tail (FlowEdit's n_min phase)
                     xs = (1 - t) * noise((B, T, D), 0, gen).to(device) + t * x
-                    z = y + xs - x
+                    z = xs + (y - x)
                 x1 = guided_x1_many(model, [GuidedQuery(z, tau, ct, wt_text, wt_skel, fm)],
                                     window_overlap=window_overlap)[0]
                 z = z + h * velocity(x1, z, tau)

@@ -478,7 +478,7 @@ PRESETS: dict[str, ModelConfig] = {
     # 2 cores (6 x 176: 42 ms, 6 x 264: 61 ms), i.e. ~8 s for RK4 x 50 steps.
     "default": ModelConfig(n_layers=4, n_heads=6, d_hidden=264, n_joints=22, d_feature=_J22[0],
                            d_text=384, d_skel=_J22[1], dropout=0.1, max_frames=320, n_joint_heads=2),
-    # Tests: a few thousand parameters per block.
-    "tiny": ModelConfig(n_layers=2, n_heads=2, d_hidden=44, n_joints=22, d_feature=_J22[0],
+    # Tests: D_h = 88 (d = 4; a per-joint LayerNorm over d = 2 would keep little but signs).
+    "tiny": ModelConfig(n_layers=2, n_heads=2, d_hidden=88, n_joints=22, d_feature=_J22[0],
                         d_text=384, d_skel=_J22[1], dropout=0.0, max_frames=64, n_joint_heads=1),
 }

@@ -161,8 +161,8 @@ class T5Encoder(HFEncoder):
 
 
 def get_text_encoder(encoder_id: str, max_tokens: int = 128) -> TextEncoder:
-    """Rebuild an encoder from its id: "minilm-l6-v2" or "t5:/path/to/local/t5"."""
-    if encoder_id == MINILM_ID:
+    """Rebuild an encoder from its id: "minilm-l6-v2" (alias "minilm") or "t5:/path/to/local/t5"."""
+    if encoder_id in (MINILM_ID, "minilm"):
         return MiniLMEncoder(max_tokens=max_tokens)
     if encoder_id.startswith("t5:"):
         return T5Encoder(encoder_id[3:], max_tokens=max_tokens)

@@ -154,9 +154,11 @@ class Engine:
 
         if self.samples:
             # Resolved by a shader pass (texelFetch of every sample): ~2x cheaper than a blit on llvmpipe.
-            self.ms_tex = ctx.texture((rw, rh), 4, samples=self.samples)
-            self.fbo = ctx.framebuffer(color_attachments=[self.ms_tex],
-                                       depth_attachment=ctx.depth_renderbuffer((rw, rh), samples=self.samples))
+            # The multisampled figure layer covers only the figures' screen rectangle (grown on
+            # demand, see _layer): clearing and resolving then scale with the figures, not the frame.
+            self.ms_tex = None
+            self._layer_size = (0, 0)
+            self.fbo = None
             self.p_resolve = ctx.program(vertex_shader=shaders.DOWNSAMPLE_VS,
                                          fragment_shader=shaders.RESOLVE_FS.replace("NSAMPLES", str(self.samples)))
             self.p_resolve["u_src"].value = 3
@@ -172,7 +174,7 @@ class Engine:
             self.fbo = None
         self.out_fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((width, height), 4)],
                                        depth_attachment=ctx.depth_renderbuffer((width, height)))
-        if self.fbo is None:
+        if self.fbo is None and not self.samples:
             self.fbo = self.out_fbo
 
         self.shadow_size = shadow_map_size
@@ -188,6 +190,22 @@ class Engine:
         self._config: tuple | None = None
         self.profile: dict[str, float] | None = None   # set to {} to accumulate CPU seconds per stage
         self._t = 0.0
+
+    def _layer(self, w: int, h: int) -> Any:
+        """The multisampled figure-layer framebuffer, at least w x h (grown in 64 px steps)."""
+        lw, lh = self._layer_size
+        if w > lw or h > lh:
+            lw = min(self.rw, max(lw, -(-w // 64) * 64))
+            lh = min(self.rh, max(lh, -(-h // 64) * 64))
+            if self.fbo is not None:
+                self.fbo.release()
+                self.ms_tex.release()
+                self._layer_depth.release()
+            self.ms_tex = self.ctx.texture((lw, lh), 4, samples=self.samples)
+            self._layer_depth = self.ctx.depth_renderbuffer((lw, lh), samples=self.samples)
+            self.fbo = self.ctx.framebuffer(color_attachments=[self.ms_tex], depth_attachment=self._layer_depth)
+            self._layer_size = (lw, lh)
+        return self.fbo
 
     @staticmethod
     def key(backend: GLBackend, settings: RenderSettings, width: int, height: int) -> tuple:
@@ -479,7 +497,7 @@ class Engine:
         ctx.disable(mgl.CULL_FACE | mgl.BLEND)
         if s.floor:
             self._set(P.floor, "u_center", focus_xz)
-            self._set(P.floor, "u_half", max(4.0 * dist, 8.0 * self.figure_height))
+            self._set(P.floor, "u_half", 3.7 * dist)   # just past the fade into the background
             self._set(P.floor, "u_floor_y", float(dl.floor_y))
             P.floor_vao.render(mgl.TRIANGLE_STRIP)
             self._mark("floor")
@@ -516,11 +534,20 @@ class Engine:
         if self.samples:
             rect = self._screen_rect(dl, cam)
             if rect is not None:
-                layer = self.fbo
+                x, y, w, h = rect
+                layer = self._layer(w, h)
                 layer.use()
-                ctx.viewport = (0, 0, self.rw, self.rh)
-                layer.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)   # a full clear is a memset: cheaper than scissored
-                ctx.scissor = rect
+                layer.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+                ctx.viewport = (0, 0, w, h)
+                # crop the projection to the rectangle: NDC of the rectangle -> the layer's [-1, 1]
+                x0, x1 = 2.0 * x / self.rw - 1.0, 2.0 * (x + w) / self.rw - 1.0
+                y0, y1 = 2.0 * y / self.rh - 1.0, 2.0 * (y + h) / self.rh - 1.0
+                crop = np.eye(4)
+                crop[0, 0], crop[0, 3] = 2.0 / (x1 - x0), -(x1 + x0) / (x1 - x0)
+                crop[1, 1], crop[1, 3] = 2.0 / (y1 - y0), -(y1 + y0) / (y1 - y0)
+                cvp = _m(crop @ vp)
+                for prog in (P.lit, P.skin):
+                    self._set(prog, "u_view_proj", cvp)
                 self._mark("layer_clear")
         if rect is not None or not self.samples:
             ctx.enable(mgl.BLEND)
@@ -555,18 +582,15 @@ class Engine:
             self._mark("figures")
 
         if rect is not None:
-            ctx.scissor = None
             self.out_fbo.use()
             ctx.viewport = (0, 0, self.width, self.height)
             ctx.disable(mgl.DEPTH_TEST)
             ctx.enable(mgl.BLEND)
             ctx.blend_func = mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
             self.ms_tex.use(location=3)
-            x, y, w, h = rect     # a quad over the rectangle only
-            x0, x1 = 2.0 * x / self.rw - 1.0, 2.0 * (x + w) / self.rw - 1.0
-            y0, y1 = 2.0 * y / self.rh - 1.0, 2.0 * (y + h) / self.rh - 1.0
+            self.p_resolve["u_offset"].value = (int(rect[0]), int(rect[1]))
             self.rect_vbo.write(np.array([x0, y0, x1, y0, x0, y1, x1, y1], dtype=np.float32).tobytes())
-            self.rect_resolve_vao.render(mgl.TRIANGLE_STRIP)
+            self.rect_resolve_vao.render(mgl.TRIANGLE_STRIP)   # a quad over the rectangle only
             ctx.disable(mgl.BLEND)
         elif self.scale > 1:
             self.out_fbo.use()

@@ -105,7 +105,8 @@ class FrameStream:
             self._px_per_cm = self.height / cam0.ortho_height
         else:
             d = float(np.linalg.norm(np.asarray(cam0.eye) - np.asarray(cam0.target)))
-            self._px_per_cm = self.height / (2.0 * 0.7 * d * np.tan(np.radians(cam0.fov_deg) / 2.0))
+            # 0.8: parts of the figure come closer to the camera than its target
+            self._px_per_cm = self.height / (2.0 * 0.8 * d * np.tan(np.radians(cam0.fov_deg) / 2.0))
         self._lods = [self._lod_for(self._max_radius(pc, lay)) for pc, lay in zip(prep.characters, self._layouts)]
         self._marker_lod = min(16, self._lod_for(1.7 * max(pc.joint_radius for pc in prep.characters)))
 
@@ -125,9 +126,9 @@ class FrameStream:
         return float(max(pc.joint_radius, pc.bone_radius))  # type: ignore[attr-defined]
 
     def _lod_for(self, radius_cm: float) -> int:
-        """Capsule tessellation for a radius: ~3 px per segment on screen, 8..32 segments."""
+        """Capsule tessellation for a radius: ~4 px per segment on screen, 8..32 segments."""
         r_px = radius_cm * self._px_per_cm
-        want = 2.0 * np.pi * r_px / 3.0
+        want = 2.0 * np.pi * r_px / 4.0
         for seg in LODS:
             if seg >= want:
                 return seg

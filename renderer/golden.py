@@ -1,7 +1,7 @@
 """Golden-image checks for headless CI: render reference frames, compare with stored PNGs by SSIM
 and PSNR, write a per-image report (JSON + text) and diff images for failures.
 
-Reference frames use `REFERENCE_SETTINGS` (fixed camera, no text that could change with fonts)
+Reference frames use `REFERENCE_SETTINGS` (follow camera, no text that could change with fonts)
 unless the caller passes others. On the same machine and driver (Mesa llvmpipe here) renders are
 bit-identical run to run; the thresholds leave room for other drivers or CPUs (llvmpipe's
 rasterisation does not depend on the thread count, but a GPU rounds differently).
@@ -25,29 +25,51 @@ from renderer.frames import FrameStream
 from renderer.scene import Scene
 from renderer.settings import RenderSettings
 
-REFERENCE_SETTINGS = RenderSettings(width=256, height=256, camera="fixed", azimuth_deg=30.0, elevation_deg=15.0,
+REFERENCE_SETTINGS = RenderSettings(width=256, height=256, camera="follow", azimuth_deg=30.0, elevation_deg=15.0,
                                     show_frame_counter=False, show_labels=False, caption=None, aa="msaa",
                                     shadows=True)
 SSIM_MIN = 0.985
+TILE_SSIM_MIN = 0.90
 PSNR_MIN = 32.0
+CHANGED_PX_MAX = 8
+
+
+TILE = 32
 
 
 def compare_images(actual: np.ndarray, golden: np.ndarray) -> dict:
-    """SSIM (luminance+colour, skimage), PSNR (dB; None when identical), max/mean absolute error."""
+    """SSIM over the image and its worst 32x32 tile (skimage, colour), PSNR (dB; None when
+    identical), max/mean absolute error. The tile minimum catches local changes (a moved hand)
+    that a whole-image mean averages away."""
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
     if actual.shape != golden.shape:
-        return {"ssim": 0.0, "psnr": 0.0, "max_abs": 255, "mean_abs": 255.0,
+        return {"ssim": 0.0, "tile_ssim": 0.0, "psnr": 0.0, "changed_px": -1, "max_abs": 255, "mean_abs": 255.0,
                 "error": f"size {actual.shape[1]}x{actual.shape[0]} != golden {golden.shape[1]}x{golden.shape[0]}"}
     a = actual.astype(np.float64)
     g = golden.astype(np.float64)
     diff = np.abs(a - g)
     if diff.max() == 0:
-        return {"ssim": 1.0, "psnr": None, "max_abs": 0, "mean_abs": 0.0}
-    ssim = float(structural_similarity(actual, golden, channel_axis=2, data_range=255))
+        return {"ssim": 1.0, "tile_ssim": 1.0, "psnr": None, "changed_px": 0, "max_abs": 0, "mean_abs": 0.0}
+    ssim, smap = structural_similarity(actual, golden, channel_axis=2, data_range=255, full=True)
+    smap = smap.mean(axis=2)
+    H, W = smap.shape
+    th, tw = max(1, H // TILE), max(1, W // TILE)
+    tiles = smap[: th * TILE, : tw * TILE].reshape(th, TILE, tw, TILE).mean(axis=(1, 3)) if H >= TILE and W >= TILE \
+        else np.array([[smap.mean()]])
     psnr = float(peak_signal_noise_ratio(golden, actual, data_range=255))
-    return {"ssim": ssim, "psnr": psnr if math.isfinite(psnr) else None, "max_abs": int(diff.max()),
-            "mean_abs": float(diff.mean())}
+    return {"ssim": float(ssim), "tile_ssim": float(tiles.min()), "psnr": psnr if math.isfinite(psnr) else None,
+            "changed_px": changed_pixels(diff), "max_abs": int(diff.max()), "mean_abs": float(diff.mean())}
+
+
+def changed_pixels(diff: np.ndarray, level: float = 40.0) -> int:
+    """Pixels that differ by more than `level` (of 255) inside blobs at least 3x3 px: a moved or
+    missing limb survives the 3x3 erosion, one-pixel anti-aliasing differences along edges
+    (another GPU or driver) do not."""
+    from scipy.ndimage import binary_erosion
+
+    strong = diff.max(axis=2) > level
+    return int(binary_erosion(strong, structure=np.ones((3, 3), bool)).sum())
 
 
 def diff_image(actual: np.ndarray, golden: np.ndarray) -> np.ndarray:
@@ -95,6 +117,8 @@ class GoldenReport:
     psnr_min: float
     seconds: float
     gl: dict
+    tile_ssim_min: float = TILE_SSIM_MIN
+    changed_px_max: int = CHANGED_PX_MAX
     json_path: Path | None = None
     text_path: Path | None = None
 
@@ -103,22 +127,25 @@ class GoldenReport:
         return all(r.status in ("pass", "updated") for r in self.results)
 
     def to_dict(self) -> dict:
-        return {"ok": self.ok, "ssim_min": self.ssim_min, "psnr_min": self.psnr_min, "seconds": round(self.seconds, 3),
+        return {"ok": self.ok, "ssim_min": self.ssim_min, "tile_ssim_min": self.tile_ssim_min,
+                "changed_px_max": self.changed_px_max,
+                "psnr_min": self.psnr_min, "seconds": round(self.seconds, 3),
                 "gl": self.gl, "images": [r.to_dict() for r in self.results]}
 
     def text(self) -> str:
         lines = [f"check-render: {'PASS' if self.ok else 'FAIL'} ({sum(r.status == 'pass' for r in self.results)}"
-                 f"/{len(self.results)} images pass; thresholds SSIM >= {self.ssim_min}, PSNR >= {self.psnr_min} dB;"
+                 f"/{len(self.results)} images pass; thresholds SSIM >= {self.ssim_min}, worst 32px tile SSIM >= "
+                 f"{self.tile_ssim_min}, PSNR >= {self.psnr_min} dB, changed px <= {self.changed_px_max};"
                  f" {self.gl.get('platform')} {self.gl.get('renderer')})"]
         for r in self.results:
             m = r.metrics
             psnr = "inf" if m.get("psnr") is None and m.get("ssim") == 1.0 else (
                 f"{m['psnr']:.1f}" if m.get("psnr") is not None else "-")
-            ssim = f"{m['ssim']:.4f}" if "ssim" in m else "-"
+            ssim = f"{m['ssim']:.4f} (tile {m['tile_ssim']:.3f})" if "ssim" in m else "-"
             extra = f"  diff: {r.diff}" if r.diff else ""
             err = f"  ({m['error']})" if m.get("error") else ""
             lines.append(f"  {r.status.upper():8s} {r.name} frame {r.frame}: SSIM {ssim}  PSNR {psnr} dB"
-                         f"  max|d| {m.get('max_abs', '-')}{err}{extra}")
+                         f"  changed px {m.get('changed_px', '-')}  max|d| {m.get('max_abs', '-')}{err}{extra}")
         return "\n".join(lines) + "\n"
 
 
@@ -135,7 +162,8 @@ def golden_name(name: str, frame: int) -> str:
 
 def check_scenes(cases: Sequence[GoldenCase], golden_dir: str | Path, report_dir: str | Path | None = None,
                  settings: RenderSettings | None = None, update: bool = False, ssim_min: float = SSIM_MIN,
-                 psnr_min: float = PSNR_MIN) -> GoldenReport:
+                 psnr_min: float = PSNR_MIN, tile_ssim_min: float = TILE_SSIM_MIN,
+                 changed_px_max: int = CHANGED_PX_MAX) -> GoldenReport:
     """Render each case's frames and compare with `golden_dir/{name}_f{frame:04d}.png`.
 
     update=True (re)writes the goldens instead of comparing. Failures write `{name}_f..._actual.png`
@@ -174,14 +202,16 @@ def check_scenes(cases: Sequence[GoldenCase], golden_dir: str | Path, report_dir
                     continue
                 golden = np.asarray(Image.open(gpath).convert("RGB"))
                 m = compare_images(img, golden)
-                ok = "error" not in m and m["ssim"] >= ssim_min and (m["psnr"] is None or m["psnr"] >= psnr_min)
+                ok = ("error" not in m and m["ssim"] >= ssim_min and m["tile_ssim"] >= tile_ssim_min
+                      and (m["psnr"] is None or m["psnr"] >= psnr_min) and m["changed_px"] <= changed_px_max)
                 r = ImageResult(case.name, k, str(gpath), "pass" if ok else "fail", m)
                 if not ok:
                     report.mkdir(parents=True, exist_ok=True)
                     r.actual = str(save_png(report / gpath.name.replace(".png", "_actual.png"), img))
                     r.diff = str(save_png(report / gpath.name.replace(".png", "_diff.png"), diff_image(img, golden)))
                 results.append(r)
-    rep = GoldenReport(results=results, ssim_min=ssim_min, psnr_min=psnr_min, seconds=time.perf_counter() - t0, gl=gl)
+    rep = GoldenReport(results=results, ssim_min=ssim_min, psnr_min=psnr_min, seconds=time.perf_counter() - t0, gl=gl,
+                       tile_ssim_min=tile_ssim_min, changed_px_max=changed_px_max)
     report.mkdir(parents=True, exist_ok=True)
     rep.json_path = _write_text(report / "check-render.json", json.dumps(rep.to_dict(), indent=1))
     rep.text_path = _write_text(report / "check-render.txt", rep.text())

@@ -47,7 +47,7 @@ class RenderSettings:
     orbit_period_s: float = 10.0           # one full turn of the orbit camera
     # lighting and scene
     shadows: bool = True
-    shadow_map_size: int = 1024
+    shadow_map_size: int | None = None     # texels; None = 512 up to 720 px frames, else 1024
     shadow_strength: float = 0.55          # 0 = no darkening, 1 = black shadows
     light_azimuth_deg: float = 40.0
     light_elevation_deg: float = 60.0
@@ -122,7 +122,10 @@ class RenderSettings:
             a, b = self.frame_range
             if a < 0 or b <= a:
                 raise RenderInputError(f"frame_range={self.frame_range}: expected 0 <= start < stop")
-        if self.shadow_map_size not in (256, 512, 1024, 2048, 4096):
+        sm = self.shadow_map_size
+        if sm is None:
+            sm = 512 if max(w, h) <= 720 else 1024
+        if sm not in (256, 512, 1024, 2048, 4096):
             raise RenderInputError("shadow_map_size must be one of 256, 512, 1024, 2048, 4096")
         if self.msaa_samples not in (2, 4, 8, 16):
             raise RenderInputError("msaa_samples must be 2, 4, 8 or 16")
@@ -132,7 +135,7 @@ class RenderSettings:
             _check_rgb(name, getattr(self, name))
         for c in self.floor_colors:
             _check_rgb("floor_colors", c)
-        out = self.replace(width=w, height=h)
+        out = self.replace(width=w, height=h, shadow_map_size=sm)
         return out, notes
 
 

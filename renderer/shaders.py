@@ -305,11 +305,12 @@ void main() {
 RESOLVE_FS = """
 #version 330
 uniform sampler2DMS u_src;   // figure layer: colour with alpha, transparent background
+uniform ivec2 u_offset;      // where the layer's texel (0, 0) sits in the frame
 out vec4 f_color;
 void main() {
     // the layer holds premultiplied colour (opaque writes have alpha 1, blended writes use a
     // premultiplied "over"); average the samples and composite with blend (ONE, ONE_MINUS_SRC_ALPHA)
-    ivec2 c = ivec2(gl_FragCoord.xy);
+    ivec2 c = ivec2(gl_FragCoord.xy) - u_offset;
     vec4 acc = vec4(0.0);
     for (int i = 0; i < NSAMPLES; i++) acc += texelFetch(u_src, c, i);
     f_color = acc / float(NSAMPLES);

@@ -190,12 +190,13 @@ def test_paper_config_parameter_count_and_forward(capsys):
     """Paper: 12 layers, 12 heads, D_h = 432, J = 24 -> ~58M parameters; removing joint attention
     costs only ~0.4M. Printed for the record (pytest -s shows it)."""
     counts = {}
-    for adaln in ADALN_MODES:
-        cfg = make_config("paper", adaln=adaln)
-        m = FlowTransformer(cfg)
-        n_off = FlowTransformer(dataclasses.replace(cfg, joint_attention=False)).num_params()
-        counts[adaln] = (m.num_params(), m.num_params() - n_off)
-    t5 = FlowTransformer(make_config("paper", d_text=1024)).num_params()
+    with torch.device("meta"):  # count without allocating or initialising
+        for adaln in ADALN_MODES:
+            cfg = make_config("paper", adaln=adaln)
+            n = FlowTransformer(cfg).num_params()
+            n_off = FlowTransformer(dataclasses.replace(cfg, joint_attention=False)).num_params()
+            counts[adaln] = (n, n - n_off)
+        t5 = FlowTransformer(make_config("paper", d_text=1024)).num_params()
     with capsys.disabled():
         print("\npaper config (12 x 432, J = 24) parameters; paper reports ~58M, joint attention ~0.4M")
         for k, (n, dj) in counts.items():

@@ -238,7 +238,6 @@ def _progress(total: int, desc: str, quiet: bool) -> Any:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from flowcore.commands.common import write_json_atomic
     from flowcore.errors import InputError
     from renderer import Scene, render_filmstrip, render_grid, render_poster, render_thumbnail, render_video
     from renderer.api import render_frames
@@ -375,8 +374,19 @@ def _run(args: argparse.Namespace) -> int:
                 "settings": _settings_dict(settings), "notes": notes, "gl": get_backend(settings.platform).describe(),
                 "seconds": round(time.perf_counter() - t_start, 3)}
     mpath = out.with_suffix(".json") if single_file else out_dir / "render.json"
-    write_json_atomic(mpath, manifest)
+    write_manifest(mpath, manifest)
     return 0
+
+
+def write_manifest(path: Path, obj: Any) -> Path:
+    """Atomic JSON write with normal file permissions."""
+    import json
+
+    from renderer.encode import finalize, tmp_beside
+
+    tmp = tmp_beside(path, ".json")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    return finalize(tmp, path)
 
 
 def _settings_dict(s: Any) -> dict:

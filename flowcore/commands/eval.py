@@ -1,0 +1,242 @@
+"""`flowreel eval`: the paper's evaluations, reproducible from a data cache (issue 6).
+
+    flowreel eval train-evaluator --data cache/data_v1 --out runs/evaluator [--steps 1500]
+    flowreel eval generation --checkpoint CK [--ablation CK2] --evaluator runs/evaluator --data cache/data_v1 \\
+                             --out runs/eval [--limit N] [--repeats 20] [--solver euler --steps 30]
+    flowreel eval retarget   --checkpoint CK --data cache/data_v1 --out runs/eval [--limit 48 --val-limit 24]
+    flowreel eval edit       --checkpoint CK --evaluator runs/evaluator --data cache/data_v1 --out runs/eval [--limit 32]
+
+Each writes <out>/<name>.json (every number and setting) and <out>/<name>.md (the table); `edit`
+also writes <out>/edit_tradeoff.png. Without --checkpoint the shipped default model is used.
+Protocols are documented in flowcore/evaluate.py and flowcore/evaluator.py; docs/RESULTS.md lists
+the commands behind the published tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+HELP = "evaluation: train the retrieval evaluator; generation, retargeting and editing metrics"
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a comma list of numbers, got {text!r}") from None
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def _common(p: argparse.ArgumentParser, out_default: str = "runs/eval") -> None:
+    p.add_argument("--data", required=True, metavar="DIR", help="data cache (flowreel data build)")
+    p.add_argument("--out", default=out_default, metavar="DIR", help=f"output folder (default {out_default})")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("eval", help=HELP, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="eval_command", metavar="SUBCOMMAND")
+
+    t = sub.add_parser("train-evaluator", help="train the TMR-style text-motion retrieval evaluator on the train split",
+                       description="Contrastive (InfoNCE) text-motion model over x_gen features and frozen MiniLM "
+                       "sentence embeddings; writes evaluator.safetensors + evaluator.json (+ evaluator.md). "
+                       "Defaults take ~10 minutes on 2 CPU cores for the full cache.")
+    _common(t, "runs/evaluator")
+    t.add_argument("--steps", type=int, default=1500, help="optimizer steps (default 1500)")
+    t.add_argument("--batch-size", type=int, default=64, help="contrastive batch (default 64)")
+    t.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (default 5e-4, cosine)")
+    t.add_argument("--window", type=int, default=None, help="training crop in frames (default: the cache's window)")
+    t.add_argument("--sources", type=_csv, default=None, help="comma list of sources to train on (default all)")
+    t.add_argument("--d-model", type=int, default=None, help="encoder width (default 128)")
+    t.add_argument("--layers", type=int, default=None, help="encoder layers (default 3)")
+    t.set_defaults(func=run_train_evaluator)
+
+    g = sub.add_parser("generation", help="paper Table gen: R-Precision, FID, diversity, multimodality, CLIP-score",
+                       description="Generate the prompts of the held-out clips and score them with the evaluator. "
+                       "Default sampling (euler x 30, batches of 16) takes ~10 minutes for the default model and "
+                       "the full test split on 2 cores; --limit N keeps a run short.")
+    _common(g)
+    g.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
+    g.add_argument("--label", default="ours", help="row label of --checkpoint (default 'ours')")
+    g.add_argument("--ablation", default=None, help="a second checkpoint, e.g. the no-joint-attention ablation")
+    g.add_argument("--ablation-label", default="ours without joint attention", help="row label of --ablation")
+    g.add_argument("--evaluator", required=True, help="evaluator directory (flowreel eval train-evaluator)")
+    g.add_argument("--split", default="test", help="split to evaluate on (default test)")
+    g.add_argument("--sources", type=_csv, default=None, help="comma list of sources (default all)")
+    g.add_argument("--limit", type=int, default=None, help="at most N clips (deterministic subset)")
+    g.add_argument("--repeats", type=int, default=20, help="metric draws for the 95%% CIs (default 20)")
+    g.add_argument("--gen-repeats", type=int, default=1, help="independent generation runs (default 1)")
+    g.add_argument("--solver", default="euler", choices=("euler", "heun", "rk4"), help="ODE solver (default euler)")
+    g.add_argument("--steps", type=int, default=30, help="solver steps (default 30; paper: rk4 x 100)")
+    g.add_argument("--w-text", type=float, default=2.0, help="text guidance (default 2.0, paper)")
+    g.add_argument("--w-skel", type=float, default=1.0, help="skeleton guidance (default 1.0, paper)")
+    g.add_argument("--batch", type=int, default=16, help="clips per sampling batch (default 16)")
+    g.add_argument("--mm-prompts", type=int, default=16, help="prompts for multimodality (default 16)")
+    g.add_argument("--mm-samples", type=int, default=4, help="generations per multimodality prompt (default 4)")
+    g.add_argument("--frames", type=int, default=None, help="feature frames per clip (default: the model window)")
+    g.add_argument("--embed-from", default="fk", choices=("fk", "gen"),
+                   help="embed motions as rendered (fk: FK decode re-encoded, default) or the raw x_gen output")
+    g.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour retrieval baseline")
+    g.set_defaults(func=run_generation)
+
+    r = sub.add_parser("retarget", help="paper Table retargeting on Mixamo pairs + unseen skeleton presets",
+                       description="Copy, Copy + foot IK, ours (direct decode, FK, + post-processing); start-step "
+                       "sweep with the setting chosen on the validation pairs. ~10 minutes with the defaults for the "
+                       "default model on 2 cores.")
+    _common(r)
+    r.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
+    r.add_argument("--split", default="test", help="target split (default test)")
+    r.add_argument("--val-split", default="val", help="split whose pairs choose tau_min (default val)")
+    r.add_argument("--limit", type=int, default=48, help="test pairs (default 48; 0 = all)")
+    r.add_argument("--val-limit", type=int, default=24, help="validation pairs (default 24; 0 = all)")
+    r.add_argument("--taus", type=_floats, default=(0.05, 0.1, 0.2, 0.3, 0.4),
+                   help="start steps tau_min = k/100 to sweep (default 0.05,0.1,0.2,0.3,0.4)")
+    r.add_argument("--steps", type=int, default=50, help="Euler steps of the full [0,1] grid (default 50; paper 100)")
+    r.add_argument("--w-skel", type=float, default=0.8, help="skeleton guidance, both sides (default 0.8, paper)")
+    r.add_argument("--batch", type=int, default=8, help="pairs per batch (default 8)")
+    r.add_argument("--presets", type=_csv, default=("tall", "short", "short_legs", "long_legs", "long_arms",
+                                                    "short_arms", "child", "wide"),
+                   help="unseen skeleton presets (comma list; empty string = none)")
+    r.add_argument("--preset-sources", type=int, default=6, help="source clips for the preset targets (default 6)")
+    r.add_argument("--frames", type=int, default=None, help="feature frames per pair (default: the model window)")
+    r.set_defaults(func=run_retarget)
+
+    e = sub.add_parser("edit", help="editing proxies: edit accuracy vs source preservation, with baselines",
+                       description="Style and hand edits of Bandai clips: FlowEdit over a tau_min sweep, regeneration "
+                       "from scratch, MDM-style mask inpainting; writes edit.json, edit.md and edit_tradeoff.png.")
+    _common(e)
+    e.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
+    e.add_argument("--evaluator", required=True, help="evaluator directory")
+    e.add_argument("--split", default="test", help="split of the source clips (default test)")
+    e.add_argument("--limit", type=int, default=32, help="edits (default 32; 0 = all)")
+    e.add_argument("--taus", type=_floats, default=(0.05, 0.1, 0.2, 0.35, 0.5), help="FlowEdit tau_min sweep")
+    e.add_argument("--steps", type=int, default=50, help="FlowEdit grid steps over [0,1] (default 50; paper 100)")
+    e.add_argument("--gen-steps", type=int, default=30, help="Euler steps of the baselines (default 30)")
+    e.add_argument("--families", type=_csv, default=("style", "hand"), help="edit families (default style,hand)")
+    e.add_argument("--batch", type=int, default=8, help="edits per batch (default 8)")
+    e.add_argument("--frames", type=int, default=None, help="feature frames per clip (default: the model window)")
+    e.add_argument("--embed-from", default="fk", choices=("fk", "gen"), help="embed motions as rendered (default)")
+    e.set_defaults(func=run_edit)
+    p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _setup(args: argparse.Namespace) -> None:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(int(args.threads))
+
+
+def _machine() -> dict[str, Any]:
+    return {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+            "processor": platform.processor() or platform.machine()}
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+
+
+def _finish(args: argparse.Namespace, name: str, result: dict[str, Any], markdown: str, t0: float) -> int:
+    out = Path(args.out)
+    result = dict(result)
+    result["command"] = "flowreel " + " ".join(sys.argv[1:]) if sys.argv and "flowreel" in sys.argv[0] else None
+    result["argv"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k != "func"}
+    result["machine"] = _machine()
+    result["total_wall_s"] = round(time.time() - t0, 1)
+    _write(out / f"{name}.json", json.dumps(result, indent=1, default=str, allow_nan=True))
+    header = f"# {name} evaluation\n\n"
+    footer = f"\nWall time {result['total_wall_s']} s; machine: {result['machine']['processor']}, " \
+             f"{result['machine']['cpus']} CPUs.\n"
+    _write(out / f"{name}.md", header + markdown + footer)
+    print(markdown)
+    print(out / f"{name}.json")
+    print(out / f"{name}.md")
+    return 0
+
+
+def _limit(v: int | None) -> int | None:
+    return None if v is None or v <= 0 else int(v)
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def run_train_evaluator(args: argparse.Namespace) -> int:
+    _setup(args)
+    from flowcore.evaluator import EvaluatorTraining, evaluator_markdown, train_evaluator
+
+    t0 = time.time()
+    tr = EvaluatorTraining(steps=args.steps, batch_size=args.batch_size, lr=args.lr, window=args.window,
+                           sources=list(args.sources) if args.sources else None, seed=args.seed)
+    cfg = {k: v for k, v in (("d_model", args.d_model), ("n_layers", args.layers)) if v}
+    ev = train_evaluator(args.data, args.out, tr, config=cfg, progress=not args.quiet)
+    md = evaluator_markdown(ev)
+    _write(Path(args.out) / "evaluator.md", md + f"\nWall time {time.time() - t0:.1f} s.\n")
+    print(md)
+    print(Path(args.out) / "evaluator.json")
+    return 0
+
+
+def run_generation(args: argparse.Namespace) -> int:
+    _setup(args)
+    from flowcore.evaluate import GenerationSettings, evaluate_generation, generation_markdown
+
+    t0 = time.time()
+    s = GenerationSettings(solver=args.solver, steps=args.steps, w_text=args.w_text, w_skel=args.w_skel,
+                           batch=args.batch, repeats=args.repeats, gen_repeats=args.gen_repeats,
+                           mm_prompts=args.mm_prompts, mm_samples=args.mm_samples, seed=args.seed,
+                           embed_from=args.embed_from, frames=args.frames)
+    cks = [(args.label, args.checkpoint)] + ([(args.ablation_label, args.ablation)] if args.ablation else [])
+    res = evaluate_generation(args.evaluator, args.data, cks, s, split=args.split, sources=args.sources,
+                              limit=_limit(args.limit), nn_baseline=not args.no_nn, progress=not args.quiet)
+    return _finish(args, "generation", res, generation_markdown(res), t0)
+
+
+def run_retarget(args: argparse.Namespace) -> int:
+    _setup(args)
+    from flowcore.evaluate import RetargetSettings, evaluate_retarget, retarget_markdown
+
+    t0 = time.time()
+    s = RetargetSettings(taus=tuple(args.taus), steps=args.steps, w_skel=args.w_skel, batch=args.batch,
+                         limit=_limit(args.limit), val_limit=_limit(args.val_limit), presets=tuple(args.presets),
+                         preset_sources=args.preset_sources, frames=args.frames, seed=args.seed)
+    res = evaluate_retarget(args.data, args.checkpoint, s, split=args.split, val_split=args.val_split,
+                            progress=not args.quiet)
+    return _finish(args, "retarget", res, retarget_markdown(res), t0)
+
+
+def run_edit(args: argparse.Namespace) -> int:
+    _setup(args)
+    from flowcore.evaluate import EditSettings, edit_markdown, evaluate_edit, plot_edit_tradeoff
+
+    t0 = time.time()
+    s = EditSettings(taus=tuple(args.taus), steps=args.steps, gen_steps=args.gen_steps, batch=args.batch,
+                     limit=_limit(args.limit), families=tuple(args.families), embed_from=args.embed_from,
+                     frames=args.frames, seed=args.seed)
+    res = evaluate_edit(args.evaluator, args.data, args.checkpoint, s, split=args.split, progress=not args.quiet)
+    png = plot_edit_tradeoff(res, Path(args.out) / "edit_tradeoff.png")
+    res["plot"] = str(png)
+    return _finish(args, "edit", res, edit_markdown(res, png.name), t0)
