@@ -1,10 +1,15 @@
-# The shipped default model (issue 6): a CPU-sized FlowTransformer trained on Bandai-Namco 2 + the Mixamo
-# characters, about two hours on 2 CPU cores. Build the data cache first:
-#   flowreel data build --data-root ../shared/data --out data_cache/default
-# then:
-#   flowreel train --config configs/default.yaml            # resumable: add --resume after an interruption
+# The shipped default model (issue 6): a CPU-sized FlowTransformer trained on Bandai-Namco 2 + the shared
+# Mixamo characters. This is exactly the configuration of the run that produced
+# flowcore/assets/default_model (see its README.md for the step count and wall time).
+#   flowreel data build --data-root ../shared/data --out cache/data_v1
+#   flowreel train --config configs/default.yaml --nproc 2 --resume
+# (2 processes x 1 thread, DistributedDataParallel over gloo; --resume continues an interrupted run exactly, or
+# starts one if runs/default has no checkpoint yet). Measured on the shared 2-core machine: 2 x 1 thread gave
+# ~4x the samples/s of 1 x 2 threads when the machine is busy; ~30 samples/s (16-window batches, 120 frames)
+# when it is idle. The LR is constant after warm-up so that the run can be continued across sessions; the EMA
+# weights (model.safetensors) are what ships.
 # Paths are relative to the working directory. Every key is documented in flowcore/train.py (TrainConfig).
-data: data_cache/default
+data: cache/data_v1
 split: train
 val_split: val
 sources: null                # both bandai and mixamo
@@ -12,18 +17,20 @@ window: 120                  # frames = 4 s at the cache's 30 fps; also the mode
 num_workers: 0               # windows are cheap numpy slices; a worker would compete for the 2 cores
 
 text_encoder: minilm
-model: default               # flowcore.model.PRESETS["default"]: 6 layers, D_h 176, 4 heads (~8M parameters)
+model: default               # flowcore.model.PRESETS["default"] with the overrides below
 model_overrides:
-  dropout: 0.0               # dropout's RNG costs ~1/4 of a CPU step; a 2-hour run sees each window ~15 times
+  dropout: 0.0               # the paper's 0.1 costs ~1/4 of a CPU step (mask RNG)
+  d_hidden: 176              # 4 layers, D_h 176 (d = 8 per joint), 4 frame heads: 3.75M parameters
+  n_heads: 4
 
-batch_size: 32
-steps: 1500
-lr: 5.0e-4
+batch_size: 16
+steps: 20000
+lr: 3.0e-4
 min_lr_ratio: 0.1
 weight_decay: 5.0e-3
 betas: [0.9, 0.999]
 warmup: 100
-schedule: cosine
+schedule: constant
 grad_clip: 1.0
 ema_decay: 0.999
 ema_warmup: true
@@ -35,9 +42,9 @@ lambda_ret: 1.0
 
 seed: 0
 out: runs/default
-checkpoint_every: 50
+checkpoint_every: 25
 log_every: 10
-eval_every: 100
+eval_every: 500             # EMA validation loss on the val split (fixed noise)
 eval_batches: 4
-threads: 2
+threads: 1                   # per process; use --nproc 2 for the two cores
 device: auto

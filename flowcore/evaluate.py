@@ -114,10 +114,29 @@ def estimate(values: Sequence[float]) -> Estimate:
     return Estimate(float(v.mean()), float(ci), int(v.size))
 
 
-def load_engine(checkpoint: str | Path | None):
-    from flowcore.api import Engine
+_ENGINES: dict[tuple[str, str], Any] = {}
 
-    return Engine.load(checkpoint)
+
+def load_engine(checkpoint: Any):
+    """An api.Engine for a checkpoint path (None = the shipped default) or an Engine as is. Engines are
+    kept per process (the last two, keyed by directory and file digest), so the evaluations of one
+    process (tests, a notebook) do not reload the model and its text encoder."""
+    from flowcore.api import DEFAULT_CHECKPOINT, Engine, file_digest
+    from flowcore.checkpoint import MODEL_SIDECAR, MODEL_WEIGHTS, resolve_checkpoint_dir
+
+    if isinstance(checkpoint, Engine):
+        return checkpoint
+    path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+    try:
+        d = resolve_checkpoint_dir(path)
+        key = (str(d.resolve()), file_digest([d / MODEL_WEIGHTS, d / MODEL_SIDECAR]))
+    except (InputError, OSError):
+        return Engine.load(checkpoint)  # let Engine.load raise its own message
+    if key not in _ENGINES:
+        while len(_ENGINES) >= 2:
+            _ENGINES.pop(next(iter(_ENGINES)))
+        _ENGINES[key] = Engine.load(checkpoint)
+    return _ENGINES[key]
 
 
 def share_text_encoder(evaluator: Evaluator, engine: Any) -> None:
@@ -871,7 +890,8 @@ def edit_specs(view: CacheView, split: str, limit: int | None, families: Sequenc
 def known_channels(layout: Any, skeleton: Any, family: str) -> np.ndarray:
     """[D] bool: the channels MDM-style inpainting keeps from the source. style: the root trajectory
     (x_gen root velocities/height, the root's ric/velocity rows, x_ret's root row); hand: that plus
-    the pelvis rotation, every lower-body joint's x_gen rows and x_ret row, and the foot contacts."""
+    the pelvis rotation (x_gen's root rotation and every copy of it in x_ret, which the root's children
+    hold), every lower-body joint's x_gen rows and x_ret row, and the foot contacts."""
     J = layout.J
     k = np.zeros(layout.D, bool)
     k[0:4] = True
@@ -880,6 +900,9 @@ def known_channels(layout: Any, skeleton: Any, family: str) -> np.ndarray:
     if family == "hand":
         joints += [skeleton.index(r) for r in LOWER_BODY_ROLES]
         k[layout.gen_contacts] = True
+    if family == "hand":  # the pelvis rotation is also held by the root's upper-body children (Spine)
+        for c in skeleton.children(0):
+            k[layout.D_gen + 12 * c + 3: layout.D_gen + 12 * c + 9] = True
     for j in joints:
         k[ric0 + 3 * j: ric0 + 3 * j + 3] = True
         k[vel0 + 3 * j: vel0 + 3 * j + 3] = True

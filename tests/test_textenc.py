@@ -150,3 +150,14 @@ def test_real_local_t5_encoder():
     enc = T5Encoder(_local_t5())
     s, m = enc.encode(PROMPTS)
     assert s.shape[-1] == enc.dim and m.sum(1).tolist()[1] == 0 and torch.isfinite(s).all()
+
+
+def test_condition_from_prompts_uses_null_text_for_the_empty_prompt(minilm):
+    from flowcore.flow import Condition
+
+    cond = Condition.from_prompts(minilm, ["a person waves", ""], torch.ones(12))
+    assert cond.text.shape[:2] == cond.text_mask.shape and cond.skel.shape == (2, 12)
+    assert cond.text_mask[0].sum() == 5 and not cond.text_mask[1].any()
+    null = cond.null_text()
+    assert not null.text_mask.any() and torch.equal(null.skel, cond.skel)
+    assert torch.count_nonzero(cond.null_skel().skel) == 0
