@@ -7,8 +7,9 @@ count, one process run (pyrender runs in a throwaway virtual environment, see --
     python benchmarks/render.py --sizes 512 --frames 60 --json out/bench_render.json
 
 Variants
-  flowreel         renderer.FrameStream (instanced moderngl on EGL; shadows, 4x MSAA) streamed into
-                   ffmpeg/libx264 (veryfast, yuv420p, +faststart); also with --no-shadows / no AA
+  flowreel         renderer.FrameStream (instanced moderngl on EGL; shadows, analytic edge AA) and
+                   renderer.render_video into ffmpeg/libx264 (veryfast, CRF 20, yuv420p, +faststart);
+                   variants: 4x MSAA, no shadows, no AA, x264 ultrafast, OSMesa instead of EGL
   mpl_mdm          matplotlib mplot3d written the way MDM/SnapMoGen's plot_3d_motion works: every
                    frame clears the axes and redraws floor plane and kinematic chains (fixed for
                    matplotlib 3.x: `ax.lines = []` became line.remove(); computed_zorder=False)
@@ -39,18 +40,19 @@ DEFAULT_CLIP = REPO.parent / "shared" / "data" / "bandai2" / "data" / "dataset-2
 
 # --------------------------------------------------------------------------------------------------
 # shared helpers (numpy only, so the pyrender worker can run in a venv without the project)
-def _ffmpeg_cmd(ffmpeg: str, w: int, h: int, fps: float, out: str) -> list[str]:
+def _ffmpeg_cmd(ffmpeg: str, w: int, h: int, fps: float, out: str, preset: str = "veryfast") -> list[str]:
+    """The same encoder settings as renderer.encode.VideoWriter (H.264, CRF 20, yuv420p, +faststart)."""
     return [ffmpeg, "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
-            "-s", f"{w}x{h}", "-framerate", f"{fps:g}", "-i", "-", "-an", "-c:v", "libx264", "-preset", "veryfast",
+            "-s", f"{w}x{h}", "-framerate", f"{fps:g}", "-i", "-", "-an", "-c:v", "libx264", "-preset", preset,
             "-crf", "20", "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4", out]
 
 
-def _timed_encode(frames_iter, ffmpeg: str, w: int, h: int, fps: float) -> tuple[float, int]:
+def _timed_encode(frames_iter, ffmpeg: str, w: int, h: int, fps: float, preset: str = "veryfast") -> tuple[float, int]:
     """Pipe frames into ffmpeg; returns (seconds, frames)."""
     fd, out = tempfile.mkstemp(suffix=".mp4")
     os.close(fd)
     t0 = time.perf_counter()
-    proc = subprocess.Popen(_ffmpeg_cmd(ffmpeg, w, h, fps, out), stdin=subprocess.PIPE)
+    proc = subprocess.Popen(_ffmpeg_cmd(ffmpeg, w, h, fps, out, preset), stdin=subprocess.PIPE)
     n = 0
     for f in frames_iter:
         proc.stdin.write(f.tobytes())
@@ -303,7 +305,10 @@ def load_clip(path: Path, frames: int):
 
 
 def flowreel_variant(ch, size: int, ffmpeg: str, **settings) -> dict:
-    from renderer import FrameStream, RenderSettings, Scene
+    """render only: FrameStream frames to arrays; render+encode: renderer.render_video (the real
+    API: scene preparation, streaming into ffmpeg, atomic MP4); encode only: the pre-rendered
+    frames piped into the same ffmpeg command."""
+    from renderer import FrameStream, RenderSettings, Scene, render_video
 
     s = RenderSettings(width=size, height=size, **settings)
     fs = FrameStream(Scene([ch]), s)
@@ -313,13 +318,18 @@ def flowreel_variant(ch, size: int, ffmpeg: str, **settings) -> dict:
     frames = [fs.frame(k) for k in range(fs.n_frames)]
     render_s = time.perf_counter() - t0
     render_cpu = time.process_time() - c0
-    enc_only, _ = _timed_encode(iter(frames), ffmpeg, size, size, fs.fps)
+    n = len(frames)
+    enc_only, _ = _timed_encode(iter(frames), ffmpeg, size, size, fs.fps, s.preset)
     del frames
-    enc_s, n = _timed_encode((fs.frame(k) for k in range(fs.n_frames)), ffmpeg, size, size, fs.fps)
     fs.close()
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        res = render_video(Scene([ch]), s, Path(d) / "bench.mp4")
+        enc_s = time.perf_counter() - t0
     return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "encode_only_fps": n / enc_only,
             "render_ms_per_frame": 1e3 * render_s / n, "render_cpu_ms_per_frame": 1e3 * render_cpu / n,
-            "encode_ms_per_frame": 1e3 * enc_only / n, "frames": n}
+            "encode_ms_per_frame": 1e3 * enc_only / n, "frames": n, "encode_wait_s": res.encode_wait_s,
+            "settings": {k: v for k, v in settings.items()}}
 
 
 def mpl_variant(gen, P, parents, size: int, ffmpeg: str, fps: float) -> dict:
@@ -377,9 +387,11 @@ def main(argv: list[str] | None = None) -> int:
     P, parents = ch.positions, np.asarray(ch.parents)
     for size in [int(s) for s in args.sizes.split(",")]:
         res: dict = {}
-        res["flowreel"] = flowreel_variant(ch, size, ffmpeg)
+        res["flowreel"] = flowreel_variant(ch, size, ffmpeg)                      # shadows, edge AA
+        res["flowreel_msaa"] = flowreel_variant(ch, size, ffmpeg, aa="msaa")
         res["flowreel_no_shadows"] = flowreel_variant(ch, size, ffmpeg, shadows=False)
         res["flowreel_no_aa"] = flowreel_variant(ch, size, ffmpeg, aa="none")
+        res["flowreel_ultrafast"] = flowreel_variant(ch, size, ffmpeg, preset="ultrafast")
         try:
             osm = get_backend("osmesa")
             res["flowreel_osmesa"] = flowreel_variant(ch, size, ffmpeg, platform="osmesa")

@@ -202,9 +202,9 @@ def _frames_for(engine: Engine, frames: int | None, seconds: float | None) -> in
         frames = int(round((seconds if seconds is not None else 4.0) * engine.fps))
     if frames < 2:
         raise InputError(f"need at least 2 frames, got {frames}")
-    if frames - 1 > engine.max_frames:
+    if frames > engine.max_frames:
         raise InputError(f"{frames} frames ({frames / engine.fps:.1f} s) exceed the model window of "
-                         f"{engine.max_frames + 1} frames ({(engine.max_frames + 1) / engine.fps:.1f} s at "
+                         f"{engine.max_frames} frames ({engine.max_frames / engine.fps:.1f} s at "
                          f"{engine.fps:g} fps); ask for fewer frames")
     return frames
 
@@ -214,14 +214,14 @@ def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, fram
              w_text: float = 2.0, w_skel: float = 1.0, postprocess: bool = False,
              progress: Progress = None) -> list[Motion]:
     """Text-to-motion on `skeleton` (default: the model's): `samples` motions of `frames` frames
-    (T-1 feature frames; the +1 is the FK frame the features' forward differences consume)."""
+    (one feature frame decodes to one pose)."""
     from flowcore.flow import sample
 
     skel = skeleton or engine.skeleton
     n = _frames_for(engine, frames, seconds)
     cond = engine.condition([prompt] * samples, [skel] * samples)
-    x = sample(engine.model, cond, n - 1, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, seed=seed,
-               progress=progress)  # [samples, T-1, D]
+    x = sample(engine.model, cond, n, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, seed=seed,
+               progress=progress)  # [samples, T, D]
     out = []
     for i in range(samples):
         meta = engine.base_meta() | {

@@ -21,9 +21,7 @@ from __future__ import annotations
 import gzip
 import io
 import math
-import os
 import re
-import tempfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
+from flowcore.atomic import atomic_write_bytes
 from flowcore.errors import BVHError
 
 MAX_JOINTS = 1024
@@ -620,19 +619,7 @@ def write_bvh(
         np.savetxt(buf, data, fmt="%.6f", delimiter=" ")
     text = buf.getvalue()
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            if path.suffix == ".gz":
-                with gzip.GzipFile(fileobj=f, mode="wb", compresslevel=6, mtime=0) as g:
-                    g.write(text.encode("utf-8"))
-            else:
-                f.write(text.encode("utf-8"))
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    data = text.encode("utf-8")
+    if path.suffix == ".gz":
+        data = gzip.compress(data, compresslevel=6, mtime=0)
+    atomic_write_bytes(path, data)

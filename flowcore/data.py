@@ -38,10 +38,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -84,36 +82,20 @@ SKEL_STD_FLOOR = 1.0  # cm (and for the constant rotation/velocity channels of S
 # ====================================================================== small utilities
 
 
+from flowcore.atomic import atomic_write, atomic_write_json  # noqa: E402
+
+
 def unit_hash(key: str) -> float:
     """Deterministic hash of a string into [0, 1) (sha256; independent of PYTHONHASHSEED)."""
     return int(hashlib.sha256(key.encode("utf-8")).hexdigest()[:13], 16) / float(16**13)
 
 
-def _atomic_write_bytes(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual file mode
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _write_json(path: Path, obj: Any) -> None:
-    data = json.dumps(obj, indent=1, ensure_ascii=False).encode("utf-8")
-    _atomic_write_bytes(path, lambda fh: fh.write(data))
+    atomic_write_json(path, obj)
 
 
 def _write_npz(path: Path, **arrays: np.ndarray) -> None:
-    _atomic_write_bytes(path, lambda fh: np.savez(fh, **arrays))
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
 
 @lru_cache(maxsize=8)

@@ -12,14 +12,16 @@ Generation (paper Table gen) - `evaluate_generation`
   decoded by FK on the skeleton (what a user sees) and re-encoded, for every row alike (real clips
   too); `"gen"` embeds the model's raw x_gen output instead. Metrics (flowcore.metrics): R-Precision
   top 1/2/3 in shuffled batches of 32, FID against the real test embeddings, diversity (300 random
-  pairs), multimodality (pairs of generations of one prompt), CLIP-score (mean cosine). `repeats` draws
-  (default 20) give mean +- 1.96 sigma / sqrt(n): a draw reshuffles the R-Precision batches and the
+  pairs), multimodality (pairs of generations of one prompt), CLIP-score (mean cosine). FID is
+  split-half for every row alike: a draw splits the clips into random halves A and B and compares the
+  row's motions of B with the REAL motions of A (the real row: real B vs real A, the noise floor), so
+  all rows share one sample size and one small-sample bias. `repeats` draws (default 20) give mean
+  +- 1.96 sigma / sqrt(n): a draw reshuffles the R-Precision batches, the FID halves and the
   diversity/multimodality pairs and, for the real row, redraws the phrasing per clip; with
-  `gen_repeats` > 1 draw r uses generation run r mod gen_repeats (an independent sampling seed), so FID
-  only varies across generation runs (its CI is 0 with one run). Rows: real held-out motions (the
-  ceiling; FID = split-half FID of the real set, the sampling noise floor; multimodality = distance
-  between different takes of one label), each checkpoint, and the nearest-neighbour retrieval baseline
-  (the TRAIN clip whose phrasing has the highest MiniLM mean-pooled cosine to the prompt, first frames).
+  `gen_repeats` > 1 draw r uses generation run r mod gen_repeats (an independent sampling seed).
+  Rows: real held-out motions (the ceiling; multimodality = distance between different takes of one
+  label), each checkpoint, and the nearest-neighbour retrieval baseline (the TRAIN clip whose phrasing
+  has the highest MiniLM mean-pooled cosine to the prompt, first frames).
 
 Retargeting (paper Table retargeting) - `evaluate_retarget`
   Mixamo pairs: target = a clip of the split (held-out motions and the held-out character), source =
@@ -202,7 +204,7 @@ class GenerationSettings:
     """Sampling and metric settings of `evaluate_generation` (defaults: see flowcore.commands.eval)."""
 
     solver: str = "euler"
-    steps: int = 30
+    steps: int = 20
     w_text: float = 2.0
     w_skel: float = 1.0
     batch: int = 16
@@ -298,22 +300,26 @@ def _real_multimodality(emb: np.ndarray, keys: Sequence[str], rng: np.random.Gen
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def _split_half_fid(emb: np.ndarray, rng: np.random.Generator) -> float:
-    n = len(emb)
+def _half_fid(real: np.ndarray, emb: np.ndarray, rng: np.random.Generator) -> float:
+    """FID of a row's motions of a random half B of the clips against the REAL motions of the other
+    half A (for the real row: real B vs real A, the sampling noise floor). The same split protocol
+    for every row keeps their sample sizes, and so FID's small-sample bias, equal."""
+    n = len(real)
     if n < 4:
         return float("nan")
     p = rng.permutation(n)
-    return fid(emb[p[: n // 2]], emb[p[n // 2:]])
+    a, b = p[: n // 2], p[n // 2:]
+    return fid(real[a], emb[b])
 
 
 def _metric_draws(s: GenerationSettings, motion: list[np.ndarray], text: Callable[[np.random.Generator, int], np.ndarray],
-                  real: np.ndarray | None, mm: list[np.ndarray] | None,
-                  real_keys: Sequence[str] | None = None) -> dict[str, Any]:
-    """Metrics over s.repeats draws. motion: per generation run [N, d]; text(rng, run) -> [N, d];
-    real=None marks the real row (split-half FID, take-to-take multimodality via real_keys)."""
+                  real: np.ndarray, mm: list[np.ndarray] | None, real_keys: Sequence[str] | None = None
+                  ) -> dict[str, Any]:
+    """Metrics over s.repeats draws. motion: per generation run [N, d] (row i = clip i); text(rng, run)
+    -> [N, d]; real [N, d]: the real clips' embeddings (FID reference); mm: per run [K, R, d] for
+    multimodality, or real_keys for the real row (distance between takes of one label)."""
     vals: dict[str, list[float]] = {k: [] for k in ("R@1", "R@2", "R@3", "FID", "diversity", "multimodality",
                                                    "clip_score")}
-    fid_cache: dict[int, float] = {}
     for r, rng in enumerate(np.random.default_rng(s.seed).spawn(s.repeats)):
         g = r % len(motion)
         m = motion[g]
@@ -326,16 +332,11 @@ def _metric_draws(s: GenerationSettings, motion: list[np.ndarray], text: Callabl
         vals["clip_score"].append(clip_score(t, m))
         if len(m) >= 2:
             vals["diversity"].append(diversity(m, n_pairs=min(s.div_pairs, len(m)), rng=rng))
-        if real is None:
-            vals["FID"].append(_split_half_fid(m, rng))
-            if real_keys is not None:
-                vals["multimodality"].append(_real_multimodality(m, real_keys, rng, s.mm_pairs))
-        else:
-            if g not in fid_cache:
-                fid_cache[g] = fid(real, m) if len(m) >= 2 else float("nan")
-            vals["FID"].append(fid_cache[g])
-            if mm is not None and mm[g].shape[1] >= 2:
-                vals["multimodality"].append(multimodality(mm[g], n_pairs=s.mm_pairs, rng=rng))
+        vals["FID"].append(_half_fid(real, m, rng))
+        if real_keys is not None:
+            vals["multimodality"].append(_real_multimodality(m, real_keys, rng, s.mm_pairs))
+        elif mm is not None and mm[g].shape[1] >= 2:
+            vals["multimodality"].append(multimodality(mm[g], n_pairs=s.mm_pairs, rng=rng))
     out = {k: estimate(v).to_dict() for k, v in vals.items()}
     out["r_precision_pool"] = min(s.r_batch, len(motion[0]))
     return out
@@ -382,7 +383,7 @@ def evaluate_generation(evaluator: Evaluator | str | Path, data: str | Path,
         return np.stack([phr_emb[view.prompts[it.clip][int(rng.integers(len(view.prompts[it.clip])))]] for it in items])
 
     row = {"label": "real held-out motions", "kind": "real", "n": len(items)}
-    row.update(_metric_draws(s, [real], real_text, None, None, real_keys=keys))
+    row.update(_metric_draws(s, [real], real_text, real, None, real_keys=keys))
     row["wall_s"] = round(time.time() - t0, 1)
     rows.append(row)
     gen_text = ev.embed_text(prompts)
@@ -472,8 +473,9 @@ def generation_markdown(res: dict[str, Any]) -> str:
         f"multimodality from {s['mm_prompts']} prompts x {s['mm_samples']} samples. Mean ± 95% CI over {s['repeats']} draws "
         f"(R-Precision batches of {res['rows'][0].get('r_precision_pool')}); motions embedded "
         f"{'as rendered (FK decode, re-encoded)' if s['embed_from'] == 'fk' else 'from the raw x_gen output'}.",
-        "Real row: FID is split-half (noise floor), MModality the distance between takes of one label. "
-        "Retrieval row: deterministic (MModality 0).",
+        "FID: generated motions of a random half of the prompts vs the real motions of the other half (real row: "
+        "real vs real, the noise floor). Real row MModality: distance between takes of one label. Retrieval row: "
+        "deterministic (MModality 0).",
     ]
     for r in res["rows"]:
         if r["kind"] == "checkpoint":
@@ -490,11 +492,11 @@ def generation_markdown(res: dict[str, Any]) -> str:
 @dataclasses.dataclass
 class RetargetSettings:
     taus: tuple[float, ...] = RETARGET_TAUS
-    steps: int = 50  # Euler steps of the full [0, 1] grid; a start at tau integrates round((1 - tau) * steps)
+    steps: int = 40  # Euler steps of the full [0, 1] grid; a start at tau integrates round((1 - tau) * steps)
     w_skel: float = 0.8
     batch: int = 8
-    limit: int | None = 48  # test pairs
-    val_limit: int | None = 24  # validation pairs (choose tau)
+    limit: int | None = 40  # test pairs
+    val_limit: int | None = 20  # validation pairs (choose tau)
     presets: tuple[str, ...] = DEFAULT_PRESETS
     preset_sources: int = 6
     default_tau: float = 0.2  # used when there are no validation pairs
@@ -813,11 +815,11 @@ def retarget_markdown(res: dict[str, Any]) -> str:
 @dataclasses.dataclass
 class EditSettings:
     taus: tuple[float, ...] = EDIT_TAUS
-    steps: int = 50  # FlowEdit grid over [0, 1]; a start at tau integrates round((1 - tau) * steps) steps
+    steps: int = 40  # FlowEdit grid over [0, 1]; a start at tau integrates round((1 - tau) * steps) steps
     w_src: tuple[float, float] = (1.0, 1.5)  # (w_skel, w_text), paper
     w_tgt: tuple[float, float] = (1.0, 3.5)
     gen_solver: str = "euler"  # regeneration / inpainting baselines
-    gen_steps: int = 30
+    gen_steps: int = 20
     w_text: float = 2.0
     w_skel: float = 1.0
     batch: int = 8
@@ -1113,8 +1115,8 @@ def plot_edit_tradeoff(res: dict[str, Any], path: str | Path) -> Path:
         xs = [a[xkey]["mean"] for _, a in fe]
         ys = [a["edit_acc"]["mean"] for _, a in fe]
         ax.plot(xs, ys, "o-", color="C0", label="FlowEdit (ours)")
-        for (tau, _), x, y in zip(fe, xs, ys):
-            ax.annotate(f"τ={tau:g}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        for i, ((tau, _), x, y) in enumerate(zip(fe, xs, ys)):
+            ax.annotate(f"τ={tau:g}", (x, y), textcoords="offset points", xytext=(4, 4 if i % 2 else -11), fontsize=8)
         for name, mk, col in (("regenerate (target prompt)", "s", "C3"), ("MDM-style inpainting", "^", "C2"),
                               ("source (unedited)", "x", "k")):
             if name in meth:

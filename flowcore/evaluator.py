@@ -35,9 +35,7 @@ import functools
 import hashlib
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -47,6 +45,7 @@ import torch
 from torch import nn
 
 from flowcore.errors import InputError
+from flowcore.atomic import atomic_write_bytes
 
 WEIGHTS = "evaluator.safetensors"
 SIDECAR = "evaluator.json"
@@ -379,8 +378,8 @@ class Evaluator:
         side = dict(self.sidecar)
         side.update({"format": FORMAT, "format_version": FORMAT_VERSION, "config": dataclasses.asdict(self.cfg),
                      "weights_sha256": hashlib.sha256(blob).hexdigest()})
-        _atomic_write(d / WEIGHTS, blob)
-        _atomic_write(d / SIDECAR, json.dumps(side, indent=1, allow_nan=False).encode("utf-8"))
+        atomic_write_bytes(d / WEIGHTS, blob)
+        atomic_write_bytes(d / SIDECAR, json.dumps(side, indent=1, allow_nan=False).encode("utf-8"))
         self.sidecar = side
         self.path = d
         return d
@@ -416,20 +415,6 @@ class Evaluator:
         except RuntimeError as exc:
             raise InputError(f"weights do not match the config: {str(exc)[:300]}", p / WEIGHTS) from exc
         return cls(model, side, p, text_encoder)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ============================================================================== retrieval scores

@@ -75,7 +75,7 @@ import numpy as np
 import torch
 from scipy.ndimage import gaussian_filter1d
 
-from flowcore.kinematics import forward_kinematics
+from flowcore.kinematics import fk_numpy
 from flowcore.rotations import matrix_to_rot6d, rot6d_to_matrix
 
 if TYPE_CHECKING:
@@ -182,14 +182,6 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _fk(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray, parents: Sequence[int]
-        ) -> tuple[np.ndarray, np.ndarray]:
-    g, p = forward_kinematics(torch.tensor(np.asarray(local_rot), dtype=torch.float64),
-                              torch.tensor(np.asarray(root_pos), dtype=torch.float64),
-                              torch.tensor(np.asarray(offsets), dtype=torch.float64), list(parents))
-    return g.numpy(), p.numpy()
-
-
 def _to6d(m: np.ndarray) -> np.ndarray:
     return matrix_to_rot6d(torch.as_tensor(m)).numpy()
 
@@ -270,7 +262,7 @@ def canonicalize(motion: "Motion") -> Canonical:
         raise ValueError("a motion needs at least 2 frames to be encoded")
     local = np.asarray(motion.local_rot, dtype=np.float64)
     root = np.asarray(motion.root_pos, dtype=np.float64)
-    _, pos = _fk(local, root, sk.offsets, sk.parents)
+    _, pos = fk_numpy(local, root, sk.offsets, sk.parents)
     floor = floor_height(pos, sk)
     fwd = facing_directions(pos, sk)
     phi0 = float(np.arctan2(fwd[0, 0], fwd[0, 2]))
@@ -279,7 +271,7 @@ def canonicalize(motion: "Motion") -> Canonical:
     root_c = (root - shift) @ R0.T
     local_c = local.copy()
     local_c[:, 0] = R0 @ local[:, 0]
-    g_c, pos_c = _fk(local_c, root_c, sk.offsets, sk.parents)
+    g_c, pos_c = fk_numpy(local_c, root_c, sk.offsets, sk.parents)
     fwd_c = fwd @ R0.T
     heading = np.arctan2(fwd_c[:, 0], fwd_c[:, 2])
     heading[0] = 0.0

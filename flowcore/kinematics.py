@@ -119,3 +119,21 @@ def two_bone_ik(
     lower = (r_a @ (c - b)[..., None])[..., 0]
     r_b = rotation_between(lower, c_goal - b_new)
     return r_a, r_b
+
+
+def fk_numpy(local_rot, root_pos, offsets, parents: Sequence[int]):
+    """`forward_kinematics` for numpy callers, in float64: copies inputs (read-only arrays are fine)
+    and returns numpy (global_rot [..., J, 3, 3], positions [..., J, 3])."""
+    import numpy as np
+
+    g, p = forward_kinematics(torch.tensor(np.asarray(local_rot), dtype=torch.float64),
+                              torch.tensor(np.asarray(root_pos), dtype=torch.float64),
+                              torch.tensor(np.asarray(offsets), dtype=torch.float64), list(parents))
+    return g.numpy(), p.numpy()
+
+
+def global_to_local_numpy(global_rot, parents: Sequence[int]):
+    """`global_to_local` for numpy callers, float64 in and out."""
+    import numpy as np
+
+    return global_to_local(torch.tensor(np.asarray(global_rot), dtype=torch.float64), list(parents)).numpy()

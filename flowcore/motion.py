@@ -22,8 +22,6 @@ command reads. Keys (FORMAT_VERSION 1):
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from flowcore.errors import InputError
+from flowcore.atomic import atomic_write
 from flowcore.skeleton import Skeleton
 
 FORMAT_VERSION = 1
@@ -110,14 +109,9 @@ class Motion:
 
     def forward(self) -> tuple[np.ndarray, np.ndarray]:
         """(global_rot [T, J, 3, 3], positions [T, J, 3]) via flowcore.kinematics, float64."""
-        import torch
+        from flowcore.kinematics import fk_numpy
 
-        from flowcore.kinematics import forward_kinematics
-
-        g, p = forward_kinematics(torch.from_numpy(np.ascontiguousarray(self.local_rot, dtype=np.float64)),
-                                  torch.from_numpy(self.root_pos.copy()),
-                                  torch.from_numpy(np.array(self.skeleton.offsets)), list(self.skeleton.parents))
-        return g.numpy(), p.numpy()
+        return fk_numpy(self.local_rot, self.root_pos, self.skeleton.offsets, self.skeleton.parents)
 
     def positions(self) -> np.ndarray:
         """[T, J, 3] world positions, cm."""
@@ -191,18 +185,7 @@ class Motion:
             "meta": np.array(meta_json),
             "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(f, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
+        atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
     @classmethod
     def load(cls, path: str | Path) -> "Motion":

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from scipy.ndimage import uniform_filter1d
 
-from flowcore.kinematics import forward_kinematics, two_bone_ik
+from flowcore.kinematics import fk_numpy, two_bone_ik
 from flowcore.rotations import matrix_to_quat, quat_to_matrix, rotation_between
 
 #: contact channel order used everywhere in flowreel
@@ -171,7 +171,7 @@ def postprocess(
 
     targets: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     if foot_lock and T > 1:
-        p = _fk_positions(rot, root, offsets, parents)
+        p = fk_numpy(rot, root, offsets, parents)[1]
         if lock_height not in ("floor", "segment", "free"):
             raise ValueError(f"lock_height must be 'floor', 'segment' or 'free', got {lock_height!r}")
         targets = _lock_targets(p, contacts, leg_chains, blend, lock_height, min_contact_frames)
@@ -193,7 +193,7 @@ def postprocess(
         if targets and ik and repin:
             # smoothing moved the planted feet a little: pin them again (contact frames exactly,
             # blend frames partially), keeping the smoothed motion everywhere else
-            p = _fk_positions(rot, root, offsets, parents)
+            p = fk_numpy(rot, root, offsets, parents)[1]
             again = {}
             for side, (_, _, ankle, toe) in leg_chains.items():
                 ank_t, toe_t, w = targets[side]
@@ -201,11 +201,6 @@ def postprocess(
                 again[side] = (p[:, ankle] + wc * (ank_t - p[:, ankle]), p[:, toe] + wc * (toe_t - p[:, toe]), w)
             rot = _legs_ik(rot, root, offsets, parents, leg_chains, again)
     return rot.astype(out_dtype), root.astype(out_dtype)
-
-
-def _fk_positions(rot: np.ndarray, root: np.ndarray, offsets: np.ndarray, parents: list[int]) -> np.ndarray:
-    _, p = forward_kinematics(torch.from_numpy(rot), torch.from_numpy(root), torch.from_numpy(offsets), parents)
-    return p.numpy()
 
 
 def _lock_targets(p: np.ndarray, contacts: np.ndarray, leg_chains: Mapping[str, tuple[int, int, int, int]],
@@ -235,8 +230,7 @@ def _legs_ik(rot: np.ndarray, root: np.ndarray, offsets: np.ndarray, parents: li
              targets: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
     """Solve every leg toward its targets on the frames where its lock weight is > 0."""
     rot = rot.copy()
-    g, p = forward_kinematics(torch.from_numpy(rot), torch.from_numpy(root), torch.from_numpy(offsets), parents)
-    g, p = g.numpy(), p.numpy()
+    g, p = fk_numpy(rot, root, offsets, parents)
     for side, chain in leg_chains.items():
         ank_t, toe_t, w = targets[side]
         active = np.flatnonzero(w > 0)

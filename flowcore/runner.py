@@ -151,9 +151,9 @@ def sha256_file(path: str | Path) -> str:
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
-    from renderer.report import write_text_atomic
+    from flowcore.atomic import atomic_write_text
 
-    write_text_atomic(path, json.dumps(obj, indent=1, default=str) + "\n")
+    atomic_write_text(path, json.dumps(obj, indent=1, default=str) + "\n")
 
 
 def _tree_hash(root: Path, patterns: Sequence[str], exclude: set[str]) -> str:

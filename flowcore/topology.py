@@ -312,25 +312,7 @@ def resolve_map(bvh: "BVH", topology: str | None = None, map_file: str | Path | 
 
 
 # ====================================================================== numeric helpers
-def _fk(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray, parents: Sequence[int]
-        ) -> tuple[np.ndarray, np.ndarray]:
-    """float64 FK through flowcore.kinematics. offsets [J, 3] or [T, J, 3]."""
-    import torch
-
-    from flowcore.kinematics import forward_kinematics
-
-    g, p = forward_kinematics(torch.tensor(np.asarray(local_rot), dtype=torch.float64),
-                              torch.tensor(np.asarray(root_pos), dtype=torch.float64),
-                              torch.tensor(np.asarray(offsets), dtype=torch.float64), list(parents))
-    return g.numpy(), p.numpy()
-
-
-def _global_to_local(global_rot: np.ndarray, parents: Sequence[int]) -> np.ndarray:
-    import torch
-
-    from flowcore.kinematics import global_to_local
-
-    return global_to_local(torch.as_tensor(global_rot, dtype=torch.float64), list(parents)).numpy()
+from flowcore.kinematics import fk_numpy, global_to_local_numpy  # noqa: E402
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -389,7 +371,7 @@ class SourceRig:
 
     def fk(self) -> tuple[np.ndarray, np.ndarray]:
         """Full-rig FK: (global_rot [T, J, 3, 3], positions [T, J, 3]) in cm."""
-        return _fk(self.local_rot, self.translations[:, 0], self.translations, self.parents)
+        return fk_numpy(self.local_rot, self.translations[:, 0], self.translations, self.parents)
 
 
 def source_rig(bvh: "BVH", tmap: TopologyMap | None = None) -> SourceRig:
@@ -446,7 +428,7 @@ def keep_joints(rig: SourceRig, names: list[str], parents: list[int], src: list[
             raise InputError(f"in the rig, {rig.source_names[target]} is not an ancestor of {rig.source_names[s]}, "
                              f"but the topology makes {names[parents[k]]} the parent of {names[k]}", path)
     zero = np.broadcast_to(np.eye(3), (1, len(rig.names), 3, 3))
-    _, rest = _fk(zero, np.zeros((1, 3)), rig.offsets, rig.parents)
+    _, rest = fk_numpy(zero, np.zeros((1, 3)), rig.offsets, rig.parents)
     rest = rest[0]
     offsets = np.zeros((len(names), 3))
     for k, s in enumerate(src):
@@ -577,7 +559,7 @@ def reference_globals(tmap: TopologyMap, names: list[str], parents: list[int], o
     for k, n in enumerate(names):
         if n in ref:
             local[k] = _euler(np.asarray(ref[n], dtype=np.float64), order)
-    g, p = _fk(local[None], np.zeros((1, 3)), offsets, parents)
+    g, p = fk_numpy(local[None], np.zeros((1, 3)), offsets, parents)
     skel = Skeleton(tuple(names), tuple(parents), offsets, dict(roles))
     yaw = facing_yaw(p[0], skel)
     return _yaw(-float(yaw))[None] @ g[0]
@@ -594,7 +576,7 @@ def reference_pose_from_frame(bvh: "BVH", tmap: TopologyMap, frame: int = 0) -> 
                     {r: n for r, n in topo.roles.items() if n in pr.names})
     yaw = facing_yaw(pr.positions[frame], skel)
     g = _yaw(-float(yaw))[None] @ g
-    local = _global_to_local(g, pr.parents)
+    local = global_to_local_numpy(g, pr.parents)
     eul = _matrix_to_euler_deg(local, order)
     return {n: [round(float(v), 3) for v in eul[k]] for k, n in enumerate(pr.names)}
 
@@ -678,7 +660,7 @@ def apply_topology_info(bvh: "BVH", tmap: TopologyMap | str | Path, tpose: "BVH 
             if pp == i:
                 full_off[cc] = full_off[cc] - full_off[i]
         full_G[:, i] = full_G[:, par]
-    local = _global_to_local(full_G, topo.parents)
+    local = global_to_local_numpy(full_G, topo.parents)
     root = pr.positions[:, 0].copy()
     full_off[0] = 0.0
     skel = Skeleton(topo.joint_names, topo.parents, full_off, dict(topo.roles), name or tmap.name)
@@ -732,7 +714,7 @@ def full_rig(bvh: "BVH", name: str = "") -> tuple[Skeleton, np.ndarray, np.ndarr
             T_map, how = tpose_globals(bvh, tmap, mapped)
             T = T_map[[mapped.source_index.index(s) for s in src]]
             G, offsets = reexpress(pr.global_rot, pr.offsets, parents, T)
-    local = _global_to_local(G, parents)
+    local = global_to_local_numpy(G, parents)
     offsets[0] = 0.0
     skel = Skeleton(tuple(pr.names), tuple(parents), offsets, roles, name or (detected or "full_rig"))
     return skel, local, pr.positions[:, 0].copy(), {"rig": detected, "tpose": how, "warnings": warnings}
@@ -769,7 +751,7 @@ def measure_pruning_error(bvh: "BVH", tmap: TopologyMap | str | Path, tpose: "BV
     if not isinstance(tmap, TopologyMap):
         tmap = load_map(tmap)
     skel, local, root = apply_topology(bvh, tmap, tpose)
-    _, pos = _fk(local, root, skel.offsets, skel.parents)
+    _, pos = fk_numpy(local, root, skel.offsets, skel.parents)
     pr = prune(bvh, tmap)
     idx = [skel.index(n) for n in pr.names]
     err = np.linalg.norm(pos[:, idx] - pr.positions, axis=-1)  # [T, K]

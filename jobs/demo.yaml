@@ -3,7 +3,7 @@
 #
 #   flowreel run jobs/demo.yaml          # prints out/demo/index.html
 #
-# Runs on the shipped default (CPU) model in a few minutes on 2 cores: 50 RK4 steps instead of the
+# Runs on the shipped default (CPU) model in a few minutes on 2 cores: 30 steps instead of the
 # paper's 100, 384x384 videos. Every key is documented in README.md ("Job file reference").
 version: 1
 name: demo
@@ -15,7 +15,7 @@ description: >-
 defaults:
   model: default            # the shipped model; or a checkpoint folder / model.safetensors path
   seed: 0
-  steps: 50
+  steps: 30
   solver: rk4
   render: {width: 384, height: 384, filmstrip: 6}
 
@@ -26,32 +26,32 @@ tasks:
     seconds: 4
 
   # Text edits of the generated walk. tau_min sets the edit strength (later start = closer to the source).
-  - id: walk-sad
+  - id: walk-tired
     kind: edit
     source: walk            # source_prompt defaults to the source task's prompt
-    prompt: a person walks forward sadly with the head down
+    prompt: a person walks forward in an exhausted way
     tau_min: 0.1
-    label: sad (tau_min 0.1)
-  - id: walk-sad-strong
+    label: exhausted (tau_min 0.1)
+  - id: walk-tired-strong
     kind: edit
     source: walk
-    prompt: a person walks forward sadly with the head down
+    prompt: a person walks forward in an exhausted way
     tau_min: 0.3
     method: strong-edit     # a second "method" for the demo study
-    label: sad (tau_min 0.3)
-  - id: walk-happy
+    label: exhausted (tau_min 0.3)
+  - id: walk-energetic
     kind: edit
     source: walk
-    prompt: a person walks forward happily, bouncing
+    prompt: a person walks forward energetically
     tau_min: 0.1
-    label: happy (tau_min 0.1)
-  - id: walk-happy-strong
+    label: energetic (tau_min 0.1)
+  - id: walk-energetic-strong
     kind: edit
     source: walk
-    prompt: a person walks forward happily, bouncing
+    prompt: a person walks forward energetically
     tau_min: 0.3
     method: strong-edit
-    label: happy (tau_min 0.3)
+    label: energetic (tau_min 0.3)
 
   # Retargeting to skeleton presets (empty text on both FlowEdit branches, w_skel 0.8).
   - id: walk-tall
@@ -59,25 +59,25 @@ tasks:
     source: walk
     target_skeleton: tall
     label: retargeted (tall)
-  - id: walk-sad-child
+  - id: walk-tired-child
     kind: edit_retarget
     source: walk
-    prompt: a person walks forward sadly with the head down
+    prompt: a person walks forward in an exhausted way
     target_skeleton: child
-    label: sad + child skeleton
+    label: exhausted + child skeleton
 
 comparisons:
   - id: overview
     title: Generate, edit, retarget
     columns: [Generated, Edited, Retargeted, Edited and retargeted]
     rows:
-      - {label: a person walks forward, cells: [walk, walk-sad, walk-tall, walk-sad-child]}
+      - {label: a person walks forward, cells: [walk, walk-tired, walk-tall, walk-tired-child]}
   - id: edit-strength
     title: Edit strength (tau_min)
     columns: [Source, tau_min 0.1, tau_min 0.3]
     rows:
-      - {label: sadly with the head down, cells: [walk, walk-sad, walk-sad-strong]}
-      - {label: "happily, bouncing", cells: [walk, walk-happy, walk-happy-strong]}
+      - {label: in an exhausted way, cells: [walk, walk-tired, walk-tired-strong]}
+      - {label: energetically, cells: [walk, walk-energetic, walk-energetic-strong]}
 
 study:
   id: edit-strength
@@ -86,5 +86,5 @@ study:
   sets: 2
   seed: 1
   items:
-    - {source: walk, a: walk-sad, b: walk-sad-strong}
-    - {source: walk, a: walk-happy, b: walk-happy-strong}
+    - {source: walk, a: walk-tired, b: walk-tired-strong}
+    - {source: walk, a: walk-energetic, b: walk-energetic-strong}

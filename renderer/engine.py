@@ -216,17 +216,18 @@ class Engine:
     @staticmethod
     def _variant_of(s: RenderSettings) -> tuple:
         flat = s.shading == "flat"
-        return (bool(s.shadows and not flat), flat, bool(s.fog and not flat))
+        return (bool(s.shadows and not flat), flat, bool(s.fog and not flat), bool(s.aa == "edge" and not flat))
 
     def _progs(self) -> _Programs:
         v = self.variant
         p = self._programs.get(v)
         if p is None:
-            shadows, flat, fog = v
+            shadows, flat, fog, edge = v
             d = dict(shadows=shadows, flat=flat, fog=fog)
             ctx = self.ctx
             p = _Programs(
-                lit=ctx.program(vertex_shader=shaders.INSTANCED_VS, fragment_shader=shaders.variant(shaders.LIT_FS, **d)),
+                lit=ctx.program(vertex_shader=shaders.INSTANCED_VS,
+                                fragment_shader=shaders.variant(shaders.LIT_FS, edge_aa=edge, **d)),
                 skin=ctx.program(vertex_shader=shaders.SKINNED_VS, fragment_shader=shaders.variant(shaders.LIT_FS, **d)),
                 trail=ctx.program(vertex_shader=shaders.TRAIL_VS, fragment_shader=shaders.variant(shaders.TRAIL_FS, fog=fog)),
                 floor=ctx.program(vertex_shader=shaders.FLOOR_VS,
@@ -437,12 +438,15 @@ class Engine:
             self.ctx.finish()
             self._t = time.process_time()
         P = self._progs()
-        shadows, flat, fog = self.variant
+        shadows, flat, fog, edge = self.variant
         cam = dl.camera
         vp = cam.view_proj(self.width / self.height)
         draws: dict[str, list[tuple[Any, Any, int]]] = {"opaque": [], "ghost": [], "marker": []}
         casters: list[tuple[Any, Any, int]] = []
-        for i, (kind, lod, inst) in enumerate(dl.groups):
+        groups = dl.groups
+        if edge:
+            groups = self._back_to_front(groups, cam)
+        for i, (kind, lod, inst) in enumerate(groups):
             if len(inst):
                 draws[kind].append(self.upload_instances((kind, lod, i), inst))
                 if kind != "marker":
@@ -557,10 +561,12 @@ class Engine:
             for lit, _, n in draws["marker"]:
                 lit.render(mgl.TRIANGLES, instances=n)
             layer.depth_mask = True
-            ctx.disable(mgl.BLEND)
+            if not edge:
+                ctx.disable(mgl.BLEND)
             ctx.enable(mgl.CULL_FACE)
             for lit, _, n in draws["opaque"]:
                 lit.render(mgl.TRIANGLES, instances=n)
+            ctx.disable(mgl.BLEND)
             for md in dl.meshes:
                 self._set(P.skin, "u_color", md.color)
                 self._bind_bones(md)
@@ -604,6 +610,26 @@ class Engine:
         out = np.ascontiguousarray(img[::-1])
         self._mark("readback")
         return out
+
+    @staticmethod
+    def _back_to_front(groups: list[tuple[str, int, np.ndarray]], cam: Camera) -> list[tuple[str, int, np.ndarray]]:
+        """Instances sorted far to near within each group, groups ordered far to near (for the
+        blended silhouettes of aa="edge")."""
+        back = np.asarray(cam.eye, float) - np.asarray(cam.target, float)
+        back /= np.linalg.norm(back)
+        out = []
+        for kind, lod, inst in groups:
+            if len(inst) > 1:
+                axis = inst[:, 8:11]
+                an = np.linalg.norm(axis, axis=1, keepdims=True)
+                centre = inst[:, 12:15] + 0.5 * inst[:, 20:21] * axis / np.maximum(an, 1e-9)
+                depth = centre @ back
+                inst = inst[np.argsort(depth, kind="stable")]
+                out.append((kind, lod, inst, float(depth.mean())))
+            else:
+                out.append((kind, lod, inst, float((inst[:, 12:15] @ back).mean()) if len(inst) else 0.0))
+        order = sorted(range(len(out)), key=lambda i: out[i][3])
+        return [out[i][:3] for i in order]
 
     def _screen_rect(self, dl: DrawList, cam: Camera) -> tuple[int, int, int, int] | None:
         """GL scissor rectangle (x, y, w, h; bottom-left origin) around everything in the figure

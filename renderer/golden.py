@@ -26,7 +26,7 @@ from renderer.scene import Scene
 from renderer.settings import RenderSettings
 
 REFERENCE_SETTINGS = RenderSettings(width=256, height=256, camera="follow", azimuth_deg=30.0, elevation_deg=15.0,
-                                    show_frame_counter=False, show_labels=False, caption=None, aa="msaa",
+                                    show_frame_counter=False, show_labels=False, caption=None, aa="edge",
                                     shadows=True)
 SSIM_MIN = 0.985
 TILE_SSIM_MIN = 0.90

@@ -20,7 +20,7 @@ MAX_PIXELS = 4096 * 4096
 
 CAMERAS = ("follow", "fixed", "orbit")
 PROJECTIONS = ("perspective", "orthographic")
-AA_MODES = ("msaa", "ssaa", "none")
+AA_MODES = ("edge", "msaa", "ssaa", "none")
 CODECS = ("h264", "vp9")
 SHADINGS = ("lit", "flat")
 STYLES = ("stick", "mannequin", "mesh")
@@ -28,7 +28,8 @@ STYLES = ("stick", "mannequin", "mesh")
 
 @dataclass
 class RenderSettings:
-    """How to render. Defaults give a 512x512 follow-camera H.264 video with shadows and 4x MSAA."""
+    """How to render. Defaults give a 512x512 follow-camera H.264 video with shadows and analytic
+    edge anti-aliasing (aa="msaa" is the higher-quality, ~2x slower alternative on llvmpipe)."""
 
     width: int = 512
     height: int = 512
@@ -70,7 +71,7 @@ class RenderSettings:
     show_labels: bool = True               # character labels (method names) at the bottom
     font_size: int | None = None           # px; None = scales with the frame height
     # quality and encoding
-    aa: str = "msaa"                       # msaa | ssaa (2x2 supersampling) | none
+    aa: str = "edge"                       # edge (analytic silhouettes, ~free) | msaa (4x) | ssaa (2x2) | none
     msaa_samples: int = 4
     codec: str = "h264"                    # h264 (MP4) | vp9 (WebM)
     crf: int | None = None                 # None = 20 for H.264, 34 for VP9

@@ -112,7 +112,14 @@ void main() {
     vec3 col = base * (hemi + fill + vec3(1.0, 0.97, 0.92) * 0.95 * ndl * sh)
              + vec3(spec + rim) + base * v_emissive;
     col = apply_fog(col, v_world);
-    f_color = vec4(to_srgb(col), v_color.a);
+    float alpha = v_color.a;
+#ifdef EDGE_AA
+    // analytic silhouette anti-aliasing: n.v falls to 0 at a smooth body's outline, so the last
+    // pixel ring fades out (instances are drawn back to front, so what is behind shows through)
+    float ndv = dot(n, V);
+    alpha *= clamp(ndv / max(fwidth(ndv), 1e-4), 0.0, 1.0);
+#endif
+    f_color = vec4(to_srgb(col), alpha);
 #endif
 }
 """

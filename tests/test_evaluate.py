@@ -198,7 +198,8 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, tmp_path, capsys)
         assert set(d["methods"]) == {"source (unedited)", "FlowEdit tau_min=0.1", "FlowEdit tau_min=0.5",
                                      "regenerate (target prompt)", "MDM-style inpainting"}
         src = d["methods"]["source (unedited)"]
-        assert src["edit_acc"]["mean"] == 0.0 and src["root_dtw_cm"]["mean"] == 0.0
+        assert src["root_dtw_cm"]["mean"] == 0.0 and src["timing_s"]["mean"] == 0.0
+        assert 0.0 <= d["methods"]["FlowEdit tau_min=0.1"]["edit_acc"]["mean"] <= 1.0
         assert d["methods"]["MDM-style inpainting"]["root_dtw_cm"]["mean"] < 1e-3  # root path kept
     assert (out / "edit.md").read_text().count("| Method | Edit acc") == len(e["families"])
     _png_ok(out / "edit_tradeoff.png")

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 from contextlib import contextmanager
@@ -52,16 +49,9 @@ def progress_bar(desc: str) -> Iterator[Any]:
         bar.close()
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, default=str)
-    os.replace(tmp, path)
-
-
 def write_outputs(motions: list, out: str, order: str) -> list[dict]:
     """Save each motion as .npz + .bvh in `out` and a manifest.json listing them."""
+    from flowcore.atomic import atomic_write_json
     from flowcore.motion import save_motion
 
     d = Path(out)
@@ -72,7 +62,7 @@ def write_outputs(motions: list, out: str, order: str) -> list[dict]:
         save_motion(m, d / f"{stem}.npz")
         save_motion(m, d / f"{stem}.bvh", order=order)
         rows.append({"npz": f"{stem}.npz", "bvh": f"{stem}.bvh", "frames": m.n_frames, "fps": m.fps, "meta": m.meta})
-    write_json_atomic(d / "manifest.json", {"outputs": rows})
+    atomic_write_json(d / "manifest.json", {"outputs": rows})
     for r in rows:
         print(d / r["npz"])
     return rows

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
+
+from flowcore.atomic import atomic_write_json
 
 HELP = "convert BVH <-> flowreel motion files (.npz), optionally pruning/mapping onto a topology"
 _IN_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
@@ -90,13 +90,6 @@ def _convert_one(src: Path, dst: Path, args: argparse.Namespace) -> dict:
             "warnings": motion.meta.get("warnings", [])}
 
 
-def _write_json_atomic(path: Path, obj: object) -> None:
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
-
-
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -127,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
                 failed.append({"input": str(f), "error": str(exc)})
         manifest = {"command": "convert", "input": str(src), "output": str(dst), "converted": done,
                     "failed": failed}
-        _write_json_atomic(dst / "manifest.json", manifest)
+        atomic_write_json(dst / "manifest.json", manifest)
         if args.json:
             print(json.dumps(manifest, indent=2))
         else:

@@ -2,8 +2,8 @@
 
     flowreel eval train-evaluator --data cache/data_v1 --out runs/evaluator [--steps 1500]
     flowreel eval generation --checkpoint CK [--ablation CK2] --evaluator runs/evaluator --data cache/data_v1 \\
-                             --out runs/eval [--limit N] [--repeats 20] [--solver euler --steps 30]
-    flowreel eval retarget   --checkpoint CK --data cache/data_v1 --out runs/eval [--limit 48 --val-limit 24]
+                             --out runs/eval [--limit N] [--repeats 20] [--solver euler --steps 20]
+    flowreel eval retarget   --checkpoint CK --data cache/data_v1 --out runs/eval [--limit 40 --val-limit 20]
     flowreel eval edit       --checkpoint CK --evaluator runs/evaluator --data cache/data_v1 --out runs/eval [--limit 32]
 
 Each writes <out>/<name>.json (every number and setting) and <out>/<name>.md (the table); `edit`
@@ -66,8 +66,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     g = sub.add_parser("generation", help="paper Table gen: R-Precision, FID, diversity, multimodality, CLIP-score",
                        description="Generate the prompts of the held-out clips and score them with the evaluator. "
-                       "Default sampling (euler x 30, batches of 16) takes ~10 minutes for the default model and "
-                       "the full test split on 2 cores; --limit N keeps a run short.")
+                       "Default sampling (euler x 20, batches of 16): the full test split (394 clips + 64 for "
+                       "multimodality) is ~9000 clip-steps, about 4-5 minutes per checkpoint for the default model on "
+                       "2 idle cores (3-4x longer while training runs beside it); --limit N keeps a run short.")
     _common(g)
     g.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
     g.add_argument("--label", default="ours", help="row label of --checkpoint (default 'ours')")
@@ -80,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--repeats", type=int, default=20, help="metric draws for the 95%% CIs (default 20)")
     g.add_argument("--gen-repeats", type=int, default=1, help="independent generation runs (default 1)")
     g.add_argument("--solver", default="euler", choices=("euler", "heun", "rk4"), help="ODE solver (default euler)")
-    g.add_argument("--steps", type=int, default=30, help="solver steps (default 30; paper: rk4 x 100)")
+    g.add_argument("--steps", type=int, default=20, help="solver steps (default 20; paper: rk4 x 100)")
     g.add_argument("--w-text", type=float, default=2.0, help="text guidance (default 2.0, paper)")
     g.add_argument("--w-skel", type=float, default=1.0, help="skeleton guidance (default 1.0, paper)")
     g.add_argument("--batch", type=int, default=16, help="clips per sampling batch (default 16)")
@@ -94,17 +95,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     r = sub.add_parser("retarget", help="paper Table retargeting on Mixamo pairs + unseen skeleton presets",
                        description="Copy, Copy + foot IK, ours (direct decode, FK, + post-processing); start-step "
-                       "sweep with the setting chosen on the validation pairs. ~10 minutes with the defaults for the "
-                       "default model on 2 cores.")
+                       "sweep with the setting chosen on the validation pairs. The defaults (60 pairs x 5 start steps + 48 preset "
+                       "targets, 40-step grid) take about 10 minutes for the default model on 2 idle cores.")
     _common(r)
     r.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
     r.add_argument("--split", default="test", help="target split (default test)")
     r.add_argument("--val-split", default="val", help="split whose pairs choose tau_min (default val)")
-    r.add_argument("--limit", type=int, default=48, help="test pairs (default 48; 0 = all)")
-    r.add_argument("--val-limit", type=int, default=24, help="validation pairs (default 24; 0 = all)")
+    r.add_argument("--limit", type=int, default=40, help="test pairs (default 40; 0 = all)")
+    r.add_argument("--val-limit", type=int, default=20, help="validation pairs (default 20; 0 = all)")
     r.add_argument("--taus", type=_floats, default=(0.05, 0.1, 0.2, 0.3, 0.4),
                    help="start steps tau_min = k/100 to sweep (default 0.05,0.1,0.2,0.3,0.4)")
-    r.add_argument("--steps", type=int, default=50, help="Euler steps of the full [0,1] grid (default 50; paper 100)")
+    r.add_argument("--steps", type=int, default=40, help="Euler steps of the full [0,1] grid (default 40; paper 100)")
     r.add_argument("--w-skel", type=float, default=0.8, help="skeleton guidance, both sides (default 0.8, paper)")
     r.add_argument("--batch", type=int, default=8, help="pairs per batch (default 8)")
     r.add_argument("--presets", type=_csv, default=("tall", "short", "short_legs", "long_legs", "long_arms",
@@ -116,15 +117,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     e = sub.add_parser("edit", help="editing proxies: edit accuracy vs source preservation, with baselines",
                        description="Style and hand edits of Bandai clips: FlowEdit over a tau_min sweep, regeneration "
-                       "from scratch, MDM-style mask inpainting; writes edit.json, edit.md and edit_tradeoff.png.")
+                       "from scratch, MDM-style mask inpainting; writes edit.json, edit.md and edit_tradeoff.png. The defaults "
+                       "(32 edits) take about 5 minutes for the default model on 2 idle cores.")
     _common(e)
     e.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
     e.add_argument("--evaluator", required=True, help="evaluator directory")
     e.add_argument("--split", default="test", help="split of the source clips (default test)")
     e.add_argument("--limit", type=int, default=32, help="edits (default 32; 0 = all)")
     e.add_argument("--taus", type=_floats, default=(0.05, 0.1, 0.2, 0.35, 0.5), help="FlowEdit tau_min sweep")
-    e.add_argument("--steps", type=int, default=50, help="FlowEdit grid steps over [0,1] (default 50; paper 100)")
-    e.add_argument("--gen-steps", type=int, default=30, help="Euler steps of the baselines (default 30)")
+    e.add_argument("--steps", type=int, default=40, help="FlowEdit grid steps over [0,1] (default 40; paper 100)")
+    e.add_argument("--gen-steps", type=int, default=20, help="Euler steps of the baselines (default 20)")
     e.add_argument("--families", type=_csv, default=("style", "hand"), help="edit families (default style,hand)")
     e.add_argument("--batch", type=int, default=8, help="edits per batch (default 8)")
     e.add_argument("--frames", type=int, default=None, help="feature frames per clip (default: the model window)")

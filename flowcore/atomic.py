@@ -1,0 +1,52 @@
+"""Atomic file writes: write a temporary file beside the target, fsync, then `os.replace`.
+
+A reader (or a later run's cache check) therefore sees either the old file or the complete new one,
+never a half-written file, even after kill -9. The temporary name starts with "." and ends with
+".tmp" so that globbing for outputs never picks it up. Files get the usual mode (0666 & ~umask),
+not mkstemp's 0600. (`renderer` keeps its own copy in renderer/report.py: it must not import flowcore.)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, BinaryIO, Callable
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], Any]) -> None:
+    """Call `write(fileobj)` on a temporary file and move it onto `path` when it succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    atomic_write(path, lambda fh: fh.write(data))
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | Path, obj: Any, indent: int = 1) -> None:
+    """JSON (UTF-8, strict: NaN is an error) written atomically; non-JSON values go through str()."""
+    atomic_write_text(path, json.dumps(obj, indent=indent, ensure_ascii=False, default=str, allow_nan=False) + "\n")
