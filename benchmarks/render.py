@@ -47,10 +47,23 @@ def _ffmpeg_cmd(ffmpeg: str, w: int, h: int, fps: float, out: str, preset: str =
             "-crf", "20", "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4", out]
 
 
-def _timed_encode(frames_iter, ffmpeg: str, w: int, h: int, fps: float, preset: str = "veryfast") -> tuple[float, int]:
-    """Pipe frames into ffmpeg; returns (seconds, frames)."""
+def cpu_clock() -> tuple[float, float]:
+    """(CPU seconds of this process incl. its threads, CPU seconds of its finished children).
+
+    CPU time is what the benchmark compares across variants: the machine may be shared, and wall
+    time then depends on the other processes; CPU time per frame does much less."""
+    import resource
+
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time(), ch.ru_utime + ch.ru_stime
+
+
+def _timed_encode(frames_iter, ffmpeg: str, w: int, h: int, fps: float, preset: str = "veryfast"):
+    """Pipe frames into ffmpeg; returns (wall seconds, frames, CPU seconds of this process while
+    producing the frames, CPU seconds of ffmpeg)."""
     fd, out = tempfile.mkstemp(suffix=".mp4")
     os.close(fd)
+    c0, k0 = cpu_clock()
     t0 = time.perf_counter()
     proc = subprocess.Popen(_ffmpeg_cmd(ffmpeg, w, h, fps, out, preset), stdin=subprocess.PIPE)
     n = 0
@@ -60,10 +73,11 @@ def _timed_encode(frames_iter, ffmpeg: str, w: int, h: int, fps: float, preset: 
     proc.stdin.close()
     rc = proc.wait()
     dt = time.perf_counter() - t0
+    c1, k1 = cpu_clock()
     os.unlink(out)
     if rc != 0:
         raise RuntimeError("ffmpeg failed")
-    return dt, n
+    return dt, n, c1 - c0, k1 - k0
 
 
 def _edges(parents):
@@ -139,11 +153,14 @@ def pyrender_worker(npz: str, size: int, shadows: bool, ffmpeg: str) -> dict:
 
     list(frames())  # warm-up (shader compilation)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     n = sum(1 for _ in frames())
     render_s = time.perf_counter() - t0
-    enc_s, _ = _timed_encode(frames(), ffmpeg, size, size, fps)
+    render_cpu = time.process_time() - c0
+    enc_s, _, _, enc_cpu = _timed_encode(frames(), ffmpeg, size, size, fps)
     rend.delete()
-    return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "frames": n}
+    return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "frames": n,
+            "render_cpu_ms": 1e3 * render_cpu / n, "encode_cpu_ms": 1e3 * enc_cpu / n}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -319,7 +336,7 @@ def flowreel_variant(ch, size: int, ffmpeg: str, **settings) -> dict:
     render_s = time.perf_counter() - t0
     render_cpu = time.process_time() - c0
     n = len(frames)
-    enc_only, _ = _timed_encode(iter(frames), ffmpeg, size, size, fs.fps, s.preset)
+    enc_only, _, _, enc_cpu = _timed_encode(iter(frames), ffmpeg, size, size, fs.fps, s.preset)
     del frames
     fs.close()
     with tempfile.TemporaryDirectory() as d:
@@ -327,20 +344,25 @@ def flowreel_variant(ch, size: int, ffmpeg: str, **settings) -> dict:
         res = render_video(Scene([ch]), s, Path(d) / "bench.mp4")
         enc_s = time.perf_counter() - t0
     return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "encode_only_fps": n / enc_only,
-            "render_ms_per_frame": 1e3 * render_s / n, "render_cpu_ms_per_frame": 1e3 * render_cpu / n,
-            "encode_ms_per_frame": 1e3 * enc_only / n, "frames": n, "encode_wait_s": res.encode_wait_s,
-            "settings": {k: v for k, v in settings.items()}}
+            "render_cpu_ms": 1e3 * render_cpu / n, "encode_cpu_ms": 1e3 * enc_cpu / n,
+            "render_ms_per_frame": 1e3 * render_s / n, "encode_ms_per_frame": 1e3 * enc_only / n, "frames": n,
+            "encode_wait_s": res.encode_wait_s, "settings": {k: v for k, v in settings.items()}}
 
 
 def mpl_variant(gen, P, parents, size: int, ffmpeg: str, fps: float) -> dict:
     t0 = time.perf_counter()
+    c0 = time.process_time()
     frames = list(gen(P, parents, size))
     render_s = time.perf_counter() - t0
+    render_cpu = time.process_time() - c0
     h, w = frames[0].shape[:2]
+    n = len(frames)
+    enc_only, _, _, enc_cpu = _timed_encode(iter(frames), ffmpeg, w, h, fps)
     del frames
-    enc_s, n = _timed_encode(gen(P, parents, size), ffmpeg, w, h, fps)
-    return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "frames": n,
-            "render_ms_per_frame": 1e3 * render_s / n, "size": [w, h]}
+    enc_s, n, _, _ = _timed_encode(gen(P, parents, size), ffmpeg, w, h, fps)
+    return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "encode_only_fps": n / enc_only,
+            "render_cpu_ms": 1e3 * render_cpu / n, "encode_cpu_ms": 1e3 * enc_cpu / n,
+            "render_ms_per_frame": 1e3 * render_s / n, "frames": n, "size": [w, h]}
 
 
 def pyrender_variant(python: str, ch, size: int, shadows: bool, ffmpeg: str) -> dict:
@@ -421,19 +443,18 @@ def main(argv: list[str] | None = None) -> int:
 
 def _print_table(size: int, res: dict) -> None:
     best = res.get("mpl_best", {})
-    print(f"\n{size}x{size}: fps (render only | render+encode), ratio of render+encode to mpl_best")
+    print(f"\n{size}x{size}: wall fps (render only | render+encode); CPU ms per frame (render + encode);"
+          f" speed-up over mpl_best in wall fps (render+encode) and in CPU per frame")
     for name, r in res.items():
         if "error" in r:
-            print(f"  {name:22s} {r['error']}")
+            print(f"  {name:20s} {r['error']}")
             continue
-        ratio = ""
+        wall = cpu = ""
         if best.get("render_encode_fps"):
-            ratio = f"x{r['render_encode_fps'] / best['render_encode_fps']:.1f}"
-        extra = ""
-        if "encode_only_fps" in r:
-            extra = (f"   render {r['render_ms_per_frame']:.1f} ms/frame (cpu {r['render_cpu_ms_per_frame']:.1f}) "
-                     f"vs encode {r['encode_ms_per_frame']:.1f} ms/frame")
-        print(f"  {name:22s} {r['render_fps']:7.1f} | {r['render_encode_fps']:7.1f}  {ratio:>6s}{extra}")
+            wall = f"x{r['render_encode_fps'] / best['render_encode_fps']:.1f}"
+            cpu = f"x{(best['render_cpu_ms'] + best['encode_cpu_ms']) / (r['render_cpu_ms'] + r['encode_cpu_ms']):.1f}"
+        print(f"  {name:20s} {r['render_fps']:7.1f} | {r['render_encode_fps']:7.1f}   cpu {r['render_cpu_ms']:6.1f}"
+              f" + {r['encode_cpu_ms']:5.1f} ms   {wall:>6s} {cpu:>6s}")
 
 
 if __name__ == "__main__":

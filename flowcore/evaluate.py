@@ -25,7 +25,8 @@ Generation (paper Table gen) - `evaluate_generation`
 
 Retargeting (paper Table retargeting) - `evaluate_retarget`
   Mixamo pairs: target = a clip of the split (held-out motions and the held-out character), source =
-  the same motion file on another character; Mixamo's own retarget (the target file) is ground truth.
+  the same motion file on another character, with the same frame count (Mixamo's retarget keeps it;
+  files of different length are other takes); Mixamo's own retarget (the target file) is ground truth.
   Both are read from the cache (exact FK decode of the stored features, first `frames` frames), so
   each sits in its own canonical frame (first-frame root at x = z = 0 facing +Z, floor at y = 0).
   Error convention (SAN): global joint-position MSE averaged over (T, J, xyz), divided by the target's
@@ -557,10 +558,13 @@ def retarget_errors(pred: np.ndarray, gt: np.ndarray, skeleton, pred_contacts: n
     return out
 
 
-def mixamo_pairs(view: CacheView, split: str, limit: int | None, exclude_source_splits: Sequence[str] = ()
-                 ) -> list[tuple[int, int]]:
+def mixamo_pairs(view: CacheView, split: str, limit: int | None, exclude_source_splits: Sequence[str] = (),
+                 same_length: bool = True) -> list[tuple[int, int]]:
     """(source clip, target clip): target = a Mixamo clip of `split`; source = the same motion file
-    on another character. Deterministic hash order; `limit` first."""
+    on another character. Mixamo's retarget keeps the frame count, so with `same_length` pairs whose
+    files differ in length (a different take under the same name; one motion in our set, e.g.
+    Kaya's in-place 'Catwalk Walk Forward Arc 90L') are not ground-truth pairs and are left out.
+    Deterministic hash order; `limit` first."""
     mix = [int(c) for c in view.clips(None, ["mixamo"]) if not view.mirrored[c]]
     by_name: dict[str, list[int]] = {}
     for c in mix:
@@ -570,7 +574,8 @@ def mixamo_pairs(view: CacheView, split: str, limit: int | None, exclude_source_
         if view.split[t] != split:
             continue
         for s_ in by_name[str(view.name[t])]:
-            if s_ != t and view.character[s_] != view.character[t] and view.split[s_] not in exclude_source_splits:
+            if s_ != t and view.character[s_] != view.character[t] and view.split[s_] not in exclude_source_splits \
+                    and (not same_length or view.clip_len[s_] == view.clip_len[t]):
                 pairs.append((s_, t))
     pairs.sort(key=lambda p: _hash(f"pair/{view.name[p[1]]}/{view.character[p[0]]}/{view.character[p[1]]}"))
     return pairs if limit is None else pairs[:limit]

@@ -497,8 +497,9 @@ class Engine:
             self._set(prog, "u_focus", focus_xz)
             self._set(prog, "u_fade", fade)
 
-        ctx.enable(mgl.DEPTH_TEST)
-        ctx.disable(mgl.CULL_FACE | mgl.BLEND)
+        # The floor is the first thing drawn and a plane: no depth test or depth writes needed
+        # (figures are then never hidden by the floor, in either anti-aliasing path).
+        ctx.disable(mgl.DEPTH_TEST | mgl.CULL_FACE | mgl.BLEND)
         if s.floor:
             self._set(P.floor, "u_center", focus_xz)
             self._set(P.floor, "u_half", 3.7 * dist)   # just past the fade into the background
@@ -511,15 +512,13 @@ class Engine:
                 cast_arr = np.concatenate(cast) if cast and not (dl.meshes or dl.ghost_meshes) else None
                 self.footprint_vbo.write(self._footprint(light_centre, dl.shadow_radius, dl.floor_y,
                                                          cast_arr).tobytes())
-                ctx.disable(mgl.DEPTH_TEST)
                 ctx.enable(mgl.BLEND)
                 ctx.blend_func = mgl.DST_COLOR, mgl.ZERO
                 P.floor_shadow_vao.render(mgl.TRIANGLE_STRIP)
-                ctx.enable(mgl.DEPTH_TEST)
                 self._mark("floor_shadow")
         ctx.enable(mgl.BLEND)
         ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
-        base.depth_mask = False
+        base.depth_mask = False     # trails lie on the floor: drawn over it, never over figures
         for tr in dl.trails:
             self._set(P.trail, "u_now", float(dl.frame))
             self._set(P.trail, "u_span", float(tr.span))
@@ -528,6 +527,7 @@ class Engine:
             if n >= 4:
                 self._trail_vao(tr).render(mgl.TRIANGLE_STRIP, vertices=n)
         base.depth_mask = True
+        ctx.enable(mgl.DEPTH_TEST)
         self._mark("trails")
 
         # Figure layer. With MSAA the figures go into a multisampled layer with a transparent

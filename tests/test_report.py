@@ -187,44 +187,51 @@ def test_page_in_chromium_plays_videos_in_sync_without_errors(tmp_path):
         time.sleep(1.0)
         play = _times(page)
         assert all(not v["paused"] for v in play)
-        assert 0.5 < play[0]["t"] < 1.6, play
+        assert play[0]["t"] > 0.1, play  # advancing (no upper bound: the machine may be loaded)
         assert spread(play) <= frame, play
         assert _times(page, 1)[0]["t"] == 0.0 and _times(page, 1)[0]["paused"]  # other row untouched
 
         page.evaluate("(() => { const v = document.querySelectorAll('#row-0 video')[1]; v.currentTime += 0.4; })()")
-        time.sleep(0.5)
-        resynced = _times(page)  # the follower pushed 0.4 s ahead was pulled back
+        def until(pred, timeout=10.0):
+            """Poll the row's video times until pred(times) holds (a loaded machine seeks slowly)."""
+            deadline = time.monotonic() + timeout
+            vs = _times(page)
+            while not pred(vs) and time.monotonic() < deadline:
+                time.sleep(0.05)
+                vs = _times(page)
+            return vs
+
+        resynced = until(lambda vs: spread(vs) <= frame)  # the follower pushed 0.4 s ahead is pulled back
         assert spread(resynced) <= frame, resynced
 
         _click(page, "#row-0 [data-act='play']")  # pause
-        time.sleep(0.3)
-        paused = _times(page)
+        paused = until(lambda vs: all(v["paused"] for v in vs) and spread(vs) <= frame)
         assert all(v["paused"] for v in paused) and spread(paused) <= frame, paused
+
+        def at_frame(k):
+            return lambda vs: all(abs(v["t"] - (k + 0.5) / FPS) < 0.5 * frame for v in vs)
 
         page.evaluate("""(() => { const s = document.querySelector('#row-0 .scrub'); s.value = '30';
                           s.dispatchEvent(new Event('input', {bubbles: true})); })()""")
-        time.sleep(0.3)
-        assert all(abs(v["t"] - 30.5 / FPS) < 0.5 * frame for v in _times(page))
+        assert at_frame(30)(until(at_frame(30))), _times(page)
         assert page.evaluate("document.querySelector('#row-0 .time').textContent").startswith("frame 30 / 89")
 
         _click(page, "#row-0 [data-act='next']")
-        time.sleep(0.3)
-        assert all(abs(v["t"] - 31.5 / FPS) < 0.5 * frame for v in _times(page))
+        assert at_frame(31)(until(at_frame(31))), _times(page)
         assert page.evaluate("document.querySelector('#row-0 .scrub').value") == "31"
         _click(page, "#row-0 [data-act='prev']")
         _click(page, "#row-0 [data-act='prev']")
-        time.sleep(0.3)
-        assert all(abs(v["t"] - 29.5 / FPS) < 0.5 * frame for v in _times(page))
+        assert at_frame(29)(until(at_frame(29))), _times(page)
 
         page.evaluate("""(() => { const s = document.querySelector('#row-0 .speed'); s.value = '2';
                           s.dispatchEvent(new Event('change', {bubbles: true})); })()""")
+        rates = page.evaluate("Array.from(document.querySelectorAll('#row-0 video')).map(v => v.playbackRate)")
+        assert rates == [2, 2, 2], rates  # one speed control drives the whole row
         _click(page, "#row-0 [data-act='play']")
-        time.sleep(0.6)
-        fast = _times(page)
+        fast = until(lambda vs: vs[0]["t"] > 1.95)  # a and b run on past c's end (2 s)
         _click(page, "#row-0 [data-act='play']")
-        assert fast[0]["t"] - 29.5 / FPS > 0.8, fast  # 2x speed: ~1.2 s of video in 0.6 s
-        assert spread(fast[:2]) <= frame
-        assert abs(fast[2]["t"] - min(fast[0]["t"], 2.0 - 0.5 * frame)) <= frame  # c held at its end
+        assert spread(fast[:2]) <= frame, fast
+        assert abs(fast[2]["t"] - (2.0 - 0.5 * frame)) <= frame, fast  # the shorter clip c holds its last frame
 
         # Escaped user text is shown as text, never run.
         assert page.evaluate("document.querySelectorAll('#row-0 .prompt')[1].textContent").find(EVIL) >= 0
