@@ -36,7 +36,9 @@ Retargeting (paper Table retargeting) - `evaluate_retarget`
   at the origin; no rotation is fitted. Foot skate: mean horizontal foot-joint speed (cm/s) on frames
   the METHOD labels as contact (ours: the model's x_gen contact channels; Copy: the source's labels,
   which it copies). Contact accuracy: agreement of those labels with the ground truth's (the cache's
-  contact channels), per label and per frame (all four right).
+  contact channels), per label and per frame (all four right); also of labels derived from the
+  output positions by flowcore.contacts.foot_contacts (the rule that made the ground truth's), since
+  FlowEdit keeps the source's contact channels almost exactly, so its labels equal Copy's.
   Rows: Copy (source local rotations on the target skeleton, root translation scaled by the ratio of
   T-pose hip heights), Copy + foot IK (flowcore.postprocess on the source labels), ours with the direct
   position decode of x_ret, ours via FK (paper), ours + post-processing. The FlowEdit start step
@@ -64,19 +66,28 @@ Editing (paper Sec. Motion Editing; automatic proxies for its user study) - `eva
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 from flowcore.errors import InputError
 from flowcore.evaluator import CacheView, Evaluator, TextTable
-from flowcore.metrics import (Estimate, bone_length_error, clip_score, contact_accuracy, diversity, fid,
-                              mse_height_normalised, multimodality, r_precision)
+from flowcore.metrics import (
+    Estimate,
+    bone_length_error,
+    clip_score,
+    contact_accuracy,
+    diversity,
+    fid,
+    mse_height_normalised,
+    multimodality,
+    r_precision,
+)
 
 Progress = Callable[[str, int], Any] | None
 
@@ -191,6 +202,21 @@ def _pad_batch(engine: Any, feats: Sequence[np.ndarray]) -> tuple[torch.Tensor, 
         x[i, : len(f)] = engine.normalise(f)
         m[i, : len(f)] = True
     return x, m
+
+
+def check_compatible(engine: Any, view: CacheView, evaluator: Evaluator | None = None) -> None:
+    """The checkpoint (and evaluator) must use the cache's frame rate and feature layout."""
+    D = int(engine.model.cfg.d_feature)
+    if D != view.layout.D or tuple(engine.joint_names) != tuple(view.joint_names):
+        raise InputError(f"checkpoint {engine.checkpoint} has {D} feature channels on joints "
+                         f"{list(engine.joint_names)[:4]}..., the cache {view.layout.D} on {list(view.joint_names)[:4]}...; "
+                         "evaluate on a cache built for this model's topology", view.root)
+    if abs(engine.fps - view.fps) > 1e-6:
+        raise InputError(f"checkpoint {engine.checkpoint} runs at {engine.fps:g} fps but the cache at {view.fps:g} fps",
+                         view.root)
+    if evaluator is not None and evaluator.cfg.d_gen != view.layout.D_gen:
+        raise InputError(f"the evaluator reads {evaluator.cfg.d_gen} x_gen channels, the cache has {view.layout.D_gen}",
+                         evaluator.path)
 
 
 def model_frames(engine: Any, frames: int | None) -> int:
@@ -357,8 +383,7 @@ def evaluate_generation(evaluator: Evaluator | str | Path, data: str | Path,
     engines = [(label, load_engine(ck), ck) for label, ck in checkpoints]
     for _, eng, _ in engines:
         share_text_encoder(ev, eng)
-        if abs(eng.fps - view.fps) > 1e-6:
-            raise InputError(f"checkpoint runs at {eng.fps:g} fps but the cache at {view.fps:g} fps", view.root)
+        check_compatible(eng, view, ev)
     frames_cap = [ev.cfg.max_frames + 1] + [e.max_frames for _, e, _ in engines]
     frames = int(min(frames_cap + ([s.frames] if s.frames else [])))
     items = generation_items(view, split, sources, limit, frames, s.seed)
@@ -542,7 +567,11 @@ def foot_joints(skeleton) -> list[int]:
 
 def retarget_errors(pred: np.ndarray, gt: np.ndarray, skeleton, pred_contacts: np.ndarray | None,
                     gt_contacts: np.ndarray | None, fps: float) -> dict[str, float]:
-    """SAN MSE x10^3 (after floor_aligned), foot skate (cm/s on pred_contacts), contact accuracies."""
+    """SAN MSE x10^3 (after floor_aligned), foot skate (cm/s on pred_contacts), contact accuracies of
+    the method's labels (`contact_acc`, `frame_contact_acc`) and of labels derived from the predicted
+    positions by flowcore.contacts.foot_contacts, the rule behind the ground truth's labels
+    (`contact_acc_pos`, `frame_contact_acc_pos`)."""
+    from flowcore.contacts import foot_contacts
     from flowcore.postprocess import foot_skate
 
     T = min(len(pred), len(gt))
@@ -555,6 +584,9 @@ def retarget_errors(pred: np.ndarray, gt: np.ndarray, skeleton, pred_contacts: n
         out["skate"] = foot_skate(pred, pc, foot_joints(skeleton), fps)
         if gt_contacts is not None:
             out["contact_acc"], out["frame_contact_acc"] = contact_accuracy(pc, np.asarray(gt_contacts, bool)[:T])
+    if gt_contacts is not None:
+        derived = foot_contacts(pred, skeleton, fps)
+        out["contact_acc_pos"], out["frame_contact_acc_pos"] = contact_accuracy(derived, np.asarray(gt_contacts, bool)[:T])
     return out
 
 
@@ -677,12 +709,12 @@ def evaluate_retarget(data: str | Path, checkpoint: str | Path | None = None, se
                       split: str = "test", val_split: str = "val", progress: bool = True,
                       view: CacheView | None = None) -> dict[str, Any]:
     """Paper Table retargeting on Mixamo pairs of the cache + unseen presets (see module doc)."""
-    from flowcore.presets import skeleton_preset
 
     s = settings or RetargetSettings()
     t_start = time.time()
     view = view or CacheView(data)
     engine = load_engine(checkpoint)
+    check_compatible(engine, view)
     frames = model_frames(engine, s.frames)
     test_pairs = mixamo_pairs(view, split, s.limit)
     val_pairs = mixamo_pairs(view, val_split, s.val_limit, exclude_source_splits=(split,))
@@ -783,13 +815,16 @@ def retarget_markdown(res: dict[str, Any]) -> str:
     lines = [f"Mixamo {res['split']} pairs: {res['pairs']} (source -> target character, same motion; Mixamo's "
              f"retarget = ground truth); first {res['frames']} feature frames at {res['fps']:g} fps. "
              f"Ours: FlowEdit, Euler, w_skel {s['w_skel']}, tau_min = {res['chosen_tau']:g} ({res['chosen_by']}).",
-             f"Convention: {res['convention']}. Foot skate on the method's own contact labels; contact accuracy "
-             "against the ground truth's labels. Cells: mean / median.", "",
-             "| Method | MSE ×10³ ↓ (mean / median) | Foot skate cm/s ↓ | Contact acc ↑ | Frame contact acc ↑ | Bone-length err |",
-             "|---|---|---|---|---|---|"]
+             f"Convention: {res['convention']}. Foot skate on the method's own contact labels (ours: predicted "
+             "channels; Copy: the source's). Contact accuracy against the ground truth's labels, of the method's labels "
+             "and of labels derived from the output positions (the ground truth's rule). Cells: mean / median.", "",
+             "| Method | MSE ×10³ ↓ (mean / median) | Foot skate cm/s ↓ | Contact acc ↑ | Frame contact acc ↑ | "
+             "Contact acc, from positions ↑ | Frame contact acc, from positions ↑ | Bone-length err |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, d in res["main"].items():
         lines.append(f"| {name} | {_mm(d, 'mse')} | {_mm(d, 'skate')} | {_m(d, 'contact_acc')} | "
-                     f"{_m(d, 'frame_contact_acc')} | {_m(d, 'bone_err', 4)} |")
+                     f"{_m(d, 'frame_contact_acc')} | {_m(d, 'contact_acc_pos')} | {_m(d, 'frame_contact_acc_pos')} | "
+                     f"{_m(d, 'bone_err', 4)} |")
     lines += ["", "Start-step sweep on the test pairs (tau_min = k/100; MSE ×10³ mean / median; "
               "the chosen step is fixed on validation, marked *):", "",
               "| k | MSE FK | MSE direct | MSE FK + post | skate FK | skate FK + post | val MSE FK (mean) |",
@@ -1001,6 +1036,7 @@ def evaluate_edit(evaluator: Evaluator | str | Path, data: str | Path, checkpoin
     view = view or CacheView(data)
     engine = load_engine(checkpoint)
     share_text_encoder(ev, engine)
+    check_compatible(engine, view, ev)
     frames = model_frames(engine, s.frames)
     specs = edit_specs(view, split, s.limit, s.families)
     if not specs:
@@ -1135,12 +1171,11 @@ def plot_edit_tradeoff(res: dict[str, Any], path: str | Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    import os
+    from flowcore.atomic import atomic_write
 
-    os.replace(tmp, path)
+    path = Path(path)
+    try:
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=120))
+    finally:
+        plt.close(fig)
     return path

@@ -37,15 +37,16 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from flowcore.errors import InputError
 from flowcore.atomic import atomic_write_bytes
+from flowcore.errors import InputError
 
 WEIGHTS = "evaluator.safetensors"
 SIDECAR = "evaluator.json"
@@ -385,7 +386,7 @@ class Evaluator:
         return d
 
     @classmethod
-    def load(cls, path: str | Path, text_encoder: Any = None) -> "Evaluator":
+    def load(cls, path: str | Path, text_encoder: Any = None) -> Evaluator:
         """Load `path` (the directory, or its evaluator.json / evaluator.safetensors)."""
         from flowcore.checkpoint import read_json, read_tensors
 

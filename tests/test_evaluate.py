@@ -181,7 +181,7 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, tmp_path, capsys)
                                    "Ours + post-processing"]
     for name, d in main_rows.items():
         assert {"mean", "median"} <= set(d["mse"]) and d["mse"]["n"] == 2, name
-        assert {"skate", "contact_acc", "frame_contact_acc"} <= set(d), name
+        assert {"skate", "contact_acc", "frame_contact_acc", "contact_acc_pos", "frame_contact_acc_pos"} <= set(d), name
     assert main_rows["Ours, via FK"]["bone_err"]["mean"] < 1e-6  # FK decode: bone lengths by construction
     pr = r["presets"]["per_preset"]
     assert set(pr) == {"tall", "child"} and pr["child"]["fk"]["bone_err"]["mean"] < 1e-6
@@ -194,7 +194,7 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, tmp_path, capsys)
                  "--batch", "4"]) == 0
     e = json.loads((out / "edit.json").read_text())
     assert e["edits"] == 4 and e["families"]
-    for fam, d in e["families"].items():
+    for d in e["families"].values():
         assert set(d["methods"]) == {"source (unedited)", "FlowEdit tau_min=0.1", "FlowEdit tau_min=0.5",
                                      "regenerate (target prompt)", "MDM-style inpainting"}
         src = d["methods"]["source (unedited)"]

@@ -10,8 +10,15 @@ import pytest
 import torch
 
 from flowcore.errors import InputError
-from flowcore.evaluator import (CacheView, Evaluator, EvaluatorConfig, RetrievalModel, info_nce, label_key,
-                                retrieval_scores)
+from flowcore.evaluator import (
+    CacheView,
+    Evaluator,
+    EvaluatorConfig,
+    RetrievalModel,
+    info_nce,
+    label_key,
+    retrieval_scores,
+)
 
 torch.set_num_threads(1)
 

@@ -15,11 +15,10 @@ the commands behind the published tables.
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -153,12 +152,20 @@ def _machine() -> dict[str, Any]:
 
 
 def _write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    from flowcore.atomic import atomic_write_text
+
+    atomic_write_text(path, text)
+
+
+def _json_safe(obj: Any) -> Any:
+    """NaN/inf -> None (strict JSON), tuples -> lists, recursively."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
 
 
 def _finish(args: argparse.Namespace, name: str, result: dict[str, Any], markdown: str, t0: float) -> int:
@@ -168,7 +175,9 @@ def _finish(args: argparse.Namespace, name: str, result: dict[str, Any], markdow
     result["argv"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k != "func"}
     result["machine"] = _machine()
     result["total_wall_s"] = round(time.time() - t0, 1)
-    _write(out / f"{name}.json", json.dumps(result, indent=1, default=str, allow_nan=True))
+    from flowcore.atomic import atomic_write_json
+
+    atomic_write_json(out / f"{name}.json", _json_safe(result))
     header = f"# {name} evaluation\n\n"
     footer = f"\nWall time {result['total_wall_s']} s; machine: {result['machine']['processor']}, " \
              f"{result['machine']['cpus']} CPUs.\n"
@@ -188,7 +197,11 @@ def _limit(v: int | None) -> int | None:
 
 def run_train_evaluator(args: argparse.Namespace) -> int:
     _setup(args)
-    from flowcore.evaluator import EvaluatorTraining, evaluator_markdown, train_evaluator
+    from flowcore.evaluator import (
+        EvaluatorTraining,
+        evaluator_markdown,
+        train_evaluator,
+    )
 
     t0 = time.time()
     tr = EvaluatorTraining(steps=args.steps, batch_size=args.batch_size, lr=args.lr, window=args.window,
@@ -204,7 +217,11 @@ def run_train_evaluator(args: argparse.Namespace) -> int:
 
 def run_generation(args: argparse.Namespace) -> int:
     _setup(args)
-    from flowcore.evaluate import GenerationSettings, evaluate_generation, generation_markdown
+    from flowcore.evaluate import (
+        GenerationSettings,
+        evaluate_generation,
+        generation_markdown,
+    )
 
     t0 = time.time()
     s = GenerationSettings(solver=args.solver, steps=args.steps, w_text=args.w_text, w_skel=args.w_skel,
@@ -232,7 +249,12 @@ def run_retarget(args: argparse.Namespace) -> int:
 
 def run_edit(args: argparse.Namespace) -> int:
     _setup(args)
-    from flowcore.evaluate import EditSettings, edit_markdown, evaluate_edit, plot_edit_tradeoff
+    from flowcore.evaluate import (
+        EditSettings,
+        edit_markdown,
+        evaluate_edit,
+        plot_edit_tradeoff,
+    )
 
     t0 = time.time()
     s = EditSettings(taus=tuple(args.taus), steps=args.steps, gen_steps=args.gen_steps, batch=args.batch,
