@@ -35,11 +35,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+import torch
+from torch.utils.flop_counter import FlopCounterMode
 
-from flowcore.flow import Condition, cfg_velocity, model_evaluations, sample  # noqa: E402
-from flowcore.model import FlowTransformer, make_config  # noqa: E402
+from flowcore.flow import Condition, cfg_velocity, model_evaluations, sample
+from flowcore.model import FlowTransformer, make_config
 
 FRAMES = 120  # 4 s at 30 fps
 
@@ -49,25 +49,39 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
+CPU_TIMES: dict[int, float] = {}  # id(fn) -> median process CPU seconds of the last timed() call
+
+
 def timed(fn, device: torch.device, reps: int, warmup: int = 1) -> float:
-    """Median wall time of fn() in seconds."""
+    """Median wall time of fn() in seconds (the median process CPU time goes to CPU_TIMES)."""
     for _ in range(warmup):
         fn()
     sync(device)
-    ts = []
+    ts, cs = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         sync(device)
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    CPU_TIMES[id(fn)] = statistics.median(cs)
     return statistics.median(ts)
 
 
-def matmul_flops(device: torch.device, n: int = 2048) -> float:
+def timed_cpu(fn, device: torch.device, reps: int) -> tuple[float, float]:
+    """(median wall s, median process CPU s). On a shared machine with 1 thread the CPU time is the
+    better estimate of the quiet-machine wall time."""
+    wall = timed(fn, device, reps)
+    return wall, CPU_TIMES.pop(id(fn))
+
+
+def matmul_flops(device: torch.device, n: int = 2048) -> tuple[float, float]:
+    """fp32 matmul throughput: (FLOP per wall second, FLOP per process-CPU second)."""
     a = torch.randn(n, n, device=device)
     b = torch.randn(n, n, device=device)
-    dt = timed(lambda: a @ b, device, reps=5 if device.type == "cpu" else 50, warmup=2)
-    return 2 * n ** 3 / dt
+    wall, cpu = timed_cpu(lambda: a @ b, device, reps=5 if device.type == "cpu" else 50)
+    flop = 2 * n ** 3
+    return flop / wall, (flop / cpu if device.type == "cpu" else flop / wall)
 
 
 def condition(cfg, device: torch.device, L: int = 24) -> Condition:
@@ -85,8 +99,11 @@ def count_flops(cfg, cond: Condition, device: torch.device, w_text: float, w_ske
     return int(fc.get_total_flops())
 
 
-def bench_config(name: str, device: torch.device, peak: float, full: bool, rk4_steps, euler_steps,
+def bench_config(name: str, device: torch.device, peak: tuple[float, float], full: bool, rk4_steps, euler_steps,
                  budget_s: float) -> list[dict]:
+    """peak = (matmul FLOP per wall second, per CPU second); utilisation is reported against both:
+    wall (what a user sees) and CPU (robust on a shared machine: FLOP per CPU second of the model vs
+    of a big matmul)."""
     cfg = make_config(name)
     torch.manual_seed(0)
     model = FlowTransformer(cfg).to(device).eval()
@@ -98,31 +115,37 @@ def bench_config(name: str, device: torch.device, peak: float, full: bool, rk4_s
     rows: list[dict] = []
 
     with torch.inference_mode():
-        t_eval2 = timed(lambda: cfg_velocity(model, x, tau, cond, 2.0, 1.0), device, reps)  # 2 branches
-        t_b3 = timed(lambda: cfg_velocity(model, x, tau, cond, 2.0, 0.5), device, reps)  # 3 rows, one forward
-        t_s3 = timed(lambda: cfg_velocity(model, x, tau, cond, 2.0, 0.5, batched=False), device, reps)
+        t_eval2, c_eval2 = timed_cpu(lambda: cfg_velocity(model, x, tau, cond, 2.0, 1.0), device, reps)  # 2 branches
+        t_b3, c_b3 = timed_cpu(lambda: cfg_velocity(model, x, tau, cond, 2.0, 0.5), device, reps)  # 3 rows, 1 forward
+        t_s3, c_s3 = timed_cpu(lambda: cfg_velocity(model, x, tau, cond, 2.0, 0.5, batched=False), device, reps)
     flops2 = count_flops(cfg, cond, device, 2.0, 1.0)
     flops3 = count_flops(cfg, cond, device, 2.0, 0.5)
     base = dict(config=name, params_M=round(n_params / 1e6, 2), layers=cfg.n_layers, D_h=cfg.d_hidden,
                 J=cfg.n_joints, adaln=cfg.adaln)
-    rows.append(dict(base, kind="eval", branches=2, seconds=t_eval2, gflop=flops2 / 1e9,
-                     gflops_per_s=flops2 / t_eval2 / 1e9, utilisation=flops2 / t_eval2 / peak))
-    rows.append(dict(base, kind="eval", branches=3, seconds=t_b3, gflop=flops3 / 1e9,
-                     gflops_per_s=flops3 / t_b3 / 1e9, utilisation=flops3 / t_b3 / peak,
-                     separate_seconds=t_s3, separate_over_batched=t_s3 / t_b3))
+    rows.append(dict(base, kind="eval", branches=2, seconds=t_eval2, cpu_seconds=c_eval2, gflop=flops2 / 1e9,
+                     gflops_per_s=flops2 / t_eval2 / 1e9, utilisation=flops2 / t_eval2 / peak[0],
+                     utilisation_cpu=flops2 / c_eval2 / peak[1]))
+    rows.append(dict(base, kind="eval", branches=3, seconds=t_b3, cpu_seconds=c_b3, gflop=flops3 / 1e9,
+                     gflops_per_s=flops3 / t_b3 / 1e9, utilisation=flops3 / t_b3 / peak[0],
+                     utilisation_cpu=flops3 / c_b3 / peak[1],
+                     separate_seconds=t_s3, separate_cpu_seconds=c_s3, separate_over_batched=t_s3 / t_b3,
+                     separate_over_batched_cpu=c_s3 / c_b3))
     for solver, steps_list in (("rk4", rk4_steps), ("euler", euler_steps)):
         for steps in steps_list:
             n_eval = model_evaluations(solver, steps)
             est = n_eval * t_eval2
+            cpu = n_eval * c_eval2
             if full or est <= budget_s:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 sample(model, cond, FRAMES, solver=solver, steps=steps, w_text=2.0, w_skel=1.0, seed=0)
                 sync(device)
-                secs, how = time.perf_counter() - t0, "measured"
+                secs, cpu, how = time.perf_counter() - t0, time.process_time() - c0, "measured"
             else:
                 secs, how = est, "est"
-            rows.append(dict(base, kind="clip", solver=solver, steps=steps, evals=n_eval, seconds=secs, how=how,
-                             gflops_per_s=n_eval * flops2 / secs / 1e9, utilisation=n_eval * flops2 / secs / peak))
+            rows.append(dict(base, kind="clip", solver=solver, steps=steps, evals=n_eval, seconds=secs,
+                             cpu_seconds=cpu, how=how,
+                             gflops_per_s=n_eval * flops2 / secs / 1e9, utilisation=n_eval * flops2 / secs / peak[0],
+                             utilisation_cpu=n_eval * flops2 / cpu / peak[1]))
     return rows
 
 
@@ -150,20 +173,25 @@ def main(argv: list[str] | None = None) -> int:
     dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"device: {dev_name}; torch {torch.__version__}; load average before: {load_avg()}")
     peak = matmul_flops(device)
-    print(f"measured fp32 matmul (2048^3): {peak / 1e9:.1f} GFLOP/s")
+    print(f"measured fp32 matmul (2048^3): {peak[0] / 1e9:.1f} GFLOP/s wall, {peak[1] / 1e9:.1f} GFLOP per CPU-second")
     rows: list[dict] = []
     for name in args.configs:
         rows += bench_config(name, device, peak, args.full, args.rk4_steps, args.euler_steps, args.budget)
 
-    print("\n| config | params | one eval (2 branches) | GFLOP/eval | GFLOP/s | util. | 3 branches: 1 fwd | 3 fwds | ratio |")
+    print("\n| config | params | one eval (2 branches) wall / CPU | GFLOP/eval | GFLOP/s (wall) | util. wall / CPU "
+          "| 3 branches: 1 fwd | 3 fwds | ratio wall / CPU |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name in args.configs:
         e2 = next(r for r in rows if r["config"] == name and r["kind"] == "eval" and r["branches"] == 2)
         e3 = next(r for r in rows if r["config"] == name and r["kind"] == "eval" and r["branches"] == 3)
-        print(f"| {name} ({e2['layers']}x{e2['D_h']}, J={e2['J']}) | {e2['params_M']}M | {e2['seconds'] * 1e3:.1f} ms | "
-              f"{e2['gflop']:.2f} | {e2['gflops_per_s']:.1f} | {e2['utilisation'] * 100:.0f}% | "
-              f"{e3['seconds'] * 1e3:.1f} ms | {e3['separate_seconds'] * 1e3:.1f} ms | {e3['separate_over_batched']:.2f}x |")
-    print(f"\n4-s clip ({FRAMES} frames), w_text 2, w_skel 1 (2 branches), seconds (est = evaluations x eval time):")
+        print(f"| {name} ({e2['layers']}x{e2['D_h']}, J={e2['J']}) | {e2['params_M']}M | "
+              f"{e2['seconds'] * 1e3:.1f} / {e2['cpu_seconds'] * 1e3:.1f} ms | "
+              f"{e2['gflop']:.2f} | {e2['gflops_per_s']:.1f} | {e2['utilisation'] * 100:.0f}% / "
+              f"{e2['utilisation_cpu'] * 100:.0f}% | "
+              f"{e3['seconds'] * 1e3:.1f} ms | {e3['separate_seconds'] * 1e3:.1f} ms | "
+              f"{e3['separate_over_batched']:.2f}x / {e3['separate_over_batched_cpu']:.2f}x |")
+    print(f"\n4-s clip ({FRAMES} frames), w_text 2, w_skel 1 (2 branches): wall / process-CPU seconds "
+          "(est = evaluations x eval time):")
     cols = [("rk4", s) for s in args.rk4_steps] + [("euler", s) for s in args.euler_steps]
     print("| config | " + " | ".join(f"{s} {n}" for s, n in cols) + " |")
     print("|---|" + "---|" * len(cols))
@@ -172,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         for solver, steps in cols:
             r = next(r for r in rows if r["config"] == name and r["kind"] == "clip" and r["solver"] == solver
                      and r["steps"] == steps)
-            cells.append(f"{r['seconds']:.1f}" + (" est" if r["how"] == "est" else ""))
+            cells.append(f"{r['seconds']:.1f} / {r['cpu_seconds']:.1f}" + (" est" if r["how"] == "est" else ""))
         print(f"| {name} | " + " | ".join(cells) + " |")
 
     try:
@@ -188,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.json.with_suffix(args.json.suffix + ".tmp")
-        tmp.write_text(json.dumps(dict(device=dev_name, matmul_flops=peak, rows=rows), indent=1))
+        tmp.write_text(json.dumps(dict(device=dev_name, matmul_flops_wall=peak[0], matmul_flops_per_cpu_s=peak[1],
+                                       load_average=load_avg(), rows=rows), indent=1))
         os.replace(tmp, args.json)
     return 0
 

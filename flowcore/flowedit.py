@@ -38,7 +38,15 @@ from collections.abc import Callable
 import torch
 
 from flowcore.errors import InputError
-from flowcore.flow import Condition, GuidedQuery, check_finite, eval_mode, guided_x1_many, noise, velocity
+from flowcore.flow import (
+    Condition,
+    GuidedQuery,
+    check_finite,
+    eval_mode,
+    guided_x1_many,
+    noise,
+    velocity,
+)
 
 VARIANTS = ("velocity", "x1")
 

@@ -31,8 +31,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -87,13 +87,15 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         D, J = self.d_hidden, self.n_joints
+        if min(J, self.n_heads, self.n_joint_heads) < 1:
+            raise ValueError("n_joints, n_heads and n_joint_heads must be >= 1")
         checks = [
             (D % J == 0, f"d_hidden ({D}) must be divisible by n_joints ({J})"),
             (D % self.n_heads == 0 and (D // self.n_heads) % 2 == 0,
              f"d_hidden ({D}) / n_heads ({self.n_heads}) must be an even integer (RoPE)"),
             ((D // J) % self.n_joint_heads == 0 and (D // J // self.n_joint_heads) % 2 == 0,
-             f"d = d_hidden / n_joints ({D // J if D % J == 0 else D / J}) / n_joint_heads "
-             f"({self.n_joint_heads}) must be an even integer (RoPE)"),
+             (f"d = d_hidden / n_joints ({D // J if D % J == 0 else D / J}) / n_joint_heads "
+              f"({self.n_joint_heads}) must be an even integer (RoPE)")),
             (self.adaln in ADALN_MODES, f"adaln must be one of {ADALN_MODES}, got {self.adaln!r}"),
             (self.joint_attn_impl in ATTN_IMPLS and self.frame_attn_impl in ATTN_IMPLS,
              f"attention impls must be in {ATTN_IMPLS}"),

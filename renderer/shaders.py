@@ -31,12 +31,12 @@ float shadow_at(vec3 p, vec3 n) {
     vec3 c = lp.xyz / lp.w * 0.5 + 0.5;
     if (c.x < 0.0 || c.y < 0.0 || c.x > 1.0 || c.y > 1.0 || c.z > 1.0) return 1.0;
 #ifdef SOFT_SHADOWS
-    // 3x3 taps of hardware 2x2 PCF, 1.5 texels apart: soft penumbra, no noise (deterministic).
-    float s = 0.0;
-    for (int i = -1; i <= 1; i++)
-        for (int j = -1; j <= 1; j++)
-            s += texture(u_shadow_map, vec3(c.xy + vec2(i, j) * (1.5 * u_shadow_texel), c.z - 0.0008));
-    return s / 9.0;
+    // 2x2 taps of hardware 2x2 PCF, one texel apart: a 4x4-texel penumbra, no noise (deterministic);
+    // texture fetches are the expensive part on llvmpipe, so four rather than nine.
+    vec2 o = vec2(u_shadow_texel);
+    float z = c.z - 0.0008;
+    return 0.25 * (texture(u_shadow_map, vec3(c.xy + vec2(-o.x, -o.y), z)) + texture(u_shadow_map, vec3(c.xy + vec2(o.x, -o.y), z))
+                 + texture(u_shadow_map, vec3(c.xy + vec2(-o.x, o.y), z)) + texture(u_shadow_map, vec3(c.xy + vec2(o.x, o.y), z)));
 #else
     // one tap of hardware 2x2 PCF: enough on curved bodies (the floor uses the soft variant)
     return texture(u_shadow_map, vec3(c.xy, c.z - 0.0008));

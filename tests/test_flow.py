@@ -4,15 +4,23 @@ windows for long sequences, and a tiny model trained here on synthetic data."""
 
 from __future__ import annotations
 
-import math
 from types import SimpleNamespace
 
 import pytest
 import torch
 
 from flowcore.errors import InputError, SamplingError
-from flowcore.flow import (SOLVERS, Condition, cfg_velocity, cfg_x1, model_evaluations, noise, sample,
-                           velocity, window_starts)
+from flowcore.flow import (
+    SOLVERS,
+    Condition,
+    cfg_velocity,
+    cfg_x1,
+    model_evaluations,
+    noise,
+    sample,
+    velocity,
+    window_starts,
+)
 from flowcore.model import FlowTransformer, make_config
 
 torch.set_num_threads(1)

@@ -8,7 +8,14 @@ import dataclasses
 import pytest
 import torch
 
-from flowcore.model import (ADALN_MODES, PRESETS, FlowTransformer, apply_rope, make_config, rope_tables)
+from flowcore.model import (
+    ADALN_MODES,
+    PRESETS,
+    FlowTransformer,
+    apply_rope,
+    make_config,
+    rope_tables,
+)
 
 torch.set_num_threads(1)
 

@@ -5,16 +5,21 @@ the embedding cache (safetensors, keyed by encoder and prompt, atomic), and T5En
 from __future__ import annotations
 
 import os
-import shutil
-import warnings
 from pathlib import Path
 
 import pytest
 import torch
 
 from flowcore.errors import InputError
-from flowcore.textenc import (MINILM_ID, CachedTextEncoder, MiniLMEncoder, PromptTruncatedWarning, T5Encoder,
-                              TextEncoder, get_text_encoder)
+from flowcore.textenc import (
+    MINILM_ID,
+    CachedTextEncoder,
+    MiniLMEncoder,
+    PromptTruncatedWarning,
+    T5Encoder,
+    TextEncoder,
+    get_text_encoder,
+)
 
 torch.set_num_threads(1)
 
@@ -39,7 +44,7 @@ def test_minilm_per_token_states_masks_and_null_text(minilm):
     assert torch.count_nonzero(states[~mask]) == 0, "padding holds zeros"
     assert states[0, :n[0]].norm(dim=-1).min() > 1.0
     # Per-token states of a prompt do not depend on what else is in the batch (padding length).
-    alone, m_alone = minilm.encode([PROMPTS[0]])
+    alone, _ = minilm.encode([PROMPTS[0]])
     torch.testing.assert_close(alone[0, :n[0]], states[0, :n[0]], atol=1e-5, rtol=1e-4)
     # Different words give different states; the states are not the pooled sentence vector.
     assert (states[0, 1] - states[0, 4]).norm() > 1.0
@@ -51,7 +56,7 @@ def test_minilm_per_token_states_masks_and_null_text(minilm):
 def test_minilm_truncates_long_prompts_with_a_warning_naming_them(minilm):
     long = "the person " + "walks in a circle and " * 20 + "stops"
     with pytest.warns(PromptTruncatedWarning, match="truncated to 32") as rec:
-        states, mask = minilm.encode([long, "jump"])
+        _, mask = minilm.encode([long, "jump"])
     assert "the person walks in a circle" in str(rec[0].message)
     assert mask.shape[1] == 32 and mask[0].all() and mask[1].sum() == 3
 
@@ -97,7 +102,7 @@ def test_cache_adds_new_prompts_and_warns_on_cached_truncation(minilm, tmp_path)
     assert added == ["wave"] and len(cached) == 2
     reopened = CachedTextEncoder(minilm, path)
     with pytest.warns(PromptTruncatedWarning, match="cached"):
-        s, m = reopened.encode([long])
+        _, m = reopened.encode([long])
     assert m.sum() == 32
 
 
