@@ -390,6 +390,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="python of a throwaway venv with `pip install pyrender 'numpy<2'` (skipped if missing)")
     ap.add_argument("--skip", default="", help="comma-separated variants to skip (mpl_mdm, mpl_best, pyrender)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--profile", action="store_true",
+                    help="only print flowreel's CPU ms per frame per GL stage (Engine.profile) and exit")
     args = ap.parse_args(argv)
 
     sys.path.insert(0, str(REPO))
@@ -407,6 +409,21 @@ def main(argv: list[str] | None = None) -> int:
     results: dict = {"clip": src, "frames": ch.n_frames, "joints": ch.n_joints, "gl": backend.describe(),
                      "load_before": load, "sizes": {}}
     P, parents = ch.positions, np.asarray(ch.parents)
+    if args.profile:
+        from renderer import FrameStream, RenderSettings, Scene
+
+        for size in [int(s) for s in args.sizes.split(",")]:
+            for aa in ("edge", "msaa"):
+                with FrameStream(Scene([ch]), RenderSettings(width=size, height=size, aa=aa), text=False) as fs:
+                    fs.engine.render(fs.draw_list(0))
+                    fs.engine.profile = {}
+                    for k in range(fs.n_frames):
+                        fs.engine.render(fs.draw_list(k))
+                    prof, fs.engine.profile = fs.engine.profile, None
+                total = 1e3 * sum(prof.values()) / fs.n_frames
+                stages = "  ".join(f"{k} {1e3 * v / fs.n_frames:.2f}" for k, v in prof.items())
+                print(f"{size}x{size} aa={aa}: {total:.2f} ms/frame CPU | {stages}")
+        return 0
     for size in [int(s) for s in args.sizes.split(",")]:
         res: dict = {}
         res["flowreel"] = flowreel_variant(ch, size, ffmpeg)                      # shadows, edge AA

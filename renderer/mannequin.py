@@ -18,12 +18,17 @@ import numpy as np
 from renderer.geometry import bone_frames, pack_instances
 
 _FINGER = re.compile(r"thumb|index|middle|ring|pinky|finger|carpal")
+# cloth/hair/prop helper joints of production rigs (Mixamo: HairA, Hat, LSleeve, LeftPantLeg, Hood...)
+_ACCESSORY = re.compile(r"hair|hat|hood|sleeve|pant|backpack|string|tongue|cape|skirt|bag|weapon|prop|jaw|eye|"
+                        r"facial|anim|helper|ctrl|locator|target")
 
 
 def body_part(name: str) -> str:
     """Body part of the bone(s) *owned* by a joint (segments from the joint to its children)."""
     n = name.split(":")[-1].lower()
     n = re.sub(r"(^|[_.\s])[lr](?=[_.\s]|$)", " ", n).replace("left", "").replace("right", "")
+    if _ACCESSORY.search(n):
+        return "accessory"
     if _FINGER.search(n):
         return "finger"
     if "forearm" in n or "lowerarm" in n or "elbow" in n:
@@ -98,8 +103,8 @@ def build_segments(parents: np.ndarray, names: list[str] | None, sides: np.ndarr
 
     for p in range(J):
         part = parts[p]
-        kids = [c for c in children[p] if length[c] > 1e-3 and parts[c] != "finger"]
-        if part == "finger":
+        kids = [c for c in children[p] if length[c] > 1e-3 and parts[c] not in ("finger", "accessory")]
+        if part in ("finger", "accessory"):
             continue
         if part == "head":
             segs.append(Segment(p, -1, 0.056 * h, 0.062 * h, 0.056 * h, extend=0.02 * h, lift=0.062 * h))
@@ -112,6 +117,8 @@ def build_segments(parents: np.ndarray, names: list[str] | None, sides: np.ndarr
             continue
         for c in kids:
             L = length[c]
+            if part in ("pelvis", "spine") and parts[c] == "generic":
+                continue   # an unknown helper hanging off the torso would get the torso's girth
             if part == "pelvis":
                 if parts[c] == "thigh":
                     r = float(np.clip(0.34 * hip_w, 0.035 * h, 0.055 * h))

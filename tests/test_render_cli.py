@@ -81,6 +81,8 @@ def test_unreadable_inputs_exit_2_naming_the_file(tmp_path):
     assert r.returncode == 2 and "broken.bvh" in r.stderr
     r = flowreel("render", str(bad), "--out", str(tmp_path / "x.avi"))
     assert r.returncode == 2 and ".avi" in r.stderr
+    r = flowreel("render", str(bad), "--out", str(tmp_path), "--colors", "notacolour")
+    assert r.returncode == 2 and "notacolour" in r.stderr
 
 
 def test_impossible_sizes(tmp_path):

@@ -241,6 +241,7 @@ def _run(args: argparse.Namespace) -> int:
     from flowcore.errors import InputError
     from renderer import Scene, render_filmstrip, render_grid, render_poster, render_thumbnail, render_video
     from renderer.api import render_frames
+    from renderer.errors import RenderInputError
     from renderer.settings import parse_color
     from renderer.skinning import MeshBinding
 
