@@ -76,7 +76,7 @@ def fid(real: np.ndarray, gen: np.ndarray) -> float:
     """Fréchet distance between Gaussians fitted to real [N, d] and generated [M, d] embeddings."""
     mu1, mu2 = real.mean(0), gen.mean(0)
     s1, s2 = np.cov(real, rowvar=False), np.cov(gen, rowvar=False)
-    covmean, _ = linalg.sqrtm(s1 @ s2, disp=False)
+    covmean = linalg.sqrtm(s1 @ s2)
     if not np.isfinite(covmean).all():
         eps = np.eye(len(s1)) * 1e-6
         covmean = linalg.sqrtm((s1 + eps) @ (s2 + eps))
