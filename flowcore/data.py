@@ -36,6 +36,7 @@ The data root is always an argument; no dataset path is written in code.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import re
@@ -507,22 +508,15 @@ def build_cache(data_root: str | Path, out: str | Path, fps: float = DEFAULT_FPS
     skipped: list[dict[str, str]] = []
     bar = tqdm(total=len(jobs), desc="data build", unit="file", disable=not progress, file=sys.stderr)
     try:
-        if workers > 1 and len(jobs) > 1:
-            import multiprocessing as mp
+        with contextlib.ExitStack() as stack:
+            if workers > 1 and len(jobs) > 1:
+                import multiprocessing as mp
 
-            with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
+                pool = stack.enter_context(mp.get_context("fork").Pool(workers, initializer=_worker_init))
                 results = pool.imap(_process_job, jobs, chunksize=4)
-                for spec, recs, err in results:
-                    if err is not None:
-                        if strict:
-                            raise InputError(err, spec.path)
-                        skipped.append({"path": spec.path, "error": err})
-                    else:
-                        records.extend(recs or [])
-                    bar.update(1)
-        else:
-            for job in jobs:
-                spec, recs, err = _process_job(job)
+            else:
+                results = map(_process_job, jobs)
+            for spec, recs, err in results:
                 if err is not None:
                     if strict:
                         raise InputError(err, spec.path)

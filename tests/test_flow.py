@@ -25,20 +25,15 @@ from flowcore.model import FlowTransformer, make_config
 
 torch.set_num_threads(1)
 
-
-def randomise(model, std=0.3, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.copy_(torch.randn(p.shape, generator=g) * std)
-    return model.eval()
+from flow_helpers import make_cond, randomise  # noqa: E402
 
 
-def make_cond(cfg, B=2, L=5, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    mask = torch.ones(B, L, dtype=torch.bool)
-    mask[0, 3:] = False
-    return Condition(torch.randn(B, L, cfg.d_text, generator=g), mask, torch.randn(B, cfg.d_skel, generator=g))
+@pytest.fixture(autouse=True)
+def _seed_global_rng():
+    """Inputs drawn with torch.randn are the same whatever ran before (tolerances are tight)."""
+    torch.manual_seed(0)
+
+
 
 
 class GaussianFlow(torch.nn.Module):

@@ -1,0 +1,22 @@
+"""Helpers shared by the flow and FlowEdit tests: random-weight models and random conditions."""
+
+import torch
+
+from flowcore.flow import Condition
+
+
+def randomise(model, std=0.3, seed=0):
+    """Overwrite every parameter with N(0, std^2) noise (the zero-init head would give zeros)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * std)
+    return model.eval()
+
+
+def make_cond(cfg, B=2, L=5, seed=1):
+    """Random text states / skeleton vectors; row 0 has text padding after 3 tokens."""
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.ones(B, L, dtype=torch.bool)
+    mask[0, 3:] = False
+    return Condition(torch.randn(B, L, cfg.d_text, generator=g), mask, torch.randn(B, cfg.d_skel, generator=g))
