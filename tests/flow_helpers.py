@@ -20,3 +20,15 @@ def make_cond(cfg, B=2, L=5, seed=1):
     mask = torch.ones(B, L, dtype=torch.bool)
     mask[0, 3:] = False
     return Condition(torch.randn(B, L, cfg.d_text, generator=g), mask, torch.randn(B, cfg.d_skel, generator=g))
+
+
+class NaNAfter(torch.nn.Module):
+    """Wraps a model so that its output is NaN from flow time `tau_nan` on (for NaN-detection tests)."""
+
+    def __init__(self, inner, tau_nan):
+        super().__init__()
+        self.inner, self.cfg, self.tau_nan = inner, inner.cfg, tau_nan
+
+    def forward(self, x, tau, *a, **k):
+        out = self.inner(x, tau, *a, **k)
+        return torch.where(tau[:, None, None] >= self.tau_nan, torch.full_like(out, float("nan")), out)

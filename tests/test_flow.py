@@ -25,7 +25,7 @@ from flowcore.model import FlowTransformer, make_config
 
 torch.set_num_threads(1)
 
-from flow_helpers import make_cond, randomise  # noqa: E402
+from flow_helpers import NaNAfter, make_cond, randomise  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -156,16 +156,6 @@ def test_seeds_are_bit_identical_and_distinct():
     assert not torch.allclose(a, c)
     g = torch.Generator().manual_seed(3)
     assert torch.equal(sample(model, cond, 8, solver="heun", steps=4, generator=g), a)
-
-
-class NaNAfter(torch.nn.Module):
-    def __init__(self, inner, tau_nan):
-        super().__init__()
-        self.inner, self.cfg, self.tau_nan = inner, inner.cfg, tau_nan
-
-    def forward(self, x, tau, *a, **k):
-        out = self.inner(x, tau, *a, **k)
-        return torch.where(tau[:, None, None] >= self.tau_nan, torch.full_like(out, float("nan")), out)
 
 
 def test_nan_in_sampling_names_the_step():

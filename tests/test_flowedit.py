@@ -16,7 +16,7 @@ from flowcore.model import FlowTransformer, make_config
 
 torch.set_num_threads(1)
 
-from flow_helpers import make_cond, randomise  # noqa: E402
+from flow_helpers import NaNAfter, make_cond, randomise  # noqa: E402
 
 
 
@@ -123,16 +123,6 @@ def test_frame_mask_keeps_padded_frames_and_valid_frames_ignore_them():
     b = flowedit(model, x2, cs, ct, steps=4, frame_mask=fm)
     # Same noise draws (the shape is the same), padded content changed: valid frames unchanged.
     torch.testing.assert_close(a[:, :7], b[:, :7], atol=1e-4, rtol=1e-4)
-
-
-class NaNAfter(torch.nn.Module):
-    def __init__(self, inner, tau_nan):
-        super().__init__()
-        self.inner, self.cfg, self.tau_nan = inner, inner.cfg, tau_nan
-
-    def forward(self, x, tau, *a, **k):
-        out = self.inner(x, tau, *a, **k)
-        return torch.where(tau[:, None, None] >= self.tau_nan, torch.full_like(out, float("nan")), out)
 
 
 def test_nan_names_the_step_and_bad_options_raise():

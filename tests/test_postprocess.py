@@ -84,7 +84,6 @@ def _check_displacement_bounds(P: np.ndarray, change: np.ndarray, drift: np.ndar
         return False
 
     hips = {c[0] for c in legs.values()}
-    knees = {c[1] for c in legs.values()}
     ankles = {c[2] for c in legs.values()}
     cls = {}
     for j in range(len(names)):
