@@ -15,15 +15,23 @@ import numpy as np
 from renderer.settings import RenderSettings
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two 3-vectors. np.cross costs ~0.15 ms per call on single vectors (axis
+    handling) and cameras are built several times per frame: this was 1.4 ms of a 7.5 ms frame."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
     """World -> camera 4x4 view matrix."""
     f = target - eye
     f = f / max(np.linalg.norm(f), 1e-12)
     if abs(float(np.dot(f, up))) > 0.999:  # looking straight up/down: pick another up
         up = np.array([0.0, 0.0, -1.0]) if f[1] < 0 else np.array([0.0, 0.0, 1.0])
-    s = np.cross(f, up)
+    s = cross3(f, up)
     s /= np.linalg.norm(s)
-    u = np.cross(s, f)
+    u = cross3(s, f)
     m = np.eye(4)
     m[0, :3], m[1, :3], m[2, :3] = s, u, -f
     m[:3, 3] = -m[:3, :3] @ eye
@@ -101,9 +109,9 @@ def _basis(back: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     up = np.array([0.0, 1.0, 0.0])
     if abs(f[1]) > 0.999:
         up = np.array([0.0, 0.0, -1.0]) if f[1] < 0 else np.array([0.0, 0.0, 1.0])
-    s = np.cross(f, up)
+    s = cross3(f, up)
     s /= np.linalg.norm(s)
-    return s, np.cross(s, f), back
+    return s, cross3(s, f), back
 
 
 def fit_distance(rel_points: np.ndarray, back: np.ndarray, fov_y_deg: float, aspect: float,
