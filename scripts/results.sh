@@ -12,7 +12,8 @@
 #   default     continue training the default model (configs/default.yaml, resumable; Ctrl-C stops
 #               it with a checkpoint; copy runs/default/checkpoint to flowcore/assets/default_model)
 #   ablation    the no-joint-attention ablation: the default config with joint_attention=false,
-#               ABLATION_STEPS steps (default 4500, ~40 min on 2 idle cores; resumable)
+#               ABLATION_STEPS steps (default 3376, the step of the first shipped model, so the
+#               two compare at equal training; ~30 min on 2 idle cores; resumable)
 #   generation  paper Table gen: real / ours / ablation / nearest-neighbour rows
 #   retarget    paper Table retargeting: 64 test pairs, 24 validation pairs, start steps 5..70
 #   edit        editing proxies: 24 edits, FlowEdit over tau_min vs regenerate vs inpainting
@@ -29,7 +30,7 @@ DATA=${DATA:-cache/data_v1}
 CHECKPOINT=${CHECKPOINT:-flowcore/assets/default_model}
 THREADS=${THREADS:-2}
 ABLATION=runs/ablation_no_joint_attention
-ABLATION_STEPS=${ABLATION_STEPS:-4500}
+ABLATION_STEPS=${ABLATION_STEPS:-3376}
 OUT=docs/results
 
 need() {  # need PATH WHAT STAGE
