@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
@@ -50,3 +51,32 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 def atomic_write_json(path: str | Path, obj: Any, indent: int = 1) -> None:
     """JSON (UTF-8, strict: NaN is an error) written atomically; non-JSON values go through str()."""
     atomic_write_text(path, json.dumps(obj, indent=indent, ensure_ascii=False, default=str, allow_nan=False) + "\n")
+
+
+# ".<name>.<8 random chars>.tmp", optionally followed by an extension: the names atomic_write and
+# renderer.encode (".<stem>.<random>.tmp.mp4", so ffmpeg sees the container) give their temporaries.
+_TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp(\.[A-Za-z0-9]+)?$")
+
+
+def is_stale_temp_name(name: str) -> bool:
+    """Whether a file name is one of our atomic-write temporaries."""
+    return bool(_TEMP_NAME.match(name))
+
+
+def remove_stale_temps(folder: str | Path, recursive: bool = True) -> list[Path]:
+    """Delete atomic-write temporaries left in `folder` by a process that was killed mid-write
+    (kill -9, power loss: the `except` that normally unlinks them never ran). Call it only while
+    holding the lock that makes this process the folder's one writer, or a live writer's temporary
+    would vanish under it. Returns the removed paths."""
+    root = Path(folder)
+    if not root.is_dir():
+        return []
+    removed = []
+    for p in (root.rglob(".*") if recursive else root.glob(".*")):
+        if p.is_file() and not p.is_symlink() and is_stale_temp_name(p.name):
+            try:
+                p.unlink()
+                removed.append(p)
+            except FileNotFoundError:
+                pass
+    return removed

@@ -704,6 +704,7 @@ class Runner:
         started = datetime.now(timezone.utc)
         t_start = time.perf_counter()
         with run_lock(lay, self.shard):
+            self._remove_stale_temps()
             bar = tqdm(total=len(self.selected) * 2, desc=f"{self.job.name}", unit="step",
                        disable=(not self.progress) if self.progress is not None else None, file=sys.stderr)
             pool = None
@@ -811,6 +812,18 @@ class Runner:
             self._fail(t, rec, exc, phase="render")
         self._write_task_json(t, rec)
         bar.update(1)
+
+    def _remove_stale_temps(self) -> None:
+        """Temporaries of a killed earlier run (see flowcore.atomic). Under the exclusive lock the
+        whole output folder is ours; a shard only owns its own tasks' folders."""
+        from flowcore.atomic import remove_stale_temps
+
+        lay = self.layout
+        if self.shard is None:
+            remove_stale_temps(lay.root)
+        else:
+            for tid in self.selected:
+                remove_stale_temps(lay.task_dir(tid))
 
     def _collect(self, pending: dict, bar, block: bool) -> None:
         if not pending:

@@ -182,7 +182,7 @@ def compose_clip(out: str | Path, panels: Sequence[tuple[str | Path, str | None,
     width = sum(s.width for s in sources) + GAP_PX * (len(sources) - 1)
     patches = [(_label_patch(lbl, h) if lbl else None) for _, lbl, _ in panels]
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".mp4", dir=out.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".tmp.mp4", dir=out.parent)
     mask = os.umask(0)
     os.umask(mask)
     os.fchmod(fd, 0o666 & ~mask)

@@ -17,6 +17,10 @@
 #   generation  paper Table gen: real / ours / ablation / nearest-neighbour rows
 #   retarget    paper Table retargeting: 64 test pairs, 24 validation pairs, start steps 5..70
 #   edit        editing proxies: 24 edits, FlowEdit over tau_min vs regenerate vs inpainting
+#   ablation-retarget
+#               retargeting of the ablation and of the first shipped model (step 3,376, restored from
+#               git history at commit dd138e1) at equal training: 64 test / 24 val pairs, 4 start
+#               steps, no presets; writes docs/results/retarget_step3376_{joint_attention,ablation}.*
 #
 # Outputs: docs/results/<table>.{md,json} (+ edit_tradeoff.png); models under runs/ (git-ignored).
 # Environment: CHECKPOINT (default: the shipped model), DATA (cache/data_v1), THREADS (2).
@@ -66,8 +70,21 @@ stage() {
         need runs/evaluator/evaluator.safetensors "retrieval evaluator" evaluator
         flowreel eval edit --checkpoint "$CHECKPOINT" --evaluator runs/evaluator --data "$DATA" \
             --out "$OUT" --threads "$THREADS" --limit 24 ;;
+    ablation-retarget)
+        need "$ABLATION/checkpoint/model.safetensors" "ablation model" ablation
+        mkdir -p runs/default_step3376
+        for f in model.safetensors model.json; do
+            git show "dd138e1:flowcore/assets/default_model/$f" > "runs/default_step3376/$f.tmp"
+            mv "runs/default_step3376/$f.tmp" "runs/default_step3376/$f"
+        done
+        for pair in "joint_attention runs/default_step3376" "ablation $ABLATION/checkpoint"; do
+            set -- $pair
+            flowreel eval retarget --checkpoint "$2" --data "$DATA" --out "runs/eval_retarget_$1" \
+                --threads "$THREADS" --limit 64 --val-limit 24 --taus 0.1,0.2,0.4,0.7 --presets ""
+            for ext in md json; do cp "runs/eval_retarget_$1/retarget.$ext" "$OUT/retarget_step3376_$1.$ext"; done
+        done ;;
     *)
-        echo "results.sh: unknown stage '$1' (data evaluator default ablation generation retarget edit)" >&2
+        echo "results.sh: unknown stage '$1' (data evaluator default ablation generation retarget edit ablation-retarget)" >&2
         exit 2 ;;
     esac
 }

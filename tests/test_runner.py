@@ -172,6 +172,12 @@ def test_interrupted_run_resumes_and_never_trusts_half_written_files(tmp_path, d
         motion_mtime.pop("w3")
     lay.task_dir("w3").mkdir(parents=True, exist_ok=True)
     lay.video("w3").write_bytes(b"half a video")
+    # ... and the temporaries a kill -9 leaves mid-write (atomic_write's and the encoder's names),
+    # beside a user's own dot-file that must survive.
+    (lay.task_dir("w3") / ".motion.npz.k2j4x9q_.tmp").write_bytes(b"half a motion")
+    (lay.task_dir("w3") / ".video.a1b2c3d4.tmp.mp4").write_bytes(b"half a video")
+    (lay.root / ".index.html.zz99yy88.tmp").write_text("<html")
+    (lay.root / ".keep.tmp").write_text("not ours")
     job = make(tmp_path, data_root, job_text(extra))
     res = run(job, out)
     assert res.ok
@@ -180,8 +186,9 @@ def test_interrupted_run_resumes_and_never_trusts_half_written_files(tmp_path, d
         if before[tid] == "motion":  # finished motions are reused, only the video is redone
             assert lay.motion_npz(tid).stat().st_mtime_ns == motion_mtime[tid]
         assert video_frames(lay.video(tid)) == 30
-    leftovers = [p for p in lay.root.rglob("*.tmp")]
+    leftovers = [p for p in lay.root.rglob(".*") if ".tmp" in p.name and p.name != ".keep.tmp"]
     assert leftovers == []
+    assert (lay.root / ".keep.tmp").read_text() == "not ours"
 
 
 def test_lock_stops_a_second_run(tmp_path, data_root):
@@ -317,3 +324,24 @@ def test_render_pool_with_two_workers(tmp_path, data_root):
     for tid in ("walk", "run"):
         assert video_frames(lay.video(tid)) == 30
         assert json.loads(lay.task_json(tid).read_text())["render_key"] == res.records[tid].render_key
+
+
+def test_remove_stale_temps_takes_only_a_crashed_writers_files(tmp_path):
+    """A writer killed mid-write (os._exit inside atomic_write: no cleanup runs) leaves its
+    temporary; remove_stale_temps deletes it and nothing else."""
+    from flowcore.atomic import remove_stale_temps
+
+    (tmp_path / "sub").mkdir()
+    code = ("import os, sys; from flowcore.atomic import atomic_write; "
+            "atomic_write(sys.argv[1], lambda fh: (fh.write(b'half'), fh.flush(), os._exit(3)))")
+    rc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "sub" / "motion.npz")], cwd=REPO).returncode
+    assert rc == 3
+    left = [p.name for p in (tmp_path / "sub").iterdir()]
+    assert len(left) == 1 and left[0].startswith(".motion.npz.") and left[0].endswith(".tmp")
+    keep = [tmp_path / "motion.npz", tmp_path / ".hidden", tmp_path / ".notes.tmp", tmp_path / "a.tmp"]
+    for p in keep:
+        p.write_text("user file")
+    removed = remove_stale_temps(tmp_path)
+    assert [p.name for p in removed] == left
+    assert list((tmp_path / "sub").iterdir()) == []
+    assert all(p.read_text() == "user file" for p in keep)
