@@ -58,11 +58,6 @@ def atomic_write_json(path: str | Path, obj: Any, indent: int = 1) -> None:
 _TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp(\.[A-Za-z0-9]+)?$")
 
 
-def is_stale_temp_name(name: str) -> bool:
-    """Whether a file name is one of our atomic-write temporaries."""
-    return bool(_TEMP_NAME.match(name))
-
-
 def remove_stale_temps(folder: str | Path, recursive: bool = True) -> list[Path]:
     """Delete atomic-write temporaries left in `folder` by a process that was killed mid-write
     (kill -9, power loss: the `except` that normally unlinks them never ran). Call it only while
@@ -73,7 +68,7 @@ def remove_stale_temps(folder: str | Path, recursive: bool = True) -> list[Path]
         return []
     removed = []
     for p in (root.rglob(".*") if recursive else root.glob(".*")):
-        if p.is_file() and not p.is_symlink() and is_stale_temp_name(p.name):
+        if p.is_file() and not p.is_symlink() and _TEMP_NAME.match(p.name):
             try:
                 p.unlink()
                 removed.append(p)

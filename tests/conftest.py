@@ -30,3 +30,15 @@ def bandai_files(data_root: Path) -> list[Path]:
 @pytest.fixture(scope="session")
 def mixamo_characters(data_root: Path) -> list[str]:
     return sorted(p.name for p in (data_root / "mixamo").iterdir() if p.is_dir() and p.name != "tpose")
+
+
+@pytest.fixture(scope="session")
+def gl():
+    """The off-screen GL backend (EGL, else OSMesa); skips with the reason when neither works."""
+    from renderer.backend import get_backend
+    from renderer.errors import GLUnavailableError
+
+    try:
+        return get_backend("auto")
+    except GLUnavailableError as exc:
+        pytest.skip(f"no off-screen OpenGL: {exc}")

@@ -32,3 +32,15 @@ class NaNAfter(torch.nn.Module):
     def forward(self, x, tau, *a, **k):
         out = self.inner(x, tau, *a, **k)
         return torch.where(tau[:, None, None] >= self.tau_nan, torch.full_like(out, float("nan")), out)
+
+
+class CountingModel(torch.nn.Module):
+    """Wraps a model and records the batch size of every forward call."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner, self.cfg, self.calls = inner, inner.cfg, []
+
+    def forward(self, x, *a, **k):
+        self.calls.append(x.shape[0])
+        return self.inner(x, *a, **k)

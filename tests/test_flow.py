@@ -25,7 +25,7 @@ from flowcore.model import FlowTransformer, make_config
 
 torch.set_num_threads(1)
 
-from flow_helpers import NaNAfter, make_cond, randomise  # noqa: E402
+from flow_helpers import CountingModel, NaNAfter, make_cond, randomise  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -53,18 +53,6 @@ class GaussianFlow(torch.nn.Module):
         mu = skel.double().mean(-1)[:, None, None]
         s2 = t ** 2 * self.sigma ** 2 + (1 - t) ** 2
         return (mu + t * self.sigma ** 2 / s2 * (x.double() - t * mu)).float()
-
-
-class CountingModel(torch.nn.Module):
-    """Wraps a model and records the batch size of every forward call."""
-
-    def __init__(self, inner):
-        super().__init__()
-        self.inner, self.cfg, self.calls = inner, inner.cfg, []
-
-    def forward(self, x, *a, **k):
-        self.calls.append(x.shape[0])
-        return self.inner(x, *a, **k)
 
 
 def test_velocity_clamps_tau():

@@ -16,7 +16,7 @@ from flowcore.model import FlowTransformer, make_config
 
 torch.set_num_threads(1)
 
-from flow_helpers import NaNAfter, make_cond, randomise  # noqa: E402
+from flow_helpers import CountingModel, NaNAfter, make_cond, randomise  # noqa: E402
 
 
 
@@ -33,16 +33,6 @@ class PointMass(torch.nn.Module):
     def forward(self, x, tau, text, text_mask, skel, frame_mask=None):
         idx = torch.arange(x.shape[-1]) % skel.shape[-1]
         return skel[:, None, idx].expand_as(x).clone()
-
-
-class CountingModel(torch.nn.Module):
-    def __init__(self, inner):
-        super().__init__()
-        self.inner, self.cfg, self.calls = inner, inner.cfg, []
-
-    def forward(self, x, *a, **k):
-        self.calls.append(x.shape[0])
-        return self.inner(x, *a, **k)
 
 
 @pytest.mark.parametrize("variant", ["velocity", "x1"])

@@ -18,16 +18,6 @@ from renderer.synthetic import tpose, walking_character
 pytestmark = pytest.mark.gl
 
 
-@pytest.fixture(scope="module")
-def gl():
-    from renderer.backend import get_backend
-
-    try:
-        return get_backend("auto")
-    except GLUnavailableError as exc:
-        pytest.skip(f"no off-screen OpenGL: {exc}")
-
-
 def flat(**kw) -> RenderSettings:
     """Unlit, no AA, no text: every pixel of a primitive has exactly its colour."""
     base = dict(width=256, height=256, shading="flat", aa="none", shadows=False, show_frame_counter=False,

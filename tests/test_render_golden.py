@@ -17,25 +17,14 @@ import numpy as np
 import pytest
 
 from renderer import Scene
-from renderer.errors import GLUnavailableError
 from renderer.golden import GoldenCase, check_scenes, compare_images, diff_image
 from renderer.synthetic import walking_character
 
-pytestmark = pytest.mark.gl
+pytestmark = [pytest.mark.gl, pytest.mark.usefixtures("gl")]
 
 GOLDEN = Path(__file__).parent / "golden"
 UPDATE = os.environ.get("FLOWREEL_UPDATE_GOLDENS") == "1"
 BANDAI_CLIP = "dataset-2_walk_normal_001.bvh.gz"
-
-
-@pytest.fixture(scope="module", autouse=True)
-def gl():
-    from renderer.backend import get_backend
-
-    try:
-        return get_backend("auto")
-    except GLUnavailableError as exc:
-        pytest.skip(f"no off-screen OpenGL: {exc}")
 
 
 def synthetic_cases() -> list[GoldenCase]:

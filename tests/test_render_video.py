@@ -12,20 +12,9 @@ from PIL import Image
 from renderer import (FrameStream, RenderSettings, Scene, render_filmstrip, render_frames, render_grid,
                       render_poster, render_thumbnail, render_video)
 from renderer.encode import probe_video, read_video_frames
-from renderer.errors import GLUnavailableError
 from renderer.synthetic import walking_character
 
-pytestmark = pytest.mark.gl
-
-
-@pytest.fixture(scope="module", autouse=True)
-def gl():
-    from renderer.backend import get_backend
-
-    try:
-        return get_backend("auto")
-    except GLUnavailableError as exc:
-        pytest.skip(f"no off-screen OpenGL: {exc}")
+pytestmark = [pytest.mark.gl, pytest.mark.usefixtures("gl")]
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
