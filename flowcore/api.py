@@ -12,6 +12,17 @@ Decoding follows the paper: the rendered geometry of every output is the predict
 applied to the output skeleton by FK (`features.decode_ret_fk`, leaf rotations from x_gen); the
 direct position decode of x_ret is kept in `meta["direct_positions_rms_cm"]` for comparison
 and can be obtained with `Engine.decode_direct`. Foot contacts come from x_gen's contact channels.
+
+What a user gets back from edit / retarget / edit+retarget (`transport`):
+- the source's world: the output starts where the source starts (first-frame root x, z; scaled by
+  the hip-height ratio for a retarget, as Copy scales the path) and faces where it faces;
+- the source's frames: T frames in at the source's fps, T frames out at the same fps (the model
+  runs at its own fps in between; one extrapolated frame closes the forward differences);
+- any length: a source longer than the model window is cut into overlapping windows, each
+  canonicalised and transported on its own (all windows in one batch), decoded into the world and
+  blended over the overlap (root x/z through blended velocities, so an edit that changes speed has
+  no jump; rotations and root height by weighted quaternion / linear averages). Cost is linear in
+  length.
 """
 
 from __future__ import annotations
@@ -23,6 +34,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from flowcore.defaults import EDIT, GENERATE, RETARGET
 from flowcore.errors import InputError
 from flowcore.motion import Motion
 from flowcore.skeleton import Skeleton
@@ -30,6 +42,7 @@ from flowcore.skeleton import Skeleton
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "default_model"
 
 Progress = Callable[[int, int], None] | None
+WINDOW_OVERLAP_FRACTION = 0.25  # of the model window, shared by consecutive windows of a long clip
 
 
 def file_digest(paths: Sequence[Path]) -> str:
@@ -93,6 +106,13 @@ class Engine:
             raise InputError("the shipped default model is missing; pass --checkpoint DIR", path)
         d = resolve_checkpoint_dir(path)
         model, sidecar = load_model(d, device=device)
+        from flowcore.features import REPRESENTATION
+
+        rep = (sidecar.feature_layout or {}).get("representation", "cm-v1")
+        if rep != REPRESENTATION:
+            raise InputError(f"checkpoint features are {rep!r} but this flowreel uses {REPRESENTATION!r} "
+                             "(lengths in hip heights, world floor); retrain it on a cache built by this version "
+                             "(`flowreel data build`), or convert a cm-v1 model with scripts/convert_model_v2.py", d)
         enc_info = sidecar.text_encoder
         text = get_text_encoder(enc_info["id"], max_tokens=int(enc_info.get("max_tokens", 128)))
         skel = (Skeleton.from_dict(sidecar.default_skeleton) if sidecar.default_skeleton
@@ -155,23 +175,30 @@ class Engine:
         return Condition.from_prompts(self.text, list(prompts), skel)
 
     # -- motion <-> features ---------------------------------------------------------------------
-    def encode(self, motion: Motion, what: str = "source"):
-        """A source motion on the model's topology -> normalised features [1, T-1, D]."""
-        from flowcore.features import encode
-
+    def at_model_rate(self, motion: Motion, what: str = "source") -> Motion:
+        """A source on the model's topology, checked, at the model's fps, with one frame extrapolated
+        at the end (so that its T frames give T feature frames: features use forward differences)."""
         self.check_topology(motion.skeleton, what)
-        if abs(motion.fps - self.fps) > 1e-6:
-            motion = motion.resampled(self.fps)
+        if motion.n_frames < 2:
+            raise InputError(f"{what} is too short ({motion.n_frames} frame(s)); need at least 2")
+        m = extend_one_frame(motion)
+        return m.resampled(self.fps) if abs(m.fps - self.fps) > 1e-6 else m
+
+    def encode(self, motion: Motion, what: str = "source"):
+        """A motion at the model's fps (see `at_model_rate`) of at most max_frames + 1 frames ->
+        (normalised features [1, T-1, D], its features.WorldFrame)."""
+        from flowcore.features import encode_with_frame
+
         if motion.n_frames - 1 > self.max_frames:
-            raise InputError(f"{what} has {motion.n_frames - 1} feature frames at {self.fps:g} fps, more than the "
-                             f"model window of {self.max_frames}; trim it (e.g. with a frame range)")
-        if motion.n_frames < 3:
-            raise InputError(f"{what} is too short ({motion.n_frames} frames)")
-        return self.normalise(encode(motion))[None]
+            raise InputError(f"{what} has {motion.n_frames - 1} feature frames, more than the model window of "
+                             f"{self.max_frames}: use `transport`, which splits long clips into windows")
+        x, frame = encode_with_frame(motion)
+        return self.normalise(x)[None], frame
 
     def decode(self, x, skeleton: Skeleton, meta: dict) -> Motion:
-        """Normalised features [T, D] -> Motion on `skeleton` by FK of the predicted x_ret rotations
-        (paper), leaf rotations and contacts from x_gen."""
+        """Normalised features [T, D] -> Motion on `skeleton` (canonical frame, model fps) by FK of
+        the predicted x_ret rotations (paper), leaf rotations and contacts from x_gen; lengths are
+        scaled by the skeleton's hip height (flowcore.features)."""
         from flowcore.features import FeatureLayout, contacts_from_gen, decode_ret_fk, decode_ret_positions
 
         feat = self.denormalise(x)
@@ -179,17 +206,18 @@ class Engine:
         x_gen, x_ret = feat[..., lay.gen], feat[..., lay.ret]
         m = decode_ret_fk(x_ret, skeleton, fps=self.fps, x_gen=x_gen, meta=meta)
         m.contacts = contacts_from_gen(x_gen)
-        direct = decode_ret_positions(x_ret)
+        direct = decode_ret_positions(x_ret, skeleton.hip_height())
         rms = float(np.sqrt(((direct - m.positions()) ** 2).sum(-1).mean()))
         m.meta["direct_positions_rms_cm"] = round(rms, 4)  # FK vs direct decode disagreement
         return m
 
-    def decode_direct(self, x) -> np.ndarray:
-        """Direct position decode of x_ret [T, J, 3] (cm), for comparisons with the FK path."""
+    def decode_direct(self, x, skeleton: Skeleton) -> np.ndarray:
+        """Direct position decode of x_ret [T, J, 3] (cm, canonical frame) on `skeleton`'s scale,
+        for comparisons with the FK path."""
         from flowcore.features import FeatureLayout, decode_ret_positions
 
         feat = self.denormalise(x)
-        return decode_ret_positions(feat[..., FeatureLayout(len(self.joint_names)).ret])
+        return decode_ret_positions(feat[..., FeatureLayout(len(self.joint_names)).ret], skeleton.hip_height())
 
     def base_meta(self) -> dict[str, Any]:
         return {"checkpoint": str(self.checkpoint), "checkpoint_hash": self.checkpoint_hash,
@@ -199,29 +227,32 @@ class Engine:
 # ----------------------------------------------------------------------------- operations
 def _frames_for(engine: Engine, frames: int | None, seconds: float | None) -> int:
     if frames is None:
-        frames = int(round((seconds if seconds is not None else 4.0) * engine.fps))
+        frames = int(round((seconds if seconds is not None else GENERATE.seconds) * engine.fps))
     if frames < 2:
         raise InputError(f"need at least 2 frames, got {frames}")
-    if frames > engine.max_frames:
-        raise InputError(f"{frames} frames ({frames / engine.fps:.1f} s) exceed the model window of "
-                         f"{engine.max_frames} frames ({engine.max_frames / engine.fps:.1f} s at "
-                         f"{engine.fps:g} fps); ask for fewer frames")
     return frames
 
 
+def window_overlap(engine: Engine) -> int:
+    """Frames shared by consecutive windows of a clip longer than the model window."""
+    return max(1, int(round(WINDOW_OVERLAP_FRACTION * engine.max_frames)))
+
+
 def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, frames: int | None = None,
-             seconds: float | None = None, samples: int = 1, seed: int = 0, solver: str = "rk4", steps: int = 50,
-             w_text: float = 2.0, w_skel: float = 1.0, postprocess: bool = False,
-             progress: Progress = None) -> list[Motion]:
+             seconds: float | None = None, samples: int = 1, seed: int = GENERATE.seed, solver: str = GENERATE.solver,
+             steps: int = GENERATE.steps, w_text: float = GENERATE.w_text, w_skel: float = GENERATE.w_skel,
+             postprocess: bool = GENERATE.postprocess, progress: Progress = None) -> list[Motion]:
     """Text-to-motion on `skeleton` (default: the model's): `samples` motions of `frames` frames
-    (one feature frame decodes to one pose)."""
+    (one feature frame decodes to one pose). Longer than the model window: the model runs on
+    overlapping windows blended at every solver stage (flowcore.flow)."""
     from flowcore.flow import sample
 
     skel = skeleton or engine.skeleton
     n = _frames_for(engine, frames, seconds)
     cond = engine.condition([prompt] * samples, [skel] * samples)
+    overlap = window_overlap(engine) if n > engine.max_frames else None
     x = sample(engine.model, cond, n, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, seed=seed,
-               progress=progress)  # [samples, T, D]
+               progress=progress, window_overlap=overlap)  # [samples, T, D]
     out = []
     for i in range(samples):
         meta = engine.base_meta() | {
@@ -232,41 +263,154 @@ def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, fram
     return out
 
 
+def extend_one_frame(m: Motion) -> Motion:
+    """`m` with one frame more at the end: root extrapolated linearly, rotations and contacts held."""
+    root = np.concatenate([m.root_pos, 2 * m.root_pos[-1:] - m.root_pos[-2:-1]])
+    local = np.concatenate([m.local_rot, m.local_rot[-1:]])
+    contacts = None if m.contacts is None else np.concatenate([m.contacts, m.contacts[-1:]])
+    return Motion(m.skeleton, local, root, m.fps, dict(m.meta), contacts)
+
+
+def _slice(m: Motion, a: int, b: int) -> Motion:
+    return Motion(m.skeleton, m.local_rot[a:b], m.root_pos[a:b], m.fps, dict(m.meta),
+                  None if m.contacts is None else m.contacts[a:b])
+
+
+def _blend_windows(parts: Sequence[Motion], starts: Sequence[int], n: int, overlap: int) -> Motion:
+    """World-frame window motions (frames starts[i] .. starts[i] + len - 1 of an n-frame clip) ->
+    one n-frame motion. Weights ramp over the overlap (flow.window_weights). Rotations: weighted
+    quaternion average; root height: weighted mean; root x/z: integrated weighted-mean velocity
+    from window 0's start, so windows that disagree on position (an edit changed the speed) join
+    without a jump."""
+    from flowcore.flow import window_weights
+    from flowcore.motion import _to_matrix, _to_quat
+
+    first = parts[0]
+    J = first.skeleton.num_joints
+    q = np.zeros((n, J, 4))
+    y = np.zeros(n)
+    vel = np.zeros((n, 2))
+    wsum = np.zeros(n)
+    vsum = np.zeros(n)
+    cont = np.zeros((n, 4))
+    ref = None
+    for m, s in zip(parts, starts):
+        L = m.n_frames
+        w = window_weights(L, overlap).double().numpy()  # [L]
+        qi = _to_quat(np.asarray(m.local_rot, np.float64))  # [L, J, 4]
+        if ref is None:
+            ref = qi[0]
+        sign = np.sign(np.sum(qi * q[s:s + L] if wsum[s] > 0 else qi * ref, axis=-1, keepdims=True))
+        q[s:s + L] += w[:, None, None] * qi * np.where(sign == 0, 1, sign)
+        y[s:s + L] += w * m.root_pos[:, 1]
+        vel[s:s + L - 1] += w[:-1, None] * np.diff(m.root_pos[:, [0, 2]], axis=0)
+        vsum[s:s + L - 1] += w[:-1]
+        wsum[s:s + L] += w
+        if m.contacts is not None:
+            cont[s:s + L] += w[:, None] * m.contacts
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    root = np.zeros((n, 3))
+    root[:, 1] = y / wsum
+    v = vel[:-1] / vsum[:-1, None]
+    root[0, [0, 2]] = first.root_pos[0, [0, 2]]
+    root[1:, [0, 2]] = root[0, [0, 2]] + np.cumsum(v, axis=0)
+    contacts = (cont / wsum[:, None]) >= 0.5 if first.contacts is not None else None
+    return Motion(first.skeleton, _to_matrix(q), root, first.fps, dict(first.meta), contacts)
+
+
+def _at_source_frames(m: Motion, fps: float, T: int) -> Motion:
+    """`m` resampled to the source's `fps` with exactly T frames (the last frame held if the
+    resampling falls one short)."""
+    out = m.resampled(fps) if abs(m.fps - fps) > 1e-6 else m
+    if out.n_frames < T:
+        idx = np.minimum(np.arange(T), out.n_frames - 1)
+        out = Motion(out.skeleton, out.local_rot[idx], out.root_pos[idx], out.fps, out.meta,
+                     None if out.contacts is None else out.contacts[idx])
+    return _slice(out, 0, T)
+
+
 def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, target_skeleton: Skeleton | None,
               tau_min: float, steps: int, w_src: tuple[float, float], w_tgt: tuple[float, float], n_avg: int = 1,
-              tail_steps: int = 0, seed: int = 0, variant: str = "velocity", postprocess: bool = False,
-              task: str = "edit", progress: Progress = None) -> Motion:
+              tail_steps: int = 0, seed: int = 0, variant: str = RETARGET.variant, postprocess: bool = False,
+              task: str = "edit", progress: Progress = None, batch_windows: int = 32) -> Motion:
     """FlowEdit from (source_prompt, source skeleton) to (prompt, target skeleton): the one rule behind
-    text edit (skeleton kept), retarget (prompts empty, skeleton changed) and both at once."""
+    text edit (skeleton kept), retarget (prompts empty, skeleton changed) and both at once.
+
+    Returns a motion of the source's frame count and fps in the source's world frame (module doc);
+    sources of any length (windows of the model's length, `batch_windows` per forward batch)."""
+    import torch
+
+    from flowcore.flow import window_starts
     from flowcore.flowedit import flowedit
 
     src_skel = source.skeleton
     tgt_skel = target_skeleton or src_skel
-    x_src = engine.encode(source)
-    cs = engine.condition([source_prompt], [src_skel])
-    ct = engine.condition([prompt], [tgt_skel])
-    y = flowedit(engine.model, x_src, cs, ct, w_src=w_src, w_tgt=w_tgt, tau_min=tau_min, steps=steps, n_avg=n_avg,
-                 tail_steps=tail_steps, seed=seed, variant=variant, progress=progress)
+    engine.check_topology(tgt_skel, "target skeleton")
+    scale = tgt_skel.hip_height() / src_skel.hip_height()
+    base = engine.at_model_rate(source)  # n + 1 frames -> n feature frames -> n poses
+    n, W = base.n_frames - 1, engine.max_frames
+    overlap = window_overlap(engine)
+    starts = window_starts(n, W, overlap) if n > W else [0]
+    L = min(n, W)
+    encoded = [engine.encode(_slice(base, s, s + L + 1)) for s in starts]  # [(x [1, L, D], frame)]
+    x_all = torch.cat([x for x, _ in encoded])  # [n_windows, L, D]
+    parts: list[Motion] = []
+    done = [0]
+    total = len(starts) * steps
+
+    def prog(i: int, k: int) -> None:
+        if progress is not None:
+            progress(done[0] + i, total)
+
+    for b in range(0, len(starts), batch_windows):
+        xb = x_all[b:b + batch_windows]
+        B = xb.shape[0]
+        cs = engine.condition([source_prompt] * B, [src_skel] * B)
+        ct = engine.condition([prompt] * B, [tgt_skel] * B)
+        y = flowedit(engine.model, xb, cs, ct, w_src=w_src, w_tgt=w_tgt, tau_min=tau_min, steps=steps, n_avg=n_avg,
+                     tail_steps=tail_steps, seed=seed + b, variant=variant, progress=prog)  # [B, L, D]
+        done[0] += B * steps
+        for i in range(B):
+            parts.append(encoded[b + i][1].place(engine.decode(y[i], tgt_skel, {}), scale))
+    m = parts[0] if len(parts) == 1 else _blend_windows(parts, starts, n, overlap)
     meta = engine.base_meta() | {
         "task": task, "source": source.meta.get("source") or source.meta.get("task_id") or "motion",
         "source_prompt": source_prompt, "prompt": prompt, "source_skeleton": src_skel.name,
         "skeleton": tgt_skel.name, "tau_min": tau_min, "steps": steps, "w_src": list(w_src), "w_tgt": list(w_tgt),
-        "n_avg": n_avg, "tail_steps": tail_steps, "seed": seed, "variant": variant, "postprocess": postprocess}
-    m = engine.decode(y[0], tgt_skel, meta)
-    return _post(m) if postprocess else m
+        "n_avg": n_avg, "tail_steps": tail_steps, "seed": seed, "variant": variant, "postprocess": postprocess,
+        "frame": "world", "root_scale": scale, "windows": len(starts), "frames": source.n_frames,
+        "direct_positions_rms_cm": parts[0].meta.get("direct_positions_rms_cm")}
+    m.meta = meta
+    if postprocess:
+        m = _post(m)
+    return _at_source_frames(m, source.fps, source.n_frames)
 
 
-def edit(engine: Engine, source: Motion, source_prompt: str, prompt: str, tau_min: float = 0.1, steps: int = 50,
-         w_src: tuple[float, float] = (1.0, 1.5), w_tgt: tuple[float, float] = (1.0, 3.5), **kw: Any) -> Motion:
-    """Text edit: c_s = (P, S) -> c_t = (P', S). Weights are (w_skel, w_text); paper: 1.5 / 3.5 text."""
-    return transport(engine, source, source_prompt, prompt, None, tau_min, steps, w_src, w_tgt, task="edit", **kw)
+def edit(engine: Engine, source: Motion, source_prompt: str, prompt: str, tau_min: float = EDIT.tau_min,
+         steps: int = EDIT.steps, w_src: tuple[float, float] = (EDIT.w_skel, EDIT.w_src),
+         w_tgt: tuple[float, float] = (EDIT.w_skel, EDIT.w_tgt), variant: str = EDIT.variant,
+         postprocess: bool = EDIT.postprocess, target_skeleton: Skeleton | None = None, **kw: Any) -> Motion:
+    """Text edit: c_s = (P, S) -> c_t = (P', S) (or (P', S') with `target_skeleton`: edit and
+    retarget at once). Weights are (w_skel, w_text); paper: 1.5 / 3.5 text, defaults in flowcore.defaults."""
+    task = "edit" if target_skeleton is None else "edit_retarget"
+    return transport(engine, source, source_prompt, prompt, target_skeleton, tau_min, steps, w_src, w_tgt,
+                     variant=variant, postprocess=postprocess, task=task, **kw)
 
 
-def retarget(engine: Engine, source: Motion, target_skeleton: Skeleton, tau_min: float = 0.2, steps: int = 50,
-             w_skel: float = 0.8, **kw: Any) -> Motion:
-    """Retarget: c_s = (null, S) -> c_t = (null, S'), w_skel on both sides (paper 0.8), no text guidance."""
+def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, tau_min: float = RETARGET.tau_min,
+             steps: int = RETARGET.steps, w_skel: float = RETARGET.w_skel, variant: str = RETARGET.variant,
+             postprocess: bool = RETARGET.postprocess, method: str = RETARGET.method, **kw: Any) -> Motion:
+    """Retarget: c_s = (null, S) -> c_t = (null, S'), w_skel on both sides (paper 0.8), no text
+    guidance. `method` "copy" / "copy_ik" returns the model-free baselines (flowcore.baselines;
+    `engine` may then be None)."""
+    if method != "flow":
+        from flowcore.baselines import baseline_retarget
+
+        return baseline_retarget(method, source, target_skeleton)
+    if engine is None:
+        raise InputError("retarget method 'flow' needs a loaded model (Engine)")
     return transport(engine, source, "", "", target_skeleton, tau_min, steps, (w_skel, 0.0), (w_skel, 0.0),
-                     task="retarget", **kw)
+                     variant=variant, postprocess=postprocess, task="retarget", **kw)
 
 
 def _post(m: Motion) -> Motion:

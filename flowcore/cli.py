@@ -10,9 +10,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
 
 from flowcore import __version__
-from flowcore.errors import FlowreelError
+from flowcore.errors import FlowreelError, InputWarning
 
 # Order is the order shown in `flowreel --help`.
 COMMAND_MODULES = [
@@ -46,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
+    shown = warnings.showwarning
+    warnings.showwarning = _input_warning_printer(args.command, shown)
     try:
         return int(args.func(args) or 0)
     except FlowreelError as exc:
@@ -54,6 +57,21 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"flowreel {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        warnings.showwarning = shown
+
+
+def _input_warning_printer(command: str, fallback):
+    """warnings.showwarning that prints InputWarning (suspicious input files) as one line
+    "flowreel CMD: warning: FILE: ..." on stderr and leaves other warnings to `fallback`."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, InputWarning):
+            print(f"flowreel {command}: warning: {message}", file=sys.stderr)
+        else:
+            fallback(message, category, filename, lineno, file, line)
+
+    return show
 
 
 if __name__ == "__main__":

@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from flowcore.skeleton import Skeleton
+from flowcore.skeleton import CONTACT_ROLES, Skeleton
 
 #: Column order of every contacts array in flowreel.
-CONTACT_JOINTS = ("left_ankle", "left_toe", "right_ankle", "right_toe")
+CONTACT_JOINTS = CONTACT_ROLES
 #: Height threshold above the joint's standing height, as a fraction of character height.
 HEIGHT_FRACTION = 0.03
 #: Speed threshold, as a fraction of character height per second.

@@ -64,20 +64,21 @@ DEFAULT_WINDOW = 120
 SPLITS = ("train", "val", "test")
 BANDAI_TEST, BANDAI_VAL = 0.10, 0.05
 CACHE_FORMAT = "flowreel-data-cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: features in hip heights on the world floor (flowcore.features REPRESENTATION)
 
-# Normalisation floors per channel kind (feature units): std = max(std, floor, 0.1 * median std of
+# Normalisation floors per channel kind (feature units; lengths in hip heights, so 0.01 is 1 cm on a
+# 100 cm hip height): std = max(std, floor, 0.1 * median std of
 # the kind). Channels that are constant by construction (the root's ric x/z, the heading row's
 # fixed 6D entries) end up as 0 after normalisation instead of blowing up. 6D entries are bounded
 # in [-1, 1]; their floor of 0.05 caps a rare full turn of a nearly still joint (lying down in
 # Mixamo, while Bandai-dominated statistics barely move) at ~20 std instead of ~40, and keeps the
 # quadratic cos-like entries of near-identity rotations (std ~0.02) from being up-weighted 50x.
 STD_FLOORS = {
-    "yaw_vel": 1e-3, "root_vel": 0.05, "root_y": 1.0, "rot6d": 0.05, "pos": 0.5, "vel": 0.05,
-    "ret_pos": 0.5, "ret_rot6d": 0.05, "ret_vel": 0.05,
+    "yaw_vel": 1e-3, "root_vel": 5e-4, "root_y": 0.01, "rot6d": 0.05, "pos": 5e-3, "vel": 5e-4,
+    "ret_pos": 5e-3, "ret_rot6d": 0.05, "ret_vel": 5e-4,
 }
 STD_REL_FLOOR = 0.1
-SKEL_STD_FLOOR = 1.0  # cm (and for the constant rotation/velocity channels of S)
+SKEL_STD_FLOOR = 0.01  # hip heights (1 cm on a 100 cm hip height); the constant rotation/velocity channels of S too
 
 
 # ====================================================================== small utilities
@@ -423,8 +424,9 @@ def compute_feature_stats(features: np.ndarray, kinds: np.ndarray, rows: np.ndar
 
 def compute_skeleton_stats(skel: np.ndarray) -> dict[str, np.ndarray]:
     """Mean/std of skeleton conditions over the *distinct* skeletons given ([N, 12J]; duplicates
-    removed at 1e-3 cm), so that the one Bandai skeleton does not dominate; std floored at 1 cm."""
-    uniq = np.unique(np.round(np.asarray(skel, np.float64), 3), axis=0)
+    removed at 1e-5 hip heights), so that the one Bandai skeleton does not dominate; std floored at
+    SKEL_STD_FLOOR."""
+    uniq = np.unique(np.round(np.asarray(skel, np.float64), 5), axis=0)
     mean = uniq.mean(0)
     std = np.maximum(uniq.std(0), SKEL_STD_FLOOR)
     return {"skel_mean": mean, "skel_std": std, "n_unique": np.array(len(uniq))}
@@ -619,7 +621,7 @@ def _summary(records, split, lens, fps, window, layout, fstats, sstats, skipped,
         "bandai_split": {"test_fraction": BANDAI_TEST, "val_fraction": BANDAI_VAL, "unit": "take (content/style/take)"},
         "normalisation": {"std_floors": STD_FLOORS, "std_rel_floor": STD_REL_FLOOR,
                           "floored_channels": fstats["floored"], "contacts": "mean 0.5, std 0.5",
-                          "skeleton": {"unique_train_skeletons": int(sstats["n_unique"]), "std_floor_cm": SKEL_STD_FLOOR}},
+                          "skeleton": {"unique_train_skeletons": int(sstats["n_unique"]), "std_floor_hip_heights": SKEL_STD_FLOOR}},
         "prompts": {"distinct": len({p for r in records for p in r["prompts"]}),
                     "per_clip_mean": round(float(np.mean([len(r["prompts"]) for r in records])), 2)},
         "skipped": skipped, "build_seconds": round(seconds, 1),

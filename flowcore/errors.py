@@ -32,6 +32,11 @@ class JobError(InputError):
     """Invalid job file: names file, line and column, and what was expected."""
 
 
+class InputWarning(UserWarning):
+    """A usable but suspicious input (Z-up data converted, implausible character height): issued with
+    `warnings.warn`, the message starting with the file; the CLI prints it as "flowreel CMD: warning: ..."."""
+
+
 class SamplingError(FlowreelError):
     """Sampling or editing produced non-finite values; `step` is the 1-based solver step."""
 

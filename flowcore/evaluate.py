@@ -23,7 +23,25 @@ Generation (paper Table gen) - `evaluate_generation`
   label), each checkpoint, and the nearest-neighbour retrieval baseline (the TRAIN clip whose phrasing
   has the highest MiniLM mean-pooled cosine to the prompt, first frames).
 
-Retargeting (paper Table retargeting) - `evaluate_retarget`
+Retargeting as a user sees it (paper Table retargeting; the default of `flowreel eval retarget`) -
+`evaluate_retarget_user`
+  Pairs straight from the Mixamo BVH files (flowcore.data.find_mixamo's splits): source = a motion file
+  on character A, ground truth = the same file on character B (same frame count; other lengths are
+  other takes and are left out), target = a clip of the split. Both loaded as `flowreel retarget`
+  loads them (load_motion, flowreel22: whole clip, 60 fps, world frame, real floor y = 0); target
+  skeleton = api.resolve_skeleton of the character folder (its T-pose file). Methods: Copy, Copy + IK
+  (flowcore.baselines) on all test pairs; ours = api.retarget with the user's defaults
+  (flowcore.defaults.RETARGET), scored as returned (postprocess=False) and post-processed, on a
+  stratified hash subset, tau_min chosen on validation pairs (lowest mean MSE) then fixed. Error
+  (`user_retarget_errors`): the output as delivered, only its first-frame root x/z aligned to the
+  ground truth (SAN); NO re-flooring and NO canonicalisation (they hide floating / sunk characters and
+  wrong facing); at the ground truth's frame rate over the whole clip; MSE = mean over (T, J, xyz) of
+  the squared joint-position error / target T-pose height^2 x 10^3; split into root and body-on-GT-root
+  parts. Per-pair win rate against Copy, mean / median / p90 / max, worst pairs, strata (unseen
+  motion / character / both), cost per pair and per second of motion, and the old protocol's MSE of
+  the same outputs as a labelled secondary column (`old_protocol_mse`).
+
+Retargeting, old cache protocol (secondary: `--protocol cache`) - `evaluate_retarget`
   Mixamo pairs: target = a clip of the split (held-out motions and the held-out character), source =
   the same motion file on another character, with the same frame count (Mixamo's retarget keeps it;
   files of different length are other takes); Mixamo's own retarget (the target file) is ground truth.
@@ -75,6 +93,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from flowcore import defaults as _defaults
+from flowcore.baselines import copy_retarget
 from flowcore.errors import InputError
 from flowcore.evaluator import CacheView, Evaluator, TextTable
 from flowcore.metrics import (
@@ -531,25 +551,8 @@ class RetargetSettings:
 
 
 def hip_height(skeleton) -> float:
-    """T-pose root height above the lowest foot joint (cm): the root row of the skeleton condition."""
-    from flowcore.features import skeleton_condition
-
-    return float(skeleton_condition(skeleton).reshape(-1, 12)[0, 1])
-
-
-def copy_retarget(source, target):
-    """Copy baseline: the source's local rotations on the target skeleton; root translation scaled by
-    the ratio of T-pose hip heights (exactly the source motion when target is the source skeleton).
-    Contacts: the source's labels."""
-    from flowcore.motion import Motion
-
-    if tuple(target.joint_names) != tuple(source.skeleton.joint_names):
-        raise InputError(f"Copy needs the same topology: {target.name!r} vs {source.skeleton.name!r}")
-    ratio = hip_height(target) / hip_height(source.skeleton)
-    root = np.asarray(source.root_pos, np.float64) * ratio
-    meta = dict(source.meta) | {"task": "copy", "skeleton": target.name, "root_scale": ratio}
-    return Motion(target, np.array(source.local_rot, copy=True), root, source.fps, meta,
-                  None if source.contacts is None else np.array(source.contacts, copy=True))
+    """T-pose root height above the lowest foot joint (cm), `Skeleton.hip_height`."""
+    return skeleton.hip_height()
 
 
 def floor_aligned(positions: np.ndarray, skeleton) -> np.ndarray:
@@ -638,7 +641,7 @@ def _ours_rows(engine: Any, tgt_skel: Any, y: torch.Tensor, gt_pos: np.ndarray |
     from flowcore.postprocess import postprocess_motion
 
     m = engine.decode(y, tgt_skel, {})
-    direct = engine.decode_direct(y)
+    direct = engine.decode_direct(y, tgt_skel)  # on the target's scale (api: lengths in hip heights)
     post = postprocess_motion(m)
     out = {}
     for name, pos in (("fk", m.positions()), ("direct", direct), ("post", post.positions())):
@@ -846,6 +849,514 @@ def retarget_markdown(res: dict[str, Any]) -> str:
             lines.append(f"| {p} | {_m(d['direct'], 'bone_err', 4)} | {_m(d['fk'], 'bone_err', 4)} | {_m(d['copy'], 'skate')} | "
                          f"{_m(d['copy_ik'], 'skate')} | {_m(d['fk'], 'skate')} | {_m(d['post'], 'skate')} |")
     lines += ["", f"{res['checkpoint']} (step {res['model_step']}); {res['wall_s']} s on {res['threads']} thread(s)."]
+    return "\n".join(lines) + "\n"
+
+
+# ============================================================================== retargeting, user protocol
+#
+# What a user sees (reference notes sec. 11): pairs straight from the BVH files (whole clips, 60 fps,
+# world frame, real floor y = 0), the target skeleton resolved from the character folder exactly as
+# `flowreel retarget --target-skeleton mixamo/<Character>` does, outputs scored as delivered: only the
+# first-frame root x/z is aligned (SAN), nothing is re-floored or canonicalised, and the error is
+# normalised by the target's T-pose height. The cache protocol above is kept for the labelled
+# secondary column "old protocol (own floor, canonical)".
+
+USER_RETARGET_TAUS = (0.5, 0.7, 0.8, 0.9)
+RETARGET_DEFAULTS = _defaults.RETARGET  # the user's defaults (steps, w_skel, postprocess)
+OLD_PROTOCOL_FPS, OLD_PROTOCOL_FRAMES = 30.0, 120  # the cache protocol's clock and window
+METHOD_LABELS = {"copy": "Copy", "copy_ik": "Copy + IK", "fk": "Ours, via FK (postprocess=False)",
+                 "post": "Ours + post-processing (postprocess=True)"}
+STRATA = ("unseen motion", "unseen character", "unseen motion + character", "seen")
+
+
+@dataclasses.dataclass
+class UserRetargetSettings:
+    """Sizes and model settings of `evaluate_retarget_user` (every field is recorded in the result)."""
+
+    pairs: int | None = 200  # test pairs for ours (stratified hash subset); None = all
+    baseline_pairs: int | None = None  # test pairs for Copy / Copy + IK (stratified subset); None = all
+    val_pairs: int | None = 30  # validation pairs of the tau_min sweep (hash order); None = all
+    taus: tuple[float, ...] = USER_RETARGET_TAUS  # tau_min candidates, chosen on val (lowest mean FK MSE)
+    steps: int = RETARGET_DEFAULTS.steps  # what `flowreel retarget` uses (flowcore.defaults.RETARGET)
+    w_skel: float = RETARGET_DEFAULTS.w_skel
+    seed: int = 0
+    ours: bool = True  # False: baselines only (no model needed)
+    post: bool = True  # also score ours + post-processing (flowcore.postprocess, = api's postprocess=True)
+    max_seconds: float | None = None  # ours only on pairs up to this length (development); None = all
+    old_protocol: bool = True  # secondary column: cache protocol MSE of the same outputs
+    worst: int = 10  # worst pairs listed per method
+
+
+@dataclasses.dataclass(frozen=True)
+class UserPair:
+    """One ground-truth retarget pair: `motion` on character `source` -> the same file on `target`."""
+
+    motion: str
+    source: str
+    target: str
+    source_path: str
+    target_path: str
+    frames: int  # frame count of both files
+    fps: float
+    stratum: str  # one of STRATA (what the target side is unseen in)
+
+    @property
+    def key(self) -> str:
+        return f"{self.motion} | {self.source} -> {self.target}"
+
+    @property
+    def seconds(self) -> float:
+        return self.frames / self.fps
+
+
+def bvh_header(path: str | Path) -> tuple[int, float]:
+    """(frame count, fps) of a .bvh / .bvh.gz file from its MOTION header, without parsing the frames."""
+    import gzip
+
+    opener = gzip.open if str(path).endswith(".gz") else open
+    frames = None
+    with opener(path, "rt") as f:
+        for line in f:
+            s = line.strip()
+            if s.startswith("Frames:"):
+                frames = int(s.split(":", 1)[1])
+            elif s.startswith("Frame Time:"):
+                fps = 1.0 / float(s.split(":", 1)[1])
+                fps = float(round(fps)) if abs(fps - round(fps)) < 1e-4 * fps else fps
+                if frames is None:
+                    break
+                return frames, fps
+    raise InputError("not a BVH file (no 'Frames:' / 'Frame Time:' header)", path)
+
+
+def _stratum(motion_unseen: bool, character_unseen: bool) -> str:
+    if motion_unseen and character_unseen:
+        return "unseen motion + character"
+    return "unseen motion" if motion_unseen else ("unseen character" if character_unseen else "seen")
+
+
+def user_pairs(specs: Sequence[Any], split: str, exclude_source_splits: Sequence[str] = ()
+               ) -> tuple[list[UserPair], list[dict[str, Any]]]:
+    """Ground-truth pairs from Mixamo ClipSpecs (flowcore.data.find_mixamo): target = a clip of
+    `split`, source = the same motion file on another character (whose split is not excluded).
+    Files of different length are other takes, not ground truth: returned as the second list.
+    A motion (character) is unseen when all its clips are in `split`. Deterministic hash order."""
+    by_motion: dict[str, list[Any]] = {}
+    by_char: dict[str, list[Any]] = {}
+    for sp in specs:
+        by_motion.setdefault(sp.name, []).append(sp)
+        by_char.setdefault(sp.character, []).append(sp)
+    unseen_m = {m: all(sp.split == split for sp in v) for m, v in by_motion.items()}
+    unseen_c = {c: all(sp.split == split for sp in v) for c, v in by_char.items()}
+    head: dict[str, tuple[int, float]] = {}
+    pairs, skipped = [], []
+    for t in specs:
+        if t.split != split:
+            continue
+        for a in by_motion[t.name]:
+            if a.character == t.character or a.split in exclude_source_splits:
+                continue
+            fa = head.setdefault(a.path, bvh_header(a.path))
+            ft = head.setdefault(t.path, bvh_header(t.path))
+            if fa != ft:
+                skipped.append({"motion": t.name, "source": a.character, "target": t.character,
+                                "source_frames": fa[0], "target_frames": ft[0]})
+                continue
+            pairs.append(UserPair(t.name, a.character, t.character, str(a.path), str(t.path), ft[0], ft[1],
+                                  _stratum(unseen_m[t.name], unseen_c[t.character])))
+    pairs.sort(key=lambda p: _hash(f"userpair/{p.motion}/{p.source}/{p.target}"))
+    return pairs, skipped
+
+
+def stratified_subset(pairs: Sequence[UserPair], n: int | None) -> list[UserPair]:
+    """The first pairs (in the given hash order) of each stratum, `n` in all, allotted in proportion
+    to the strata's sizes (largest remainder) with at least one per stratum when n allows; the
+    result keeps the input order. None or n >= len(pairs): all pairs."""
+    if n is None or n >= len(pairs):
+        return list(pairs)
+    groups: dict[str, list[UserPair]] = {}
+    for p in pairs:
+        groups.setdefault(p.stratum, []).append(p)
+    quota = {g: n * len(v) / len(pairs) for g, v in groups.items()}
+    take = {g: min(len(groups[g]), max(int(q), 1 if n >= len(groups) else 0)) for g, q in quota.items()}
+    while sum(take.values()) > n:
+        take[max(take, key=lambda g: take[g])] -= 1
+    while sum(take.values()) < n:
+        g = max((g for g in groups if take[g] < len(groups[g])), key=lambda g: quota[g] - take[g])
+        take[g] += 1
+    chosen = {p.key for g, v in groups.items() for p in v[: take[g]]}
+    return [p for p in pairs if p.key in chosen]
+
+
+def align_first_root_xz(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """pred [T, J, 3] translated in x and z only so that its first-frame root matches gt's (SAN);
+    the height (y) is left as delivered."""
+    pred = np.asarray(pred, np.float64)
+    d = np.zeros(3)
+    d[[0, 2]] = np.asarray(gt, np.float64)[0, 0, [0, 2]] - pred[0, 0, [0, 2]]
+    return pred + d
+
+
+def user_retarget_errors(pred: np.ndarray, gt: np.ndarray, tpose: Any, pred_contacts: np.ndarray | None,
+                         gt_contacts: np.ndarray | None, fps: float) -> dict[str, float]:
+    """Error of a retarget as a user sees it. pred, gt [T, J, 3] world cm at the same `fps`.
+
+    mse = 1e3 * mean over (T, J, xyz) of (pred - gt)^2 / tpose.height()^2 after `align_first_root_xz`
+    (no re-flooring, no canonicalisation); mse_root / mse_body split it into the root joint's error
+    and the error of the body put on the ground truth's root path; root_dy_cm / feet_dy_cm: mean
+    signed height offset of the root / of the lowest foot joint (> 0 floats, < 0 sinks). Also foot
+    skate (cm/s, on pred_contacts), contact accuracies (labels vs gt_contacts; `_pos`: labels
+    derived from pred by flowcore.contacts.foot_contacts) and the bone-length error."""
+    from flowcore.contacts import foot_contacts
+    from flowcore.postprocess import foot_skate
+
+    gt = np.asarray(gt, np.float64)
+    if np.shape(pred) != gt.shape:
+        raise ValueError(f"shape mismatch: pred {np.shape(pred)} vs gt {gt.shape}")
+    p = align_first_root_xz(pred, gt)
+    h2 = float(tpose.height()) ** 2
+    err = p - gt
+    body = err - err[:, :1]  # the body's error on the ground truth's root path
+    feet = foot_joints(tpose)
+    out = {"mse": 1e3 * mse_height_normalised(p, gt, tpose.height()),
+           "mse_root": 1e3 * float((err[:, 0] ** 2).mean()) / h2,
+           "mse_body": 1e3 * float((body ** 2).mean()) / h2,
+           "root_dy_cm": float((p[:, 0, 1] - gt[:, 0, 1]).mean()),
+           "feet_dy_cm": float((p[:, feet, 1].min(1) - gt[:, feet, 1].min(1)).mean()),
+           "bone_err": bone_length_error(p, tpose.parents, tpose.bone_lengths())}
+    if pred_contacts is not None:
+        pc = np.asarray(pred_contacts, bool)
+        out["skate"] = foot_skate(p, pc, feet, fps)
+        if gt_contacts is not None:
+            out["contact_acc"], out["frame_contact_acc"] = contact_accuracy(pc, np.asarray(gt_contacts, bool))
+    if gt_contacts is not None:
+        derived = foot_contacts(p, tpose, fps)
+        out["contact_acc_pos"], out["frame_contact_acc_pos"] = contact_accuracy(derived, np.asarray(gt_contacts, bool))
+    return out
+
+
+def win_rate(mse: Sequence[float], ref: Sequence[float]) -> dict[str, float]:
+    """Per-pair comparison of a method's MSE with a reference's (Copy) on the same pairs:
+    win = fraction of pairs with strictly lower MSE, tie = equal; pairs with a NaN are left out."""
+    a, b = np.asarray(mse, np.float64), np.asarray(ref, np.float64)
+    ok = np.isfinite(a) & np.isfinite(b)
+    n = int(ok.sum())
+    if n == 0:
+        return {"win": float("nan"), "tie": float("nan"), "n": 0}
+    return {"win": float((a[ok] < b[ok]).mean()), "tie": float((a[ok] == b[ok]).mean()), "n": n}
+
+
+def _head(m: Any, n: int) -> Any:
+    from flowcore.motion import Motion
+
+    return Motion(m.skeleton, m.local_rot[:n], m.root_pos[:n], m.fps, {})
+
+
+def old_protocol_mse(pred: Any, gt: Any, tpose: Any) -> float:
+    """The cache protocol's MSE x10^3 of two Motions (the labelled secondary column): both at 30 fps,
+    the first 120 frames, each canonicalised (floor, first-frame root and facing) and put on its own
+    floor (`floor_aligned`), SAN convention over the target T-pose height."""
+    from flowcore.features import canonicalize
+
+    a, b = (_head(m, m.n_frames) for m in (pred, gt))  # contacts dropped: resampling would relabel them
+    a, b = (m if abs(m.fps - OLD_PROTOCOL_FPS) < 1e-6 else m.resampled(OLD_PROTOCOL_FPS) for m in (a, b))
+    n = min(OLD_PROTOCOL_FRAMES, a.n_frames, b.n_frames)
+    pa, pb = (floor_aligned(canonicalize(_head(m, n)).positions, tpose) for m in (a, b))
+    return 1e3 * mse_height_normalised(pa, pb, tpose.height())
+
+
+def _on_gt_clock(out: Any, gt: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """Positions [T, J, 3] and contacts of `out` at the ground truth's fps and frame count. Raises
+    InputError when the output does not cover the clip (more than 2 frames short or long)."""
+    m = out if abs(out.fps - gt.fps) < 1e-6 else out.resampled(gt.fps)
+    if abs(m.n_frames - gt.n_frames) > 2:
+        raise InputError(f"output has {out.n_frames} frames at {out.fps:g} fps ({m.n_frames} at {gt.fps:g}); "
+                         f"the ground truth has {gt.n_frames}: the output does not cover the clip")
+    n = min(m.n_frames, gt.n_frames)
+    pos = np.asarray(m.positions())[:n]
+    return (pos, None if m.contacts is None else np.asarray(m.contacts, bool)[:n])
+
+
+def score_user(out: Any, gt: Any, tpose: Any, old: bool = True) -> dict[str, Any]:
+    """`user_retarget_errors` of an output Motion against the ground-truth Motion (+ `mse_old`)."""
+    pos, pc = _on_gt_clock(out, gt)
+    n = len(pos)
+    row: dict[str, Any] = user_retarget_errors(pos, gt.positions()[:n], tpose, pc, gt.contacts[:n], gt.fps)
+    row["frames_out"], row["fps_out"] = int(out.n_frames), float(out.fps)
+    if old:
+        row["mse_old"] = old_protocol_mse(out, gt, tpose)
+    return row
+
+
+class _Store:
+    """Motions (load_motion, flowreel22) and target skeletons (api.resolve_skeleton of the character
+    folder, the `--target-skeleton mixamo/<Character>` path), loaded once."""
+
+    def __init__(self, data_root: Path) -> None:
+        self.root = Path(data_root)
+        self._m: dict[str, Any] = {}
+        self._s: dict[str, Any] = {}
+
+    def motion(self, path: str) -> Any:
+        from flowcore.motion import load_motion
+
+        if path not in self._m:
+            self._m[path] = load_motion(path, topology="flowreel22")
+        return self._m[path]
+
+    def skeleton(self, character: str, base: Any) -> Any:
+        from flowcore.api import resolve_skeleton
+
+        if character not in self._s:
+            self._s[character] = resolve_skeleton(str(self.root / "mixamo" / character), base)
+        return self._s[character]
+
+
+def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
+    t = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t
+
+
+def _baseline_row(store: _Store, p: UserPair, s: UserRetargetSettings, cost: dict[str, float]) -> dict[str, Any]:
+    from flowcore.baselines import copy_ik_retarget
+
+    src, gt = store.motion(p.source_path), store.motion(p.target_path)
+    tpose = store.skeleton(p.target, src.skeleton)
+    out = {}
+    for name, fn in (("copy", copy_retarget), ("copy_ik", copy_ik_retarget)):
+        m, dt = _timed(lambda: fn(src, tpose))
+        cost[name] = cost.get(name, 0.0) + dt
+        out[name] = score_user(m, gt, tpose, s.old_protocol)
+    return out
+
+
+def _ours(engine: Any, store: _Store, p: UserPair, tau: float, s: UserRetargetSettings, post: bool,
+          old: bool, cost: dict[str, float] | None = None) -> dict[str, Any]:
+    """api.retarget as a user calls it (+ post-processing), scored; an InputError becomes {"error": ...}."""
+    from flowcore import api
+    from flowcore.postprocess import postprocess_motion
+
+    src, gt = store.motion(p.source_path), store.motion(p.target_path)
+    tpose = store.skeleton(p.target, src.skeleton)
+    try:
+        m, dt = _timed(lambda: api.retarget(engine, src, tpose, tau_min=tau, steps=s.steps, w_skel=s.w_skel,
+                                            seed=s.seed, postprocess=False))
+        rows = {"fk": score_user(m, gt, tpose, old)}
+        if cost is not None:
+            cost["fk"] = cost.get("fk", 0.0) + dt
+        if post:
+            pm, dp = _timed(lambda: postprocess_motion(m))  # what api.retarget(postprocess=True) applies
+            rows["post"] = score_user(pm, gt, tpose, old)
+            if cost is not None:
+                cost["post"] = cost.get("post", 0.0) + dt + dp
+        return rows
+    except InputError as exc:
+        return {"error": str(exc)}
+
+
+def _choose_tau(engine: Any, store: _Store, val: Sequence[UserPair], s: UserRetargetSettings, progress: bool
+                ) -> tuple[float, str, dict[str, Any]]:
+    """Lowest mean FK MSE over the validation pairs every tau could retarget."""
+    per: dict[float, list[float]] = {}
+    bar = _bar(len(val) * len(s.taus), "retarget val sweep", progress)
+    for tau in s.taus:
+        per[float(tau)] = []
+        for p in val:
+            r = _ours(engine, store, p, tau, s, post=False, old=False)
+            per[float(tau)].append(r["fk"]["mse"] if "fk" in r else float("nan"))
+            bar.update(1)
+    bar.close()
+    ok = np.all([np.isfinite(v) for v in per.values()], axis=0) if val else np.zeros(0, bool)
+    if not ok.any():
+        import inspect
+
+        from flowcore import api
+
+        tau = float(inspect.signature(api.retarget).parameters["tau_min"].default)
+        return tau, f"no validation pair could be retargeted: tau_min {tau:g} (api.retarget's default)", {}
+    sweep = {str(t): _summ(np.asarray(v)[ok]) for t, v in per.items()}
+    chosen = min(per, key=lambda t: float(np.mean(np.asarray(per[t])[ok])))
+    return chosen, f"lowest mean FK MSE on {int(ok.sum())} val pairs (of {len(val)})", sweep
+
+
+def _summaries(rows: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
+    """Per method: aggregate metrics, win rate against Copy and per-stratum MSE, over `rows`."""
+    out = {}
+    for m in methods:
+        have = [r for r in rows if m in r and "copy" in r]
+        if not have:
+            continue
+        out[m] = {"label": METHOD_LABELS[m], "pairs": len(have), "metrics": _aggregate([r[m] for r in have]),
+                  "win_vs_copy": win_rate([r[m]["mse"] for r in have], [r["copy"]["mse"] for r in have]),
+                  "strata": {st: _summ(r[m]["mse"] for r in have if r["stratum"] == st)
+                             for st in STRATA if any(r["stratum"] == st for r in have)}}
+    return out
+
+
+def _clip_stats(specs: Sequence[Any], split: str, pairs: Sequence[UserPair]) -> dict[str, Any]:
+    """How long the clips of `split` are (the 4 s model window matters for ours)."""
+    clips = [(sp, bvh_header(sp.path)) for sp in specs if sp.split == split]
+    secs = np.asarray([f / fps for _, (f, fps) in clips])
+    i = int(secs.argmax())
+    return {"clips": len(clips), "clips_over_4s": int((secs > 4.0).sum()), "seconds_median": float(np.median(secs)),
+            "longest": {"motion": clips[i][0].name, "character": clips[i][0].character,
+                        "frames": clips[i][1][0], "seconds": float(secs[i])},
+            "pairs_over_4s": int(sum(p.seconds > 4.0 for p in pairs)), "pairs": len(pairs)}
+
+
+def _row(p: UserPair, in_ours: bool) -> dict[str, Any]:
+    return {"motion": p.motion, "source": p.source, "target": p.target, "frames": p.frames, "fps": p.fps,
+            "seconds": round(p.seconds, 3), "stratum": p.stratum, "ours_subset": in_ours}
+
+
+def _worst(rows: Sequence[dict[str, Any]], methods: Sequence[str], k: int) -> dict[str, list[dict[str, Any]]]:
+    keep = ("mse", "mse_root", "mse_body", "root_dy_cm", "feet_dy_cm")
+    out = {}
+    for m in methods:
+        have = sorted((r for r in rows if m in r), key=lambda r: -r[m]["mse"])[:k]
+        out[m] = [{"motion": r["motion"], "source": r["source"], "target": r["target"], "frames": r["frames"],
+                   "copy_mse": r["copy"]["mse"], **{x: r[m][x] for x in keep}} for r in have]
+    return out
+
+
+def evaluate_retarget_user(data_root: str | Path, checkpoint: str | Path | None = None,
+                           settings: UserRetargetSettings | None = None, split: str = "test",
+                           val_split: str = "val", progress: bool = True) -> dict[str, Any]:
+    """Retargeting as a user sees it (module doc of this section): Copy and Copy + IK on the test
+    pairs (all by default), ours (api.retarget with tau_min chosen on `val_split` pairs) on a
+    stratified subset; per-pair rows, summaries, win rates against Copy, worst pairs, costs."""
+    from flowcore.data import find_mixamo
+
+    s = settings or UserRetargetSettings()
+    t0 = time.time()
+    root = Path(data_root)
+    specs = find_mixamo(root)
+    test, skipped = user_pairs(specs, split)
+    if not test:
+        raise InputError(f"no Mixamo {split} pairs (the same motion file on two characters) under this data root",
+                         root / "mixamo")
+    eligible = [p for p in test if s.max_seconds is None or p.seconds <= s.max_seconds]
+    ours_pairs = stratified_subset(eligible, s.pairs) if s.ours else []
+    base = {p.key for p in stratified_subset(test, s.baseline_pairs)} | {p.key for p in ours_pairs}
+    ours_keys = {p.key for p in ours_pairs}
+    pairs = [p for p in test if p.key in base]
+    store, cost = _Store(root), {}
+    rows = []
+    bar = _bar(len(pairs), "retarget Copy, Copy + IK", progress)
+    for p in pairs:
+        rows.append(_row(p, p.key in ours_keys) | _baseline_row(store, p, s, cost))
+        bar.update(1)
+    bar.close()
+
+    res: dict[str, Any] = {"chosen_tau": None, "chosen_by": "ours not run", "val_sweep": {}, "val_pairs": 0}
+    engine = None
+    if ours_pairs:
+        engine = load_engine(checkpoint)
+        val, _ = user_pairs(specs, val_split, exclude_source_splits=(split,))
+        val = [p for p in val if s.max_seconds is None or p.seconds <= s.max_seconds]
+        val = val if s.val_pairs is None else val[: s.val_pairs]
+        tau, how, sweep = _choose_tau(engine, store, val, s, progress)
+        res.update(chosen_tau=tau, chosen_by=how, val_sweep=sweep, val_pairs=len(val))
+        by_key = {r["motion"] + " | " + r["source"] + " -> " + r["target"]: r for r in rows}
+        bar = _bar(len(ours_pairs), f"retarget ours (tau_min {tau:g})", progress)
+        for p in ours_pairs:
+            by_key[p.key].update(_ours(engine, store, p, tau, s, s.post, s.old_protocol, cost))
+            bar.update(1)
+        bar.close()
+
+    methods = ("copy", "copy_ik", "fk", "post")
+    sub = [r for r in rows if r["ours_subset"]]
+    secs = {m: sum(r["seconds"] for r in rows if m in r) for m in methods}
+    n_m = {m: sum(1 for r in rows if m in r) for m in methods}
+    res.update({
+        "evaluation": "retarget", "protocol": "user", "data_root": str(root), "split": split, "val_split": val_split,
+        "settings": dataclasses.asdict(s), "pairs_total": len(test), "pairs": len(pairs), "ours_pairs": len(ours_pairs),
+        "ours_failed": [{"pair": f"{r['motion']} | {r['source']} -> {r['target']}", "error": r["error"]}
+                        for r in rows if "error" in r],
+        "skipped_length_mismatch": skipped, "clip_stats": _clip_stats(specs, split, test),
+        "all_pairs": _summaries(rows, ("copy", "copy_ik")), "ours_subset": _summaries(sub, methods),
+        "worst": _worst(rows, methods, s.worst),
+        "cost": {m: {"pairs": n_m[m], "s_per_pair": cost[m] / n_m[m], "s_per_motion_s": cost[m] / secs[m]}
+                 for m in methods if n_m[m] and m in cost},
+        "rows": rows, "wall_s": round(time.time() - t0, 1), "threads": torch.get_num_threads(),
+        "convention": "world frame as delivered; only the first-frame root x/z of the output aligned to the ground "
+                      "truth (SAN); no re-flooring, no canonicalisation; whole clip at the ground truth's 60 fps; "
+                      "MSE = mean over (T, J, xyz) of squared joint-position error / target T-pose height^2, x10^3"})
+    if engine is not None:
+        res.update(checkpoint=str(engine.checkpoint), checkpoint_hash=engine.checkpoint_hash,
+                   model_step=int(engine.sidecar.step))
+    return res
+
+
+def _stat(d: dict[str, Any] | None, key: str, stat: str, digits: int = 3) -> str:
+    if not d or key not in d or not d[key].get("n"):
+        return "-"
+    return f"{d[key][stat]:.{digits}f}"
+
+
+def _user_table(summ: dict[str, Any], pending: str | None = None) -> list[str]:
+    lines = ["| Method | pairs | MSE ×10³ ↓ mean | median | p90 | max | win vs Copy | MSE root / body | "
+             "Foot skate cm/s ↓ | Contact acc ↑ | Frame contact acc ↑ | Bone-length err | "
+             "old protocol (own floor, canonical) mean / median |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for m, d in summ.items():
+        g, w = d["metrics"], d["win_vs_copy"]
+        win = "-" if m == "copy" else f"{w['win']:.2f}"
+        lines.append(f"| {d['label']} | {d['pairs']} | {_stat(g, 'mse', 'mean')} | {_stat(g, 'mse', 'median')} | "
+                     f"{_stat(g, 'mse', 'p90')} | {_stat(g, 'mse', 'max', 1)} | {win} | "
+                     f"{_stat(g, 'mse_root', 'mean')} / {_stat(g, 'mse_body', 'mean')} | {_stat(g, 'skate', 'mean')} | "
+                     f"{_stat(g, 'contact_acc', 'mean')} | {_stat(g, 'frame_contact_acc', 'mean')} | "
+                     f"{_stat(g, 'bone_err', 'mean', 4)} | {_mm(g, 'mse_old')} |")
+    if pending:
+        lines.append(f"| {pending} | | | | | | | | | | | | |")
+    return lines
+
+
+def retarget_user_markdown(res: dict[str, Any]) -> str:
+    """The user-protocol tables: all test pairs (baselines), ours' subset, strata, val sweep, worst pairs, cost."""
+    s, cs = res["settings"], res["clip_stats"]
+    lines = [f"Protocol (user): {res['convention']}. Pairs from the BVH files of {res['data_root']}/mixamo "
+             f"(split {res['split']}: {res['pairs_total']} pairs; {len(res['skipped_length_mismatch'])} left out whose "
+             f"files differ in length). {cs['clips']} {res['split']} clips, {cs['clips_over_4s']} longer than 4 s, "
+             f"longest {cs['longest']['seconds']:.1f} s ({cs['longest']['character']} '{cs['longest']['motion']}'); "
+             f"{cs['pairs_over_4s']} of {cs['pairs']} pairs longer than 4 s.", "",
+             f"All {res['pairs']} evaluated {res['split']} pairs:", ""]
+    lines += _user_table(res["all_pairs"], None if res["ours_pairs"] else
+                         "Ours (pending: `flowreel eval retarget --protocol user ...`)")
+    if res["ours_pairs"]:
+        cap = "" if s["max_seconds"] is None else f", clips up to {s['max_seconds']:g} s"
+        lines += ["", f"Ours' {res['ours_pairs']} pairs (stratified hash subset{cap}); api.retarget, "
+                  f"steps {s['steps']}, w_skel {s['w_skel']}, tau_min {res['chosen_tau']:g} "
+                  f"({res['chosen_by']}); {len(res['ours_failed'])} pairs failed:", ""]
+        lines += _user_table(res["ours_subset"])
+    summ = res["ours_subset"] if res["ours_pairs"] else res["all_pairs"]
+    strata = [st for st in STRATA if any(st in d["strata"] for d in summ.values())]
+    lines += ["", "MSE ×10³ by stratum (mean / median, n):", "", "| Method | " + " | ".join(strata) + " |",
+              "|---|" + "---|" * len(strata)]
+    for d in summ.values():
+        cells = [f"{d['strata'][st]['mean']:.3f} / {d['strata'][st]['median']:.3f} ({d['strata'][st]['n']})"
+                 if st in d["strata"] else "-" for st in strata]
+        lines.append(f"| {d['label']} | " + " | ".join(cells) + " |")
+    if res["val_sweep"]:
+        lines += ["", f"tau_min sweep on {res['val_pairs']} {res['val_split']} pairs (ours via FK, MSE ×10³):", "",
+                  "| tau_min | mean | median | p90 | max |", "|---|---|---|---|---|"]
+        for t, d in res["val_sweep"].items():
+            mark = "*" if abs(float(t) - res["chosen_tau"]) < 1e-9 else ""
+            lines.append(f"| {float(t):g}{mark} | {d['mean']:.3f} | {d['median']:.3f} | {d['p90']:.3f} | {d['max']:.3f} |")
+    lines += ["", "Worst pairs (MSE ×10³; root / body split; mean height offset of root and lowest foot, cm):", "",
+              "| Method | pair | frames | MSE | Copy MSE | root / body | root dy / feet dy |",
+              "|---|---|---|---|---|---|---|"]
+    for m, ws in res["worst"].items():
+        for w in ws[:5]:
+            lines.append(f"| {METHOD_LABELS[m]} | {w['source']} -> {w['target']} '{w['motion']}' | {w['frames']} | "
+                         f"{w['mse']:.2f} | {w['copy_mse']:.2f} | {w['mse_root']:.2f} / {w['mse_body']:.2f} | "
+                         f"{w['root_dy_cm']:+.1f} / {w['feet_dy_cm']:+.1f} |")
+    lines += ["", "Cost: " + "; ".join(f"{METHOD_LABELS[m]} {c['s_per_pair']:.3g} s per pair, {c['s_per_motion_s']:.3g} s "
+                                       f"per second of motion ({c['pairs']} pairs)" for m, c in res["cost"].items())
+              + f". Wall {res['wall_s']} s on {res['threads']} thread(s)."]
+    if res.get("checkpoint"):
+        lines.append(f"Model: {res['checkpoint']} (step {res['model_step']}).")
     return "\n".join(lines) + "\n"
 
 

@@ -1,9 +1,12 @@
 """The dual feature representation x = [x_gen ; x_ret] (paper Eq. 1-2), its decoders, and the
 skeleton condition vector S.
 
-Every clip is first *canonicalised* (SnapMoGen's recipe, reference notes sec. 1):
-- floor: the mean of the lowest 10% of all contact-joint heights (both ankles and toes over all
-  frames) is moved to y = 0, so the floor sits at the level of the lowest foot *joints*;
+Every clip is first *canonicalised* (SnapMoGen's recipe, reference notes sec. 1, without its
+re-flooring):
+- floor: the world's y = 0 is the floor, as it is in the data (Bandai's toe joints stand 4.2 cm
+  above it, Mixamo's at about 0) and in every output flowreel renders. Clips are NOT re-floored by
+  their lowest foot joints: that sank every motion by the joint-to-sole height, and it put a clip
+  that hangs from a ledge for its whole length on the floor;
 - facing: across = (L_shoulder - R_shoulder) + (L_hip - R_hip) (clavicle and hip joints, as
   SnapMoGen), forward = across x up, Gaussian-smoothed over time (sigma 5 frames, 'nearest' ends)
   and normalised; the heading rotation R_h(t) is the yaw that takes forward(t) onto +Z;
@@ -12,8 +15,20 @@ Every clip is first *canonicalised* (SnapMoGen's recipe, reference notes sec. 1)
 
 Per-frame features use frames t = 0..T-2 with forward differences (v_t = p_{t+1} - p_t), so a
 motion of T frames gives T-1 feature frames, and x_gen and x_ret describe the same frames.
-Units: cm, radians, per *frame* at the motion's frame rate (the dataset resamples everything to
-one rate, see flowcore.data). 6D = first two columns of the matrix (flowcore.rotations).
+Units (representation "scaled-v2"): every channel that is a length (root height, root velocity,
+root-relative positions, joint velocities; in x_gen and x_ret alike) is in units of the
+character's own hip height h = `Skeleton.hip_height()` (T-pose root height above its lowest foot
+joint, cm), taken from the skeleton the motion is on; rotations in 6D, angles in radians, per
+*frame* at the motion's frame rate (the dataset resamples everything to one rate, see
+flowcore.data). Decoding multiplies by the hip height of the skeleton decoded onto. Why: with
+absolute centimetres the zero-transport decode of a retarget (encode on S, decode on S') kept the
+source's hips (77 cm on a 29 cm character: children floated, giants sank) and the transport had
+to learn the rescaling; in hip-height units encode on S -> decode on S' IS the Copy baseline
+(rotations copied, root translation scaled by h'/h; flowcore.baselines), so the transport only
+has to learn what Mixamo-style retargeting does beyond Copy. Hip height (not T-pose height or leg
+length) because it is what Copy scales by, and the root's height and speed scale with the legs.
+6D = first two columns of the matrix (flowcore.rotations). The lengths in the tables below are
+written in cm for readability; divide by h for the stored value.
 
 x_gen (D_gen = 8 + 12J), SnapMoGen layout:
     [0]           root yaw angular velocity (rad/frame): yaw of R_h(t+1) R_h(t)^T; R_h maps world to
@@ -62,8 +77,14 @@ Divergences from SnapMoGen (besides the parent-rotation slice, which is AnyTop's
 
 The skeleton condition S (paper: "position channels = T-pose offsets, rotation identity, velocity
 zero") uses exactly the x_ret layout: it is the x_ret frame of the character standing still in its
-T-pose on the floor, facing +Z: p = root-relative T-pose positions with y measured from the floor
-(lowest contact joint at 0, so the root row is [0, hip height, 0]), r = identity, v = 0.
+T-pose with its lowest foot joint on the floor, facing +Z: p = root-relative T-pose positions with
+y measured from the lowest contact joint, in hip heights (so the root row is [0, 1, 0] and S holds
+the character's proportions; its size is the decode scale), r = identity, v = 0.
+
+The world frame: `encode_with_frame` also returns the rigid map (`WorldFrame`: first-frame root
+x, z and facing) that canonicalisation removed; `WorldFrame.place` puts a decoded motion back
+there, with the start position scaled as Copy scales it, so edits and retargets start where their
+source starts and face where it faces.
 """
 
 from __future__ import annotations
@@ -77,15 +98,16 @@ from scipy.ndimage import gaussian_filter1d
 
 from flowcore.kinematics import fk_numpy
 from flowcore.rotations import matrix_to_rot6d, rot6d_to_matrix
+from flowcore.skeleton import CONTACT_ROLES  # order of the 4 contacts
 
 if TYPE_CHECKING:
     from flowcore.motion import Motion
     from flowcore.skeleton import Skeleton
 
+REPRESENTATION = "scaled-v2"  # lengths in hip heights, world floor (module doc); stored in caches and checkpoints
 FACING_SIGMA = 5.0          # frames, Gaussian smoothing of the forward direction (SnapMoGen)
 FLOOR_QUANTILE = 0.10       # floor = mean of the lowest 10% of contact-joint heights
 IDENTITY_6D = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
-CONTACT_ROLES = ("left_ankle", "left_toe", "right_ankle", "right_toe")  # order of the 4 contacts
 FACING_ROLES = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
 
 
@@ -154,6 +176,8 @@ class FeatureLayout:
             "ret_row": {"p": s(self.ret_p), "r": s(self.ret_r), "v": s(self.ret_v)},
             "ret_rotation_convention": "parent-local (AnyTop); root row = heading",
             "contacts": ["left_heel", "left_toe", "right_heel", "right_toe"],
+            "representation": REPRESENTATION,
+            "length_unit": "hip height (Skeleton.hip_height) of the motion's skeleton",
         }
 
     @classmethod
@@ -250,11 +274,11 @@ class Canonical:
     forward: np.ndarray         # [T, 3] smoothed unit forward directions, forward[0] = +Z
     heading: np.ndarray         # [T] facing angle phi (rad): forward = (sin phi, 0, cos phi); phi[0] = 0
     yaw0: float                 # rad, rotation applied about +Y
-    shift: np.ndarray           # [3] (root_x(0), floor, root_z(0)) subtracted before rotating, cm
+    shift: np.ndarray           # [3] (root_x(0), 0, root_z(0)) subtracted before rotating, cm
 
 
 def canonicalize(motion: "Motion") -> Canonical:
-    """Floor to y = 0, first-frame root to x = z = 0, first-frame facing to +Z (see module doc)."""
+    """First-frame root to x = z = 0, first-frame facing to +Z; heights unchanged (see module doc)."""
     from flowcore.motion import Motion
 
     sk = motion.skeleton
@@ -263,11 +287,10 @@ def canonicalize(motion: "Motion") -> Canonical:
     local = np.asarray(motion.local_rot, dtype=np.float64)
     root = np.asarray(motion.root_pos, dtype=np.float64)
     _, pos = fk_numpy(local, root, sk.offsets, sk.parents)
-    floor = floor_height(pos, sk)
     fwd = facing_directions(pos, sk)
     phi0 = float(np.arctan2(fwd[0, 0], fwd[0, 2]))
     R0 = _yaw_matrix(np.array(-phi0))
-    shift = np.array([root[0, 0], floor, root[0, 2]])
+    shift = np.array([root[0, 0], 0.0, root[0, 2]])  # the floor stays at y = 0
     root_c = (root - shift) @ R0.T
     local_c = local.copy()
     local_c[:, 0] = R0 @ local[:, 0]
@@ -280,6 +303,34 @@ def canonicalize(motion: "Motion") -> Canonical:
     cm = Motion(skeleton=sk, local_rot=local_c, root_pos=root_c, fps=motion.fps, meta=meta,
                 contacts=motion.contacts)
     return Canonical(cm, pos_c, g_c, fwd_c, heading, -phi0, shift)
+
+
+@dataclass(frozen=True)
+class WorldFrame:
+    """Where a canonicalised clip was in the world: canonical = R_y(yaw0) (world - (x0, 0, z0)).
+
+    `place` undoes it for a decoded motion; `scale` (target / source hip height) scales the start
+    position as Copy scales the whole root path, so a retarget starts where Copy starts."""
+
+    yaw0: float  # rad, the yaw canonicalisation applied (minus the first frame's facing angle)
+    x0: float    # cm, first-frame root x of the source
+    z0: float    # cm, first-frame root z of the source
+
+    @classmethod
+    def of(cls, canon: "Canonical") -> "WorldFrame":
+        return cls(float(canon.yaw0), float(canon.shift[0]), float(canon.shift[2]))
+
+    def place(self, motion: "Motion", scale: float = 1.0) -> "Motion":
+        """A canonical-frame motion moved into this world frame (root path and root rotation)."""
+        from flowcore.motion import Motion
+
+        Rinv = _yaw_matrix(np.array(-self.yaw0))  # [3, 3] canonical -> world
+        root = np.asarray(motion.root_pos, np.float64) @ Rinv.T + scale * np.array([self.x0, 0.0, self.z0])
+        local = np.array(motion.local_rot, dtype=np.float64, copy=True)
+        local[:, 0] = Rinv @ local[:, 0]
+        meta = dict(motion.meta) | {"frame": "world"}
+        return Motion(skeleton=motion.skeleton, local_rot=local, root_pos=root, fps=motion.fps, meta=meta,
+                      contacts=motion.contacts)
 
 
 def _contacts_for(canon: Canonical) -> np.ndarray:
@@ -330,20 +381,50 @@ def _encode_parts(canon: Canonical) -> tuple[np.ndarray, np.ndarray]:
     return x_gen, x_ret
 
 
+def length_mask(J: int) -> np.ndarray:
+    """[D] bool: the channels of x = [x_gen ; x_ret] that are lengths (stored in hip heights)."""
+    lay = FeatureLayout(J)
+    m = np.zeros(lay.D, dtype=bool)
+    for sl in (lay.gen_root_vel_xz, lay.gen_root_y, lay.gen_ric, lay.gen_vel):
+        m[sl] = True
+    m[lay.ret_pos_idx.ravel()] = True
+    m[lay.ret_vel_idx.ravel()] = True
+    return m
+
+
+def _scaled_parts(motion: "Motion") -> tuple[np.ndarray, np.ndarray, "Canonical"]:
+    """(x_gen, x_ret) in hip heights (float64) and the canonicalisation they were taken in."""
+    canon = canonicalize(motion)
+    g, r = _encode_parts(canon)
+    J = motion.skeleton.num_joints
+    mask = length_mask(J)
+    h = motion.skeleton.hip_height()
+    lay = FeatureLayout(J)
+    g[:, mask[lay.gen]] /= h
+    r[:, mask[lay.ret]] /= h
+    return g, r, canon
+
+
+def encode_with_frame(motion: "Motion") -> tuple[np.ndarray, WorldFrame]:
+    """Motion (T frames) -> (x = [x_gen ; x_ret] [T-1, 8 + 24J] float32 in the canonical frame and
+    hip-height units, the WorldFrame it came from)."""
+    g, r, canon = _scaled_parts(motion)
+    return np.concatenate([g, r], axis=-1).astype(np.float32), WorldFrame.of(canon)
+
+
 def encode(motion: "Motion") -> np.ndarray:
-    """Motion (T frames) -> x = [x_gen ; x_ret], [T-1, 8 + 24J] float32, in the canonical frame."""
-    g, r = _encode_parts(canonicalize(motion))
-    return np.concatenate([g, r], axis=-1).astype(np.float32)
+    """Motion (T frames) -> x = [x_gen ; x_ret], [T-1, 8 + 24J] float32, canonical frame, hip heights."""
+    return encode_with_frame(motion)[0]
 
 
 def encode_gen(motion: "Motion") -> np.ndarray:
-    """x_gen only, [T-1, 8 + 12J] float32."""
-    return _encode_parts(canonicalize(motion))[0].astype(np.float32)
+    """x_gen only, [T-1, 8 + 12J] float32 (hip heights)."""
+    return _scaled_parts(motion)[0].astype(np.float32)
 
 
 def encode_ret(motion: "Motion") -> np.ndarray:
-    """x_ret only, [T-1, 12J] float32."""
-    return _encode_parts(canonicalize(motion))[1].astype(np.float32)
+    """x_ret only, [T-1, 12J] float32 (hip heights)."""
+    return _scaled_parts(motion)[1].astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- decode
@@ -353,6 +434,22 @@ def _as_np(x: Any) -> np.ndarray:
     if isinstance(x, torch.Tensor):
         x = x.detach().cpu().numpy()
     return np.asarray(x, dtype=np.float64)
+
+
+def _gen_cm(x_gen: Any, scale: float) -> np.ndarray:
+    """x_gen [..., 8+12J] in hip heights -> lengths in cm (times `scale`, the hip height in cm)."""
+    x = _as_np(x_gen).copy()
+    J = (x.shape[-1] - 8) // 12
+    x[..., length_mask(J)[FeatureLayout(J).gen]] *= float(scale)
+    return x
+
+
+def _ret_cm(x_ret: Any, scale: float) -> np.ndarray:
+    """x_ret [..., 12J] in hip heights -> lengths in cm."""
+    x = _as_np(x_ret).copy()
+    J = x.shape[-1] // 12
+    x[..., length_mask(J)[FeatureLayout(J).ret]] *= float(scale)
+    return x
 
 
 def _integrate_root(vel_heading_xz: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -379,11 +476,12 @@ def heading_from_ret(x_ret: Any) -> np.ndarray:
     return -theta
 
 
-def decode_gen_root(x_gen: Any) -> tuple[np.ndarray, np.ndarray]:
-    """x_gen [..., T, 8+12J] -> (root_pos [..., T, 3] cm, heading phi [..., T] rad) by integrating
-    the yaw velocity and the heading-frame planar velocity from the canonical start (origin,
-    facing +Z). This is the slice that drifts when its inputs are imperfect (paper Sec. 3.1)."""
-    x = _as_np(x_gen)
+def decode_gen_root(x_gen: Any, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """x_gen [..., T, 8+12J] (hip heights) -> (root_pos [..., T, 3] cm, heading phi [..., T] rad) by
+    integrating the yaw velocity and the heading-frame planar velocity from the canonical start
+    (origin, facing +Z); `scale` = hip height (cm) of the skeleton decoded onto. This is the slice
+    that drifts when its inputs are imperfect (paper Sec. 3.1)."""
+    x = _gen_cm(x_gen, scale)
     yaw_vel = x[..., 0]
     theta = np.zeros(yaw_vel.shape)
     theta[..., 1:] = np.cumsum(yaw_vel[..., :-1], axis=-1)
@@ -392,12 +490,12 @@ def decode_gen_root(x_gen: Any) -> tuple[np.ndarray, np.ndarray]:
     return root, -theta
 
 
-def decode_gen_positions(x_gen: Any) -> np.ndarray:
-    """Joint positions [..., T, J, 3] from x_gen's ric slice placed on the integrated root
-    (SnapMoGen's `recover_from_ric`)."""
-    x = _as_np(x_gen)
+def decode_gen_positions(x_gen: Any, scale: float) -> np.ndarray:
+    """Joint positions [..., T, J, 3] (cm) from x_gen's ric slice placed on the integrated root
+    (SnapMoGen's `recover_from_ric`); `scale` = hip height (cm)."""
+    x = _gen_cm(x_gen, scale)
     lay = FeatureLayout((x.shape[-1] - 8) // 12)
-    root, phi = decode_gen_root(x)
+    root, phi = decode_gen_root(x, 1.0)
     ric = x[..., lay.gen_ric].reshape(*x.shape[:-1], lay.J, 3)
     Rinv = _yaw_matrix(phi)                                  # R_h^T = R_y(-theta) = R_y(phi)
     pos = np.einsum("...ab,...jb->...ja", Rinv, ric)
@@ -406,10 +504,11 @@ def decode_gen_positions(x_gen: Any) -> np.ndarray:
     return pos
 
 
-def decode_ret_root(x_ret: Any) -> tuple[np.ndarray, np.ndarray]:
-    """x_ret [..., T, 12J] -> (root_pos [..., T, 3], heading phi [..., T]): heading read directly
-    from the root row's 6D, x/z integrated from the root row's heading-frame velocity, y = p_y."""
-    x = _as_np(x_ret)
+def decode_ret_root(x_ret: Any, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """x_ret [..., T, 12J] (hip heights) -> (root_pos [..., T, 3] cm, heading phi [..., T]): heading
+    read directly from the root row's 6D, x/z integrated from the root row's heading-frame
+    velocity, y = p_y; `scale` = hip height (cm) of the skeleton decoded onto."""
+    x = _ret_cm(x_ret, scale)
     J = x.shape[-1] // 12
     rows = x.reshape(*x.shape[:-1], J, 12)
     phi = heading_from_ret(x)
@@ -417,16 +516,17 @@ def decode_ret_root(x_ret: Any) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([xz[..., 0], rows[..., 0, 1], xz[..., 1]], axis=-1), phi
 
 
-def decode_ret_positions(x_ret: Any, root_xz_from: str | np.ndarray = "velocity") -> np.ndarray:
-    """Direct position decode of x_ret [..., T, 12J] -> [..., T, J, 3] (cm, canonical frame).
+def decode_ret_positions(x_ret: Any, scale: float, root_xz_from: str | np.ndarray = "velocity") -> np.ndarray:
+    """Direct position decode of x_ret [..., T, 12J] (hip heights) -> [..., T, J, 3] (cm, canonical
+    frame); `scale` = hip height (cm) of the skeleton decoded onto.
 
     The p rows are rotated back with the root row's heading and placed on the root trajectory;
-    `root_xz_from` = "velocity" integrates the root row's velocity, or give root x,z yourself as
-    an array [..., T, 2] (e.g. from `decode_gen_root`) or [..., T, 3] (y is ignored)."""
-    x = _as_np(x_ret)
+    `root_xz_from` = "velocity" integrates the root row's velocity, or give root x,z yourself (cm)
+    as an array [..., T, 2] (e.g. from `decode_gen_root`) or [..., T, 3] (y is ignored)."""
+    x = _ret_cm(x_ret, scale)
     J = x.shape[-1] // 12
     rows = x.reshape(*x.shape[:-1], J, 12)
-    root, phi = decode_ret_root(x)
+    root, phi = decode_ret_root(x, 1.0)
     if isinstance(root_xz_from, str):
         if root_xz_from != "velocity":
             raise ValueError(f"root_xz_from must be 'velocity' or an array, got {root_xz_from!r}")
@@ -477,9 +577,10 @@ def ret_local_rotations(x_ret: Any, parents: Sequence[int], x_gen: Any | None = 
 
 def decode_ret_fk(x_ret: Any, skeleton: "Skeleton", fps: float = 30.0, x_gen: Any | None = None,
                   meta: dict | None = None) -> "Motion":
-    """x_ret [T, 12J] -> Motion on `skeleton` (the paper's rendering path): the predicted
-    rotations are applied to the fixed skeleton by FK; the root translation comes from the root
-    row (x, z integrated from its velocity, y = predicted root height). Bone lengths are the
+    """x_ret [T, 12J] (hip heights) -> Motion on `skeleton` (the paper's rendering path): the
+    predicted rotations are applied to the fixed skeleton by FK; the root translation comes from the
+    root row (x, z integrated from its velocity, y = predicted root height), times the skeleton's
+    hip height, so decoding another skeleton's features here is the Copy baseline. Bone lengths are the
     skeleton's by construction. Exact (to float32 precision) for encoded motions. With `x_gen`
     ([T, 8+12J], denormalised) the end-effector rotations and the foot contacts come from it;
     without, end effectors keep the T-pose and contacts are None."""
@@ -489,7 +590,7 @@ def decode_ret_fk(x_ret: Any, skeleton: "Skeleton", fps: float = 30.0, x_gen: An
     if x.ndim != 2:
         raise ValueError(f"decode_ret_fk expects [T, 12J], got shape {x.shape}")
     local, _ = ret_local_rotations(x, skeleton.parents, x_gen)
-    root, _ = decode_ret_root(x)
+    root, _ = decode_ret_root(x, skeleton.hip_height())
     contacts = None if x_gen is None else contacts_from_gen(x_gen)
     return Motion(skeleton=skeleton, local_rot=local, root_pos=root, fps=float(fps),
                   meta=dict(meta or {}), contacts=contacts)
@@ -505,13 +606,14 @@ def contacts_from_gen(x_gen: Any, threshold: float = 0.5) -> np.ndarray:
 
 
 def skeleton_condition(skeleton: "Skeleton") -> np.ndarray:
-    """S [12J] float32 in the x_ret layout: the standing T-pose facing +Z on the floor (p: root-
-    relative T-pose positions, y from the lowest contact joint; root row [0, hip height, 0]),
-    identity rotations, zero velocities."""
+    """S [12J] float32 in the x_ret layout: the standing T-pose facing +Z (p: root-relative T-pose
+    positions, y from the lowest contact joint, in hip heights: root row [0, 1, 0]), identity
+    rotations, zero velocities."""
     rest = np.asarray(skeleton.rest_positions(), dtype=np.float64).copy()
     rest[:, [0, 2]] -= rest[0, [0, 2]]
     idx = _role_indices(skeleton, CONTACT_ROLES)
     rest[:, 1] -= rest[idx, 1].min()
+    rest /= skeleton.hip_height()
     J = rest.shape[0]
     S = np.zeros((J, 12))
     S[:, 0:3] = rest

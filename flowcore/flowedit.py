@@ -60,13 +60,14 @@ def flowedit(model: torch.nn.Module, x_src: torch.Tensor, cond_src: Condition, c
     """Transport x_src [B, T, D] (normalised features) from cond_src to cond_tgt; returns x_tgt
     [B, T, D]. w_src / w_tgt = (w_skel, w_text) for the source / target CFG (Eq. v_multi_cfg).
     tau_min in [0, 1): smaller = stronger edit. frame_mask [B, T] (True = valid) for padded batches;
-    padded frames are returned unchanged. Raises SamplingError naming the step on NaN/inf."""
+    padded frames are returned unchanged; steps = 0 returns x_src (the zero-transport point, which
+    decodes to the Copy baseline for a retarget). Raises SamplingError naming the step on NaN/inf."""
     if variant not in VARIANTS:
         raise InputError(f"unknown FlowEdit variant {variant!r}; expected one of {', '.join(VARIANTS)}")
     if not 0.0 <= tau_min < 1.0:
         raise InputError(f"tau_min must be in [0, 1), got {tau_min}")
-    if steps < 1 or n_avg < 1 or not 0 <= tail_steps <= steps:
-        raise InputError(f"need steps >= 1, n_avg >= 1 and 0 <= tail_steps <= steps; got steps={steps}, "
+    if steps < 0 or n_avg < 1 or not 0 <= tail_steps <= steps:
+        raise InputError(f"need steps >= 0, n_avg >= 1 and 0 <= tail_steps <= steps; got steps={steps}, "
                          f"n_avg={n_avg}, tail_steps={tail_steps}")
     if cond_src.batch != x_src.shape[0] or cond_tgt.batch != x_src.shape[0]:
         raise ValueError(f"conditions must have the source's batch size {x_src.shape[0]}")

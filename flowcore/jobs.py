@@ -50,6 +50,7 @@ from pydantic import (
     model_validator,
 )
 
+from flowcore import defaults as D
 from flowcore.errors import InputError, JobError
 
 SLUG_PATTERN = r"[a-z0-9][a-z0-9_-]*"
@@ -274,36 +275,40 @@ class RenderOverride(_Model):
 
 
 class GenerateDefaults(_Model):
-    seconds: Annotated[float, Field(gt=0, le=3600)] = 4.0
-    w_text: Weight = 2.0
-    w_skel: Weight = 1.0
+    """Values from flowcore.defaults.GENERATE (shared with `flowreel generate`)."""
+
+    seconds: Annotated[float, Field(gt=0, le=3600)] = D.GENERATE.seconds
+    w_text: Weight = D.GENERATE.w_text
+    w_skel: Weight = D.GENERATE.w_skel
 
 
 class EditDefaults(_Model):
-    """Paper Sec. Motion Editing: 100 steps, text guidance 1.5 / 3.5, skeleton 1.0, tau_min ~0.1."""
+    """Paper Sec. Motion Editing: 100 steps, text guidance 1.5 / 3.5, skeleton 1.0, tau_min ~0.1.
+    Values from flowcore.defaults.EDIT (shared with `flowreel edit`)."""
 
-    tau_min: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.1
-    w_src: Weight = 1.5
-    w_tgt: Weight = 3.5
-    w_skel: Weight = 1.0
-    n_avg: Annotated[int, Field(ge=1, le=64)] = 1
+    tau_min: Annotated[float, Field(ge=0.0, lt=1.0)] = D.EDIT.tau_min
+    w_src: Weight = D.EDIT.w_src
+    w_tgt: Weight = D.EDIT.w_tgt
+    w_skel: Weight = D.EDIT.w_skel
+    n_avg: Annotated[int, Field(ge=1, le=64)] = D.EDIT.n_avg
 
 
 class RetargetDefaults(_Model):
-    """Paper Sec. Motion Retargeting: w_skel 0.8, empty text, start step 5..40 of 100 (tau 0.05..0.4)."""
+    """Paper Sec. Motion Retargeting: w_skel 0.8, empty text, start step 5..40 of 100 (tau 0.05..0.4).
+    Values from flowcore.defaults.RETARGET (shared with `flowreel retarget`)."""
 
-    tau_min: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.2
-    w_skel: Weight = 0.8
-    w_text: Weight = 0.0
+    tau_min: Annotated[float, Field(ge=0.0, lt=1.0)] = D.RETARGET.tau_min
+    w_skel: Weight = D.RETARGET.w_skel
+    w_text: Weight = D.RETARGET.w_text
 
 
 class Defaults(_Model):
     model: StrictStr = "default"  # "default" (the shipped model) or a checkpoint path
     skeleton: StrictStr = "default"  # default | preset | T-pose BVH | character folder
-    seed: int = 0
-    steps: Annotated[int, Field(ge=1, le=10_000)] = 100
-    solver: Solver = "rk4"
-    postprocess: bool = True
+    seed: int = D.SEED
+    steps: Annotated[int, Field(ge=1, le=10_000)] = D.STEPS
+    solver: Solver = D.SOLVER  # type: ignore[assignment]
+    postprocess: bool = D.POSTPROCESS
     generate: GenerateDefaults = GenerateDefaults()
     edit: EditDefaults = EditDefaults()
     retarget: RetargetDefaults = RetargetDefaults()
@@ -316,6 +321,19 @@ class _TaskBase(_Model):
     method: Annotated[StrictStr, Field(min_length=1, max_length=64)] | None = None  # for studies
     render: RenderOverride | None = None
     sweep: dict[StrictStr, Annotated[list[Scalar], Field(min_length=1)]] | None = None
+
+
+#: A crop of a source clip, in seconds (Motion.cropped). Whether `start` lies inside the clip is
+#: checked when the source is loaded, at run time.
+CropStart = Annotated[float, Field(ge=0, le=86_400)]
+CropSeconds = Annotated[float, Field(gt=0, le=86_400)]
+
+
+class _SourceCrop(_Model):
+    """`start` (seconds into the source, default 0) and `seconds` (duration, default: to the end)."""
+
+    start: CropStart = 0.0
+    seconds: CropSeconds | None = None
 
 
 class _ModelTask(_TaskBase):
@@ -343,7 +361,7 @@ class GenerateTask(_ModelTask):
         return self
 
 
-class EditTask(_ModelTask):
+class EditTask(_ModelTask, _SourceCrop):
     kind: Literal["edit"]
     source: StrictStr
     source_prompt: StrictStr | None = None
@@ -355,8 +373,11 @@ class EditTask(_ModelTask):
     n_avg: Annotated[int, Field(ge=1, le=64)] | None = None
 
 
-class RetargetTask(_ModelTask):
+class RetargetTask(_ModelTask, _SourceCrop):
     kind: Literal["retarget"]
+    #: `flow` (the model) or a model-free baseline (flowcore.baselines); shown as `ours` / `copy` /
+    #: `copy_ik` on pages and in studies.
+    method: Literal["flow", "copy", "copy_ik"] = D.RETARGET.method  # type: ignore[assignment]
     source: StrictStr
     target_skeleton: StrictStr
     prompt: StrictStr = ""  # text on both FlowEdit branches (paper default: empty)
@@ -365,7 +386,7 @@ class RetargetTask(_ModelTask):
     w_text: Weight | None = None
 
 
-class EditRetargetTask(_ModelTask):
+class EditRetargetTask(_ModelTask, _SourceCrop):
     kind: Literal["edit_retarget"]
     source: StrictStr
     source_prompt: StrictStr | None = None
@@ -385,8 +406,9 @@ class ImportTask(_TaskBase):
     source: StrictStr
     topology: StrictStr | None = None  # topology map name or YAML file, for BVH with other joint names
     prompt: StrictStr | None = None  # what the motion shows (used as an edit's source prompt)
-    start: Annotated[float, Field(ge=0)] = 0.0  # seconds
-    seconds: Annotated[float, Field(gt=0)] | None = None
+    start: CropStart = 0.0  # seconds
+    seconds: CropSeconds | None = None
+    up: Literal["auto", "y", "z"] = "auto"  # BVH up axis (flowcore.upaxis): auto-detect, as is, or Z-up
 
 
 Task = Annotated[
@@ -398,6 +420,15 @@ _TASK_MODELS: dict[str, type[_TaskBase]] = {
 }
 #: Fields that cannot be swept (structure, not parameters).
 _UNSWEEPABLE = {"id", "kind", "source", "sweep", "samples", "render", "label", "method"}
+
+
+def _sweepable(kind: str, key: str) -> bool:
+    """Whether `key` may be swept for a task of `kind`: parameters yes, structure no. A retarget
+    task's `method` (flow / copy / copy_ik) is a parameter: sweep it to put baselines beside the model."""
+    model = _TASK_MODELS.get(kind)
+    if model is None or key not in model.model_fields:
+        return False
+    return key not in _UNSWEEPABLE or (kind == "retarget" and key == "method")
 
 
 class ComparisonRow(_Model):
@@ -514,6 +545,12 @@ class PlannedTask:
     deps: tuple[str, ...] = ()
     index: int = 0  # position in the job file's task list
     where: Mark | None = None
+
+    @property
+    def uses_model(self) -> bool:
+        """Whether running this task needs a checkpoint (false for imports and the copy baselines),
+        so a job of such tasks never loads the model and its keys hold no checkpoint id."""
+        return self.kind != "import" and self.params.get("method", "flow") == "flow"
 
     def spec(self) -> dict:
         return {
@@ -1067,8 +1104,8 @@ class _Resolver:
         base = ("tasks", i)
         sweep = task.sweep or {}
         for key in sweep:
-            if key not in model_cls.model_fields or key in _UNSWEEPABLE:
-                sweepable = sorted(k for k in model_cls.model_fields if k not in _UNSWEEPABLE)
+            if not _sweepable(task.kind, key):
+                sweepable = sorted(k for k in model_cls.model_fields if _sweepable(task.kind, k))
                 raise self.err(f"sweep: '{key}' cannot be swept for a {task.kind} task; sweepable keys: "
                                f"{', '.join(sweepable)}", base + ("sweep", key), key=True)
             if key in raw:
@@ -1144,11 +1181,13 @@ class _Resolver:
         render = d.render.model_dump()
         if t.render is not None:
             render.update({k: v for k, v in t.render.model_dump().items() if v is not None})
-        method = t.method or ("reference" if t.kind == "import" else "ours")
+        method = _display_method(t)
         label = t.label or tid
         where = self.smap.value(base)
         if t.kind == "import":
             params = {"prompt": t.prompt, "topology": t.topology, "start": t.start, "seconds": t.seconds}
+            if t.up != "auto":  # only when given: the default keeps earlier cache keys valid
+                params["up"] = t.up
             if t.topology and self._looks_like_path(t.topology):
                 params["topology"] = str(self.file_path(t.topology, at("topology"), "topology",
                                                         suffixes=(".yaml", ".yml")))
@@ -1187,10 +1226,14 @@ class _Resolver:
                       "tau_min": pick("tau_min", e.tau_min), "w_src": pick("w_src", e.w_src),
                       "w_tgt": pick("w_tgt", e.w_tgt), "w_skel": pick("w_skel", e.w_skel),
                       "n_avg": pick("n_avg", e.n_avg)}
+        elif t.kind == "retarget" and t.method != "flow":  # a baseline: no model, no sampling parameters
+            params = {"prompt": t.prompt, "method": t.method}  # `model` still names the preset base skeleton
+            skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton")
         elif t.kind == "retarget":
             r = d.retarget
             params = {"prompt": t.prompt, **common, "tau_min": pick("tau_min", r.tau_min),
-                      "w_skel": pick("w_skel", r.w_skel), "w_text": pick("w_text", r.w_text)}
+                      "w_skel": pick("w_skel", r.w_skel), "w_text": pick("w_text", r.w_text),
+                      "method": t.method}
             skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton")
         else:  # edit_retarget: text weights and tau_min from `edit`, skeleton weight from `retarget`
             e, r = d.edit, d.retarget
@@ -1199,6 +1242,7 @@ class _Resolver:
                       "w_tgt": pick("w_tgt", e.w_tgt), "w_skel": pick("w_skel", r.w_skel),
                       "n_avg": pick("n_avg", e.n_avg)}
             skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton")
+        params.update(_crop_params(t))
         return PlannedTask(id=tid, kind=t.kind, group=t.id, label=label, method=method, params=params,
                            render=render, source=ref, skeleton=skel, model=model, deps=deps, index=i,
                            where=where)
@@ -1287,6 +1331,25 @@ class _Resolver:
                             attention_criteria=list(att))
 
 
+def _display_method(t: Any) -> str:
+    """The method name pages and studies show: the task's `method`, else `ours` (`reference` for
+    imports); a retarget task's `flow` is `ours`, its baselines keep their names (copy, copy_ik)."""
+    if t.kind == "retarget":
+        return "ours" if t.method == "flow" else t.method
+    return t.method or ("reference" if t.kind == "import" else "ours")
+
+
+def _crop_params(t: Any) -> dict[str, float]:
+    """`start` / `seconds` of a model task's source crop, only when given, so that tasks without a
+    crop keep their cache keys; with one, changing it reruns the task."""
+    out: dict[str, float] = {}
+    if getattr(t, "start", 0.0):
+        out["start"] = float(t.start)
+    if getattr(t, "seconds", None) is not None and t.kind != "generate":
+        out["seconds"] = float(t.seconds)
+    return out
+
+
 def _with_sweep_placeholders(data: dict) -> tuple[dict, set[tuple[int, str]]]:
     """A shallow copy of the document in which a task field given only in `sweep:` holds the
     sweep's first value, so that required fields (e.g. target_skeleton) may be swept. Every swept
@@ -1301,7 +1364,7 @@ def _with_sweep_placeholders(data: dict) -> tuple[dict, set[tuple[int, str]]]:
         if isinstance(sweep, dict) and model is not None:
             t = dict(t)
             for k, values in sweep.items():
-                if (k in model.model_fields and k not in _UNSWEEPABLE and k not in t
+                if (_sweepable(t.get("kind"), k) and k not in t
                         and isinstance(values, list) and values):
                     t[k] = values[0]
                     marks.add((i, k))

@@ -162,6 +162,34 @@ class Motion:
         out = Motion(self.skeleton, _to_matrix(qi).astype(self.local_rot.dtype), root, fps, meta)
         return out.with_contacts() if self.contacts is not None else out
 
+    def cropped(self, start_s: float = 0.0, seconds: float | None = None) -> "Motion":
+        """The part from `start_s` seconds on, `seconds` long (None: to the end; a span past the end
+        stops at the end). Frames: first = round(start_s * fps), count = round(seconds * fps).
+
+        Why here: `import`, `edit`, `retarget` tasks and `flowreel edit/retarget --start/--seconds`
+        all crop real clips the same way. Keeps fps and skeleton, slices contacts, and records the
+        crop in `meta["crop"]`. Raises InputError naming the value and the clip's length (seconds)
+        when start < 0, seconds <= 0, start is not inside the clip, or fewer than 3 frames remain."""
+        where = self.meta.get("source") if isinstance(self.meta.get("source"), str) else None
+        length = f"the clip is {self.duration:.3f} s long ({self.n_frames} frames at {self.fps:g} fps)"
+        start_s = float(start_s)
+        if not (np.isfinite(start_s) and start_s >= 0):
+            raise InputError(f"start must be >= 0 seconds, got {start_s:g}; {length}", where)
+        if seconds is not None and not (np.isfinite(seconds) and seconds > 0):
+            raise InputError(f"seconds must be > 0, got {seconds:g}; {length}", where)
+        a = int(round(start_s * self.fps))
+        if a >= self.n_frames:
+            raise InputError(f"start={start_s:g} s is past the end of the clip: {length}", where)
+        b = self.n_frames if seconds is None else min(self.n_frames, a + int(round(float(seconds) * self.fps)))
+        if b - a < 3:
+            raise InputError(f"start={start_s:g} s, seconds={seconds if seconds is None else f'{seconds:g}'} leaves "
+                             f"{b - a} frame(s), need at least 3; {length}", where)
+        meta = dict(self.meta)
+        meta["crop"] = {"start_s": start_s, "seconds": None if seconds is None else float(seconds),
+                        "start_frame": a, "frames": b - a, "source_frames": self.n_frames}
+        return Motion(self.skeleton, self.local_rot[a:b].copy(), self.root_pos[a:b].copy(), self.fps, meta,
+                      None if self.contacts is None else self.contacts[a:b].copy())
+
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> None:
         """Write the .npz motion file atomically (temp file in the same folder + os.replace)."""
@@ -272,12 +300,24 @@ def motion_from_bvh(bvh: Any, topology: str | None = None, topology_map: str | P
     return m.with_contacts()
 
 
-def load_motion(path: str | Path, topology: str | None = None, topology_map: str | Path | None = None) -> Motion:
+def load_motion(path: str | Path, topology: str | None = None, topology_map: str | Path | None = None,
+                up: str = "auto", scale: float = 1.0) -> Motion:
     """Read a motion from `.npz` (flowreel motion file) or `.bvh` / `.bvh.gz`.
 
-    For BVH, `topology` / `topology_map` map the rig onto a topology (see motion_from_bvh). For .npz
-    the stored skeleton is returned; asking for a topology it is not on raises InputError."""
+    For BVH, `topology` / `topology_map` map the rig onto a topology (see motion_from_bvh); `up` is
+    the file's up axis: "auto" (detect; Z-up data is converted to Y-up with an InputWarning), "y"
+    (as is) or "z" (convert: world (x, y, z) -> (x, z, -y), flowcore.upaxis); `scale` multiplies
+    every length (100 for a file in metres). A character height (cm) outside
+    flowcore.upaxis.HEIGHT_RANGE_CM gives an InputWarning naming the likely cause. For .npz (always
+    Y-up, cm) the stored skeleton is returned; asking for a topology it is not on, up="z" or a scale
+    raises InputError."""
+    from flowcore.upaxis import check_up
+
     suffix = _suffix(path)
+    check_up(up, path)
+    if suffix == ".npz" and (up == "z" or scale != 1.0):
+        raise InputError("flowreel .npz motion files are always Y-up in centimetres: --up z / --scale apply "
+                         "to BVH files only", path)
     if suffix == ".npz":
         m = Motion.load(path)
         if topology is not None or topology_map is not None:
@@ -291,8 +331,23 @@ def load_motion(path: str | Path, topology: str | None = None, topology_map: str
     if suffix in BVH_SUFFIXES:
         from flowcore.bvh import read_bvh
 
-        return motion_from_bvh(read_bvh(path), topology, topology_map)
+        return _motion_from_bvh_file(read_bvh(path), topology, topology_map, up, scale)
     raise InputError(f"unsupported motion file type {suffix!r}; expected .npz, .bvh or .bvh.gz", path)
+
+
+def _motion_from_bvh_file(bvh: Any, topology: str | None, topology_map: str | Path | None, up: str,
+                          scale: float) -> Motion:
+    """A BVH read from a user's file -> Motion: scale, up axis (flowcore.upaxis), then
+    motion_from_bvh, then the plausible-height check. The choices are recorded in meta["up_axis"]."""
+    from flowcore.upaxis import check_height, orient_bvh, scale_bvh
+
+    bvh, info = orient_bvh(scale_bvh(bvh, scale), up)
+    m = motion_from_bvh(bvh, topology, topology_map)
+    m.meta["up_axis"] = info
+    if scale != 1.0:
+        m.meta["scale"] = float(scale)
+    check_height(m.skeleton.height(), bvh.path)
+    return m
 
 
 def save_motion(motion: Motion, path: str | Path, order: str = "ZXY") -> None:

@@ -557,7 +557,7 @@ class Runner:
         if t.source is not None:
             src = ({"task": self.records[t.source.task].motion_key} if t.source.task
                    else {"file_sha256": sha256_file(t.source.file)})
-        ckpt = self.checkpoint(t.model) if t.kind in MODEL_KINDS else None
+        ckpt = self.checkpoint(t.model) if t.uses_model else None  # baselines: no checkpoint in the key
         return sha256_bytes(_canonical({
             "v": KEY_VERSION, "kind": t.kind, "params": t.params, "source": src,
             "skeleton": self._skeleton_key(t.skeleton), "checkpoint": ckpt,
@@ -632,20 +632,18 @@ class Runner:
                 kwargs["topology_map"] = topo
             elif topo != "full":
                 kwargs["topology"] = topo
-            m = load_motion(t.source.file, **kwargs)
-            a = int(round(t.params.get("start", 0.0) * m.fps))
-            b = m.n_frames if t.params.get("seconds") is None else a + int(round(t.params["seconds"] * m.fps))
-            if a >= m.n_frames:
-                raise InputError(f"start={t.params['start']} s is past the end of the motion ({m.duration:.2f} s)",
-                                 t.source.file)
-            b = min(b, m.n_frames)
-            c = m.contacts[a:b] if m.contacts is not None else None
-            return Motion(m.skeleton, m.local_rot[a:b], m.root_pos[a:b], m.fps, dict(m.meta), c)
-        if self.executor is None or t.kind not in self.executor.model:
-            raise FlowreelError(f"no model function for task kind '{t.kind}' (flowcore.api.TASKS)")
+            if not str(t.source.file).endswith(".npz"):  # BVH up axis (a .npz is Y-up by format)
+                kwargs["up"] = t.params.get("up", "auto")
+            return self._crop(t, load_motion(t.source.file, **kwargs))
         source = self._load_motion(t.source.task) if (t.source and t.source.task) else None
         if t.source and t.source.file:
             source = load_motion(t.source.file, topology="flowreel22")
+        if source is not None:
+            source = self._crop(t, source)
+        if not t.uses_model:
+            return self._baseline(t, source)
+        if self.executor is None or t.kind not in self.executor.model:
+            raise FlowreelError(f"no model function for task kind '{t.kind}' (flowcore.api.TASKS)")
 
         def progress(step: int, total: int) -> None:
             if bar is not None:
@@ -653,6 +651,35 @@ class Runner:
 
         return self.executor.model[t.kind](TaskRequest(task=t, source=source, model=t.model or "default",
                                                        progress=progress))
+
+    def _crop(self, t: PlannedTask, m: Any) -> Any:
+        """The task's `start` / `seconds` crop of its source (Motion.cropped); only here, with the
+        source loaded, can a start past the clip's end be found: the error names the task."""
+        start, seconds = t.params.get("start", 0.0) or 0.0, t.params.get("seconds")
+        if not start and seconds is None:
+            return m
+        try:
+            return m.cropped(start, seconds)
+        except InputError as exc:
+            from_file = bool(t.source and t.source.file)
+            src = t.source.file if from_file else f"the output of task '{t.source.task}'"
+            text = str(exc)
+            if exc.path and text.startswith(exc.path + ": "):  # name the clip's file once
+                text = text[len(exc.path) + 2:]
+                src += "" if from_file else f" ({exc.path})"
+            raise InputError(f"task '{t.id}': cannot crop its source {src}: {text}", self.job.file,
+                             t.where.line if t.where else None) from None
+
+    def _baseline(self, t: PlannedTask, source: Any) -> Any:
+        """A model-free retarget (flowcore.baselines: copy, copy_ik). Preset targets scale the
+        checkpoint's default skeleton, read from its JSON sidecar, as `flow` retargets do, so the two
+        sit on the same target; the weights are never loaded."""
+        from flowcore import baselines
+
+        target = _baseline_target(t.skeleton, t.model or "default")
+        m = baselines.baseline_retarget(t.params["method"], source, target)
+        m.meta["method"] = t.params["method"]
+        return m
 
     def _run_model(self, t: PlannedTask, rec: TaskRecord, bar) -> None:
         from flowcore.motion import save_motion
@@ -663,6 +690,8 @@ class Runner:
             m = m.with_contacts()
         m.meta.update({"task": t.id, "kind": t.kind, "params": t.params, "motion_key": rec.motion_key,
                        "flowreel": flowcore.__version__})
+        if "method" in t.params:  # retarget: flow / copy / copy_ik
+            m.meta["method"] = t.params["method"]
         save_motion(m, self.layout.motion_npz(t.id))
         save_motion(m, self.layout.motion_bvh(t.id))
         pos = m.positions()
@@ -1036,6 +1065,25 @@ class Runner:
         path = self.layout.shard_json(*self.shard) if self.shard else self.layout.run_json
         write_json_atomic(path, man)
         return path
+
+
+def _baseline_target(ref: SkeletonRef | None, model: str) -> Any:
+    """The target Skeleton of a baseline retarget without loading the model: presets scale the
+    checkpoint's default skeleton (its sidecar JSON), files and character folders are read."""
+    from flowcore import api
+    from flowcore.checkpoint import read_sidecar
+    from flowcore.skeleton import Skeleton
+    from flowcore.topology import default_skeleton
+
+    if ref is not None and ref.kind in ("bvh", "character"):
+        return api.resolve_skeleton(ref.path, default_skeleton())
+    base = default_skeleton()
+    ckpt = api.DEFAULT_CHECKPOINT if model == "default" else Path(model)
+    with contextlib.suppress(FlowreelError, OSError, ValueError, KeyError):
+        sc = read_sidecar(ckpt)
+        base = Skeleton.from_dict(sc.default_skeleton) if sc.default_skeleton else default_skeleton(
+            sc.topology or "flowreel22")
+    return base if ref is None or ref.kind == "default" else api.resolve_skeleton(ref.name, base)
 
 
 def run_job(job: Job, out_root: str | Path, executor: Executor | None = None, **kwargs: Any) -> RunResult:

@@ -24,6 +24,8 @@ import numpy as np
 
 SIDE_ROLES = ("shoulder", "arm", "elbow", "wrist", "hip", "knee", "ankle", "toe")
 CENTER_ROLES = ("pelvis", "neck", "head")
+# The four foot-contact joints, in the order of every contact array (heel = ankle joint, toe = toe joint).
+CONTACT_ROLES = ("left_ankle", "left_toe", "right_ankle", "right_toe")
 #: Every role name a skeleton may carry, besides `spine0`, `spine1`, ... (any count).
 ROLE_NAMES: tuple[str, ...] = CENTER_ROLES + tuple(
     f"{side}_{r}" for side in ("left", "right") for r in SIDE_ROLES
@@ -165,6 +167,19 @@ class Skeleton:
         to scale thresholds and errors, where only consistency between characters matters."""
         y = self.rest_positions()[:, 1]
         return float(y.max() - y.min())
+
+    def hip_height(self) -> float:
+        """T-pose root (hip) height above the lowest foot joint (ankle or toe), cm.
+
+        The one measure of a character's size: the scale-aware features are expressed in units of
+        it (flowcore.features), and the Copy baseline scales root translation by its ratio."""
+        rest = self.rest_positions()
+        feet = [self.index(r) for r in CONTACT_ROLES if self.has(r)]
+        low = rest[feet, 1].min() if feet else rest[:, 1].min()
+        h = float(rest[0, 1] - low)
+        if not h > 1e-6:
+            raise ValueError(f"skeleton {self.name!r}: the root is not above the feet in the T-pose (hip height {h:g} cm)")
+        return h
 
     def mirror_map(self) -> np.ndarray:
         """[J] int: index of each joint's left/right counterpart (itself for centre joints).

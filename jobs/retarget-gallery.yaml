@@ -47,6 +47,11 @@ tasks:
   - {id: gt-mremireh, kind: import, source: "${data_root}/mixamo/Mremireh_m/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: Mremireh_m (Mixamo)}
   - {id: gt-vampire, kind: import, source: "${data_root}/mixamo/Vampire_m/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: Vampire_m (Mixamo)}
 
+  # The model-free baselines on the same pair (flowcore.baselines; `method: copy | copy_ik` loads no
+  # model). Pages and studies show them as methods `copy` / `copy_ik` beside `ours`.
+  - {id: kaya-copy, kind: retarget, source: source, target_skeleton: "${data_root}/mixamo/Kaya", method: copy, label: Kaya (Copy)}
+  - {id: kaya-copy-ik, kind: retarget, source: source, target_skeleton: "${data_root}/mixamo/Kaya", method: copy_ik, label: Kaya (Copy + IK)}
+
   # A sweep of the start step (tau_min) for one character, as in the paper's retargeting sweep.
   - id: kaya-sweep
     kind: retarget
@@ -70,6 +75,12 @@ comparisons:
       - {label: Kaya, cells: [source, to-char__target_skeleton-kaya, gt-kaya]}
       - {label: Mremireh_m, cells: [source, to-char__target_skeleton-mremireh-m, gt-mremireh]}
       - {label: Vampire_m, cells: [source, to-char__target_skeleton-vampire-m, gt-vampire]}
+  - id: baselines
+    title: Ours vs the Copy baselines on Kaya
+    description: Same source and target; Copy puts the source's rotations on Kaya (root scaled by hip height), Copy + IK adds foot locking and leg IK.
+    columns: [Source (Aj), Ours, Copy, Copy + IK, Mixamo]
+    rows:
+      - [source, to-char__target_skeleton-kaya, kaya-copy, kaya-copy-ik, gt-kaya]
   - id: start-step
     title: Start step sweep on Kaya
     columns: ["tau_min 0.05", "0.1", "0.2", "0.3", "0.4", Mixamo]

@@ -101,6 +101,27 @@ def _child_direction(pos: np.ndarray, parents: np.ndarray) -> np.ndarray:
     return d
 
 
+def mesh_up_to_y(vertices: np.ndarray, up: str = "y", path: Any = None) -> np.ndarray:
+    """Vertices [V, 3] -> Y-up: "y" unchanged, "z" rotated by -90 degrees about X ((x, y, z) ->
+    (x, z, -y): a Z-up model standing on z = 0 stands on y = 0), "auto" = "z" when the Z extent is
+    more than twice the Y extent (a standing figure in a Z-up file), with a warning naming `path`."""
+    import warnings
+
+    if up not in ("auto", "y", "z"):
+        raise RenderInputError(f"mesh up axis {up!r}; expected auto, y or z")
+    v = np.asarray(vertices, dtype=np.float64)
+    if up == "auto" and len(v):
+        ext = v.max(axis=0) - v.min(axis=0)
+        if ext[2] > 2.0 * ext[1]:
+            warnings.warn(f"{path or 'mesh'}: the mesh is {ext[2]:.3g} tall along Z but {ext[1]:.3g} along Y: "
+                          "taken as Z-up and rotated upright (pass --mesh-up y to use it as is)", UserWarning,
+                          stacklevel=3)
+            up = "z"
+    if up != "z":
+        return v
+    return np.stack([v[:, 0], v[:, 2], -v[:, 1]], axis=1)
+
+
 @dataclass
 class MeshBinding:
     """A mesh in the rest pose (cm, same frame as `rest_positions`) with skinning weights."""
@@ -120,11 +141,14 @@ class MeshBinding:
     @classmethod
     def from_mesh(cls, mesh: Any, rest_positions: np.ndarray, parents: Sequence[int], mode: str = "lbs",
                   fit: str = "none", scale: float = 1.0, offset: Sequence[float] = (0.0, 0.0, 0.0),
-                  color: RGB | None = None, sides: Sequence[str] | None = None) -> "MeshBinding":
+                  color: RGB | None = None, sides: Sequence[str] | None = None, up: str = "y") -> "MeshBinding":
         """Bind a trimesh.Trimesh or a mesh file (OBJ/GLB/PLY/STL/OFF...) to a skeleton's rest pose.
 
-        fit="bbox" scales and moves the mesh so its bounding box matches the rest skeleton's
-        (height, floor contact, centred on the root); otherwise `scale` and `offset` (cm) apply.
+        `up`: the mesh's up axis, "y" (as is), "z" (Z-up, e.g. an OBJ/PLY/STL from a Z-up tool: rotated
+        by -90 degrees about X, (x, y, z) -> (x, z, -y)) or "auto" (Z-up when its Z extent is more
+        than twice its Y extent, with a warning). fit="bbox" then scales and moves the mesh so its
+        bounding box matches the rest skeleton's (height, floor contact, centred on the root);
+        otherwise `scale` and `offset` (cm) apply.
         """
         import trimesh
 
@@ -142,7 +166,8 @@ class MeshBinding:
                 raise RenderInputError(f"{path}: no triangles found")
         else:
             m = mesh
-        v = np.asarray(m.vertices, dtype=np.float64) * float(scale) + np.asarray(offset, dtype=np.float64)
+        v = mesh_up_to_y(np.asarray(m.vertices, dtype=np.float64), up, mesh if isinstance(mesh, (str, Path)) else None)
+        v = v * float(scale) + np.asarray(offset, dtype=np.float64)
         if len(v) > MAX_VERTICES:
             raise RenderInputError(f"mesh has {len(v)} vertices; the limit is {MAX_VERTICES}")
         rest = np.asarray(rest_positions, dtype=np.float64)

@@ -15,12 +15,13 @@
 #               ABLATION_STEPS steps (default 3376, the step of the first shipped model, so the
 #               two compare at equal training; ~30 min on 2 idle cores; resumable)
 #   generation  paper Table gen: real / ours / ablation / nearest-neighbour rows
-#   retarget    paper Table retargeting: 64 test pairs, 24 validation pairs, start steps 5..70
+#   retarget    paper Table retargeting, user protocol (Mixamo BVH pairs scored as delivered): Copy and
+#               Copy + IK on all 703 test pairs, ours on 200 (tau_min chosen on 30 validation pairs)
 #   edit        editing proxies: 24 edits, FlowEdit over tau_min vs regenerate vs inpainting
 #   ablation-retarget
 #               retargeting of the ablation and of the first shipped model (step 3,376, restored from
-#               git history at commit dd138e1) at equal training: 64 test / 24 val pairs, 4 start
-#               steps, no presets; writes docs/results/retarget_step3376_{joint_attention,ablation}.*
+#               git history at commit dd138e1) at equal training, old cache protocol: 64 test / 24
+#               val pairs, 4 start steps, no presets; writes docs/results/retarget_step3376_{joint_attention,ablation}.*
 #
 # Outputs: docs/results/<table>.{md,json} (+ edit_tradeoff.png); models under runs/ (git-ignored).
 # Environment: CHECKPOINT (default: the shipped model), DATA (cache/data_v1), THREADS (2).
@@ -63,9 +64,9 @@ stage() {
             --ablation-label "ours, no joint attention" --evaluator runs/evaluator --data "$DATA" \
             --out "$OUT" --threads "$THREADS" ;;
     retarget)
-        need "$DATA/summary.json" "data cache" data
-        flowreel eval retarget --checkpoint "$CHECKPOINT" --data "$DATA" --out "$OUT" --threads "$THREADS" \
-            --limit 64 --val-limit 24 --taus 0.05,0.1,0.2,0.3,0.4,0.5,0.6,0.7 ;;
+        # the user protocol: BVH pairs scored as delivered (old cache protocol: add --protocol cache --data "$DATA")
+        flowreel eval retarget --checkpoint "$CHECKPOINT" --data-root ../shared/data --out "$OUT" \
+            --threads "$THREADS" --pairs 200 --val-pairs 30 --taus 0.5,0.7,0.8,0.9 ;;
     edit)
         need runs/evaluator/evaluator.safetensors "retrieval evaluator" evaluator
         flowreel eval edit --checkpoint "$CHECKPOINT" --evaluator runs/evaluator --data "$DATA" \
@@ -79,9 +80,9 @@ stage() {
         done
         for pair in "joint_attention runs/default_step3376" "ablation $ABLATION/checkpoint"; do
             set -- $pair
-            flowreel eval retarget --checkpoint "$2" --data "$DATA" --out "runs/eval_retarget_$1" \
+            flowreel eval retarget --protocol cache --checkpoint "$2" --data "$DATA" --out "runs/eval_retarget_$1" \
                 --threads "$THREADS" --limit 64 --val-limit 24 --taus 0.1,0.2,0.4,0.7 --presets ""
-            for ext in md json; do cp "runs/eval_retarget_$1/retarget.$ext" "$OUT/retarget_step3376_$1.$ext"; done
+            for ext in md json; do cp "runs/eval_retarget_$1/retarget_cache.$ext" "$OUT/retarget_step3376_$1.$ext"; done
         done ;;
     *)
         echo "results.sh: unknown stage '$1' (data evaluator default ablation generation retarget edit ablation-retarget)" >&2

@@ -146,7 +146,7 @@ def _png_ok(path: Path) -> None:
     assert im.shape[0] > 200 and im.shape[1] > 400 and im.std() > 5  # a real drawing, not a blank canvas
 
 
-def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, tmp_path, capsys):
+def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, data_root, tmp_path, capsys):
     """train-evaluator, generation, retarget and edit through the CLI, with --limit, on real clips."""
     from flowcore.cli import main
 
@@ -170,10 +170,10 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, tmp_path, capsys)
     md = (out / "generation.md").read_text()
     assert "| Method | R@1" in md and "nearest-neighbour" in md and "ours without joint attention" in md
 
-    assert main(["eval", "retarget", *common, "--out", str(out), "--checkpoint", ck, "--limit", "2",
-                 "--val-limit", "2", "--steps", "5", "--taus", "0.1,0.3", "--presets", "tall,child",
+    assert main(["eval", "retarget", "--protocol", "cache", *common, "--out", str(out), "--checkpoint", ck,
+                 "--limit", "2", "--val-limit", "2", "--steps", "5", "--taus", "0.1,0.3", "--presets", "tall,child",
                  "--preset-sources", "1", "--batch", "4"]) == 0
-    r = json.loads((out / "retarget.json").read_text())
+    r = json.loads((out / "retarget_cache.json").read_text())
     assert r["pairs"] == 2 and r["val_pairs"] >= 1 and r["chosen_tau"] in (0.1, 0.3)
     assert set(r["sweep"]) == {"0.1", "0.3"} and "lowest mean FK MSE" in r["chosen_by"]
     main_rows = r["main"]
@@ -186,8 +186,25 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, tmp_path, capsys)
     pr = r["presets"]["per_preset"]
     assert set(pr) == {"tall", "child"} and pr["child"]["fk"]["bone_err"]["mean"] < 1e-6
     assert pr["child"]["direct"]["bone_err"]["mean"] > pr["child"]["fk"]["bone_err"]["mean"]
-    md = (out / "retarget.md").read_text()
+    md = (out / "retarget_cache.md").read_text()
     assert "MSE ×10³" in md and "mean / median" in md and "| 10" in md and "| 30" in md
+
+    # the user protocol with the model: BVH pairs, tau_min chosen on val, ours as api.retarget returns it
+    assert main(["eval", "retarget", "--data-root", str(data_root), "--out", str(out), "--checkpoint", ck,
+                 "--threads", "1", "--quiet", "--pairs", "2", "--baseline-pairs", "2", "--val-pairs", "2",
+                 "--taus", "0.8,0.9", "--steps", "2", "--max-seconds", "1.9"]) == 0
+    u = json.loads((out / "retarget.json").read_text())
+    assert u["protocol"] == "user" and u["ours_pairs"] == 2 and u["chosen_tau"] in (0.8, 0.9)
+    assert set(u["val_sweep"]) <= {"0.8", "0.9"} and u["settings"]["steps"] == 2
+    ours = [row for row in u["rows"] if row["ours_subset"]]
+    assert len(ours) == 2 and all(row["seconds"] <= 1.9 for row in ours)
+    for row in ours:  # the output covers the whole clip, in the world frame (scored without re-flooring)
+        if "error" not in row:
+            assert {"fk", "post"} <= set(row) and row["fk"]["frames_out"] >= row["frames"] - 2
+    if not u["ours_failed"]:
+        assert set(u["ours_subset"]) == {"copy", "copy_ik", "fk", "post"}
+        assert 0.0 <= u["ours_subset"]["fk"]["win_vs_copy"]["win"] <= 1.0 and u["cost"]["fk"]["s_per_pair"] > 0
+    assert "tau_min sweep" in (out / "retarget.md").read_text()
 
     assert main(["eval", "edit", *common, "--out", str(out), "--checkpoint", ck, "--evaluator", str(ev),
                  "--split", "train", "--limit", "4", "--steps", "4", "--gen-steps", "3", "--taus", "0.1,0.5",
@@ -203,4 +220,138 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, tmp_path, capsys)
         assert d["methods"]["MDM-style inpainting"]["root_dtw_cm"]["mean"] < 1e-3  # root path kept
     assert (out / "edit.md").read_text().count("| Method | Edit acc") == len(e["families"])
     _png_ok(out / "edit_tradeoff.png")
+    capsys.readouterr()
+
+
+# ----------------------------------------------------------------------------- retargeting, user protocol
+
+
+@pytest.fixture(scope="module")
+def mixamo_specs(data_root):
+    from flowcore.data import find_mixamo
+
+    return find_mixamo(data_root)
+
+
+@pytest.fixture(scope="module")
+def user_pair(data_root, mixamo_specs):
+    """(Copy output, ground truth, target T-pose skeleton) of one real test pair, as a user loads them."""
+    from flowcore.api import resolve_skeleton
+    from flowcore.motion import load_motion
+
+    pairs, _ = E.user_pairs(mixamo_specs, "test")
+    p = next(q for q in pairs if q.frames <= 200)
+    src = load_motion(p.source_path, topology="flowreel22")
+    gt = load_motion(p.target_path, topology="flowreel22")
+    tpose = resolve_skeleton(str(data_root / "mixamo" / p.target), src.skeleton)
+    return E.copy_retarget(src, tpose), gt, tpose
+
+
+def test_user_pairs_come_from_the_bvh_files(mixamo_specs):
+    pairs, skipped = E.user_pairs(mixamo_specs, "test")
+    print(f"{len(pairs)} test pairs, {len(skipped)} left out (length): {skipped}")
+    assert len(pairs) > 600 and len({p.key for p in pairs}) == len(pairs)
+    split = {(s.name, s.character): s.split for s in mixamo_specs}
+    for p in pairs:
+        assert p.source != p.target and split[(p.motion, p.target)] == "test" and p.fps == 60.0
+        assert E.bvh_header(p.source_path) == E.bvh_header(p.target_path) == (p.frames, p.fps)
+    assert all(s["source_frames"] != s["target_frames"] for s in skipped)
+    assert {"unseen motion", "unseen character", "unseen motion + character"} <= {p.stratum for p in pairs}
+    sub = E.stratified_subset(pairs, 200)
+    assert len(sub) == 200 and sub == E.stratified_subset(pairs, 200)  # deterministic
+    assert [p for p in pairs if p in sub] == sub  # keeps the hash order
+    assert {"unseen motion", "unseen character"} <= {p.stratum for p in sub}
+    assert {p.target for p in sub if p.stratum == "unseen character"} == {"Goblin_m"}
+    val, _ = E.user_pairs(mixamo_specs, "val", exclude_source_splits=("test",))
+    assert val and all(split[(p.motion, p.source)] != "test" for p in val)
+
+
+def test_user_copy_onto_its_own_character_scores_exactly_zero(data_root, mixamo_specs):
+    from flowcore.api import resolve_skeleton
+    from flowcore.motion import load_motion
+
+    spec = next(s for s in mixamo_specs if s.split == "test")
+    src = load_motion(spec.path, topology="flowreel22")
+    tpose = resolve_skeleton(str(data_root / "mixamo" / spec.character), src.skeleton)
+    row = E.score_user(E.copy_retarget(src, tpose), src, tpose)
+    assert row["mse"] == 0.0 and row["mse_root"] == 0.0 and row["mse_body"] == 0.0 and row["mse_old"] == 0.0
+    assert row["contact_acc"] == 1.0 and row["frame_contact_acc"] == 1.0 and row["bone_err"] < 1e-9
+    assert row["frames_out"] == src.n_frames and row["root_dy_cm"] == 0.0
+
+
+def test_user_protocol_does_not_refloor(user_pair):
+    """Lifting the output 5 cm is an error a user sees: with SAN's mean over (T, J, xyz), a y-only
+    offset d adds (2 d mean(dy) + d^2) / 3 / height^2 (x10^3); on an exact output that is
+    (5 / height)^2 / 3 x10^3. The old protocol (own floor) does not see it at all."""
+    cp, gt, tpose = user_pair
+    h = tpose.height()
+    exact = E.user_retarget_errors(gt.positions() + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)
+    assert exact["mse"] == pytest.approx(1e3 * 25.0 / 3.0 / h ** 2, rel=1e-9)
+    assert exact["root_dy_cm"] == pytest.approx(5.0) and exact["feet_dy_cm"] == pytest.approx(5.0)
+    pred = cp.positions()
+    base = E.user_retarget_errors(pred, gt.positions(), tpose, None, None, gt.fps)
+    up = E.user_retarget_errors(pred + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)
+    dy = (E.align_first_root_xz(pred, gt.positions()) - gt.positions())[..., 1].mean()
+    assert up["mse"] - base["mse"] == pytest.approx(1e3 * (10.0 * dy + 25.0) / 3.0 / h ** 2, rel=1e-7)
+    assert up["mse"] != pytest.approx(base["mse"])
+    old = E.retarget_errors(pred, gt.positions(), tpose, None, None, gt.fps)["mse"]
+    old_up = E.retarget_errors(pred + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)["mse"]
+    assert old_up == pytest.approx(old, rel=1e-9)  # re-flooring hides it
+
+
+def test_user_protocol_aligns_only_the_first_frame_root_xz(user_pair):
+    cp, gt, tpose = user_pair
+    pred, g = cp.positions(), gt.positions()
+    base = E.user_retarget_errors(pred, g, tpose, cp.contacts, gt.contacts, gt.fps)
+    shifted = E.user_retarget_errors(pred + [13.0, 0.0, -7.0], g, tpose, cp.contacts, gt.contacts, gt.fps)
+    for k in ("mse", "mse_root", "mse_body", "skate", "contact_acc_pos"):
+        assert shifted[k] == pytest.approx(base[k], rel=1e-9, abs=1e-12), k
+    a = E.align_first_root_xz(pred + [13.0, 2.0, -7.0], g)
+    assert np.allclose(a[0, 0, [0, 2]], g[0, 0, [0, 2]]) and np.allclose(a[..., 1], pred[..., 1] + 2.0)
+    moved = pred.copy()
+    moved[1:, :, 2] += 5.0  # a real drift after the first frame is counted
+    assert E.user_retarget_errors(moved, g, tpose, None, None, gt.fps)["mse"] > base["mse"]
+    with pytest.raises(ValueError):
+        E.user_retarget_errors(pred[:-1], g, tpose, None, None, gt.fps)
+
+
+def test_user_output_must_cover_the_clip(user_pair):
+    cp, gt, tpose = user_pair
+    short = E._head(cp, gt.n_frames // 2)
+    with pytest.raises(E.InputError, match="does not cover the clip"):
+        E.score_user(short, gt, tpose)
+    half = cp.resampled(30.0)  # another frame rate is compared on the ground truth's clock
+    row = E.score_user(half, gt, tpose, old=False)
+    assert row["fps_out"] == 30.0 and row["mse"] < 1.0 + E.score_user(cp, gt, tpose, old=False)["mse"]
+
+
+def test_win_rate_on_a_hand_made_set():
+    w = E.win_rate([1.0, 2.0, 3.0, float("nan"), 0.5], [2.0, 2.0, 1.0, 1.0, 1.0])
+    assert w == {"win": 0.5, "tie": 0.25, "n": 4}
+    assert E.win_rate([], [])["n"] == 0
+    rows = [{"stratum": "unseen motion", "copy": {"mse": c}, "fk": {"mse": f}}
+            for c, f in ((1.0, 0.5), (2.0, 3.0), (4.0, 1.0))]
+    s = E._summaries(rows, ("copy", "fk"))
+    assert s["fk"]["win_vs_copy"]["win"] == pytest.approx(2 / 3) and s["copy"]["win_vs_copy"]["tie"] == 1.0
+    m = s["fk"]["metrics"]["mse"]
+    assert (m["mean"], m["median"], m["max"], m["n"]) == (1.5, 1.0, 3.0, 3)
+    assert m["p90"] == pytest.approx(np.percentile([0.5, 1.0, 3.0], 90))
+
+
+def test_eval_retarget_user_baselines_cli(data_root, tmp_path, capsys):
+    from flowcore.cli import main
+
+    out = tmp_path / "ev"
+    assert main(["eval", "retarget", "--data-root", str(data_root), "--no-ours", "--baseline-pairs", "6",
+                 "--out", str(out), "--threads", "1", "--quiet"]) == 0
+    r = json.loads((out / "retarget.json").read_text())
+    assert r["protocol"] == "user" and r["pairs"] == 6 and len(r["rows"]) == 6 and r["pairs_total"] > 600
+    assert set(r["all_pairs"]) == {"copy", "copy_ik"} and r["ours_pairs"] == 0
+    for row in r["rows"]:
+        assert row["copy"]["frames_out"] == row["frames"] and row["copy"]["mse_old"] is not None
+    c = r["all_pairs"]["copy"]["metrics"]["mse"]
+    assert c["n"] == 6 and c["median"] <= c["p90"] <= c["max"]
+    assert r["clip_stats"]["clips_over_4s"] > 0 and r["cost"]["copy_ik"]["s_per_motion_s"] > 0
+    md = (out / "retarget.md").read_text()
+    assert "Ours (pending" in md and "old protocol (own floor, canonical)" in md and "| Copy + IK | 6 |" in md
     capsys.readouterr()

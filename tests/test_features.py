@@ -94,17 +94,19 @@ def test_encode_decode_exact_on_synthetic_motion():
     assert x.shape == (len(m.root_pos) - 1, lay.D) and x.dtype == np.float32
     assert np.isfinite(x).all()
     P = canon.positions[:-1]
-    # canonical frame: first root at x = z = 0, facing +Z, floor at y = 0
+    # canonical frame: first root at x = z = 0, facing +Z, heights as in the world (floor y = 0)
+    assert np.allclose(canon.positions[..., 1], m.positions()[..., 1], atol=1e-9)
     assert np.allclose(canon.positions[0, 0, [0, 2]], 0, atol=1e-9)
     assert np.allclose(canon.forward[0], [0, 0, 1], atol=1e-9)
     xr, xg = x[:, lay.ret], x[:, lay.gen]
-    assert _rms(F.decode_ret_positions(xr), P) < 1e-3
+    h = m.skeleton.hip_height()
+    assert _rms(F.decode_ret_positions(xr, h), P) < 1e-3
     fk = F.decode_ret_fk(xr, m.skeleton, fps=m.fps)
     assert _rms(_fk(fk), P) < 1e-3
-    root, phi = F.decode_gen_root(xg)
+    root, phi = F.decode_gen_root(xg, h)
     assert np.abs(root - P[:, 0]).max() < 1e-3
     assert np.abs(F._wrap(phi - canon.heading[:-1])).max() < 1e-5
-    assert _rms(F.decode_gen_positions(xg), P) < 1e-3
+    assert _rms(F.decode_gen_positions(xg, h), P) < 1e-3
     # with x_gen, even the end-effector rotations (absent from x_ret) come back
     local, _ = F.ret_local_rotations(xr, m.skeleton.parents, x_gen=xg)
     assert np.abs(local - canon.motion.local_rot[:-1]).max() < 1e-4
@@ -125,10 +127,19 @@ def test_features_are_invariant_to_world_placement():
     R = axis_angle_to_matrix(torch.tensor([0.0, 2.1, 0.0], dtype=torch.float64)).numpy()
     local = np.asarray(m.local_rot).copy()
     local[:, 0] = R @ local[:, 0]
-    moved = Motion(skeleton=m.skeleton, local_rot=local, root_pos=m.root_pos @ R.T + np.array([300.0, 12.0, -80.0]),
+    moved = Motion(skeleton=m.skeleton, local_rot=local, root_pos=m.root_pos @ R.T + np.array([300.0, 0.0, -80.0]),
                    fps=m.fps, meta={})
-    a, b = F.encode(m), F.encode(moved)
+    (a, fa), (b, fb) = F.encode_with_frame(m), F.encode_with_frame(moved)
     assert np.abs(a - b).max() < 1e-3
+    # the world frame comes back: placing the canonical decode of `moved` gives `moved`
+    back = fb.place(F.decode_ret_fk(b[:, F.FeatureLayout(J22).ret], m.skeleton, x_gen=b[:, :F.FeatureLayout(J22).D_gen]))
+    assert np.abs(back.positions() - moved.positions()[:-1]).max() < 1e-2
+    # heights are not invariant: the floor is the world's y = 0, not the clip's lowest foot
+    up = Motion(skeleton=m.skeleton, local_rot=local, root_pos=moved.root_pos + np.array([0.0, 12.0, 0.0]), fps=m.fps,
+                meta={})
+    lay = F.FeatureLayout(J22)
+    assert F.encode(up)[:, lay.gen_root_y] == pytest.approx(b[:, lay.gen_root_y] + 12.0 / m.skeleton.hip_height(),
+                                                           abs=1e-5)
 
 
 def test_yaw_velocity_and_heading_frame_velocity_of_a_rigid_turn():
@@ -148,10 +159,10 @@ def test_yaw_velocity_and_heading_frame_velocity_of_a_rigid_turn():
     mid = slice(20, -20)  # away from the smoothing's ends
     assert np.allclose(x[mid, 0], -rate, atol=1e-4)  # SnapMoGen sign: rate of the world->heading yaw
     # root displacement over one frame: chord of the arc, mostly forward in the heading frame
-    assert np.allclose(x[mid, 2], speed * np.cos(rate / 2), atol=1e-3)
-    assert np.abs(x[mid, 1]).max() < speed * np.sin(rate) + 1e-3
-    assert np.allclose(x[:, 3], 90.0 - F.floor_height(_fk(Motion(skeleton=sk, local_rot=local, root_pos=root,
-                                                                 fps=30.0, meta={})), sk), atol=1e-4)
+    h = sk.hip_height()  # lengths are in hip heights
+    assert np.allclose(x[mid, 2] * h, speed * np.cos(rate / 2), atol=1e-3)
+    assert np.abs(x[mid, 1] * h).max() < speed * np.sin(rate) + 1e-3
+    assert np.allclose(x[:, 3] * h, 90.0, atol=1e-4)  # world height, no re-flooring
 
 
 def test_skeleton_condition_is_the_standing_tpose_frame():
@@ -161,19 +172,25 @@ def test_skeleton_condition_is_the_standing_tpose_frame():
     sk = _skeleton()
     T = 12
     local = np.broadcast_to(np.eye(3), (T, sk.num_joints, 3, 3)).copy()
-    root = np.tile([5.0, 93.0, 7.0], (T, 1))
+    rest = sk.rest_positions()
+    feet = [sk.index(r) for r in ("left_ankle", "left_toe", "right_ankle", "right_toe")]
+    root = np.tile([5.0, -rest[feet, 1].min(), 7.0], (T, 1))  # lowest foot joint on the floor
     xr = F.encode_ret(Motion(skeleton=sk, local_rot=local, root_pos=root, fps=30.0, meta={}))
     S = F.skeleton_condition(sk)
     assert S.shape == (12 * J22,) and S.dtype == np.float32
     assert np.abs(xr - S[None]).max() < 1e-4
     rows = S.reshape(J22, 12)
     assert np.allclose(rows[:, 3:9], F.IDENTITY_6D) and np.allclose(rows[:, 9:], 0)
-    assert rows[0, 0] == 0 and rows[0, 2] == 0 and rows[0, 1] > 50  # [0, hip height, 0]
+    assert rows[0, 0] == 0 and rows[0, 2] == 0 and rows[0, 1] == pytest.approx(1.0)  # [0, 1 hip height, 0]
     toes = [sk.index("left_toe"), sk.index("right_toe")]
     assert np.isclose(rows[toes, 1].min(), 0.0)
-    # a longer-legged character has a higher hip row
+    # S holds proportions: a uniformly scaled character has the same S, longer legs change it
     tall = sk.with_offsets(np.asarray(sk.offsets) * 1.2)
-    assert F.skeleton_condition(tall).reshape(J22, 12)[0, 1] == pytest.approx(rows[0, 1] * 1.2, rel=1e-5)
+    assert np.allclose(F.skeleton_condition(tall), F.skeleton_condition(sk), atol=1e-6)
+    legs = np.asarray(sk.offsets).copy()
+    for r in ("left_knee", "right_knee", "left_ankle", "right_ankle"):
+        legs[sk.index(r)] *= 1.3
+    assert np.abs(F.skeleton_condition(sk.with_offsets(legs)) - F.skeleton_condition(sk)).max() > 0.05
 
 
 def test_decode_fk_on_another_skeleton_keeps_its_bone_lengths():
@@ -199,10 +216,10 @@ def test_heading_decode_is_robust_to_non_orthonormal_outputs():
 def test_decoders_accept_batches_and_tensors():
     x = np.stack([F.encode(_synthetic(T=60, seed=s)) for s in (1, 2)])
     lay = F.FeatureLayout(J22)
-    batched = F.decode_ret_positions(torch.from_numpy(x[..., lay.ret]))
+    batched = F.decode_ret_positions(torch.from_numpy(x[..., lay.ret]), 90.0)
     assert batched.shape == (2, 59, J22, 3)
-    assert np.allclose(batched[1], F.decode_ret_positions(x[1, :, lay.ret]))
-    root, phi = F.decode_gen_root(x[..., lay.gen])
+    assert np.allclose(batched[1], F.decode_ret_positions(x[1, :, lay.ret], 90.0))
+    root, phi = F.decode_gen_root(x[..., lay.gen], 90.0)
     assert root.shape == (2, 59, 3) and phi.shape == (2, 59)
 
 
@@ -221,10 +238,10 @@ def _acceptance(m) -> dict[str, float]:
     lay = F.FeatureLayout(m.skeleton.num_joints)
     assert np.isfinite(x).all()
     P = canon.positions[:-1]
-    xr = x[:, lay.ret]
+    xr, h = x[:, lay.ret], m.skeleton.hip_height()
     return {"fk": _rms(_fk(F.decode_ret_fk(xr, m.skeleton, fps=m.fps)), P),
-            "direct": _rms(F.decode_ret_positions(xr), P),
-            "gen_ric": _rms(F.decode_gen_positions(x[:, lay.gen]), P)}
+            "direct": _rms(F.decode_ret_positions(xr, h), P),
+            "gen_ric": _rms(F.decode_gen_positions(x[:, lay.gen], h), P)}
 
 
 @pytest.mark.data
@@ -265,7 +282,7 @@ def test_gen_root_drift_over_ten_seconds_of_walking(bandai_files):
         m = _load(p)
         canon = F.canonicalize(m)
         x = F.encode_gen(m)
-        root, _ = F.decode_gen_root(x)
+        root, _ = F.decode_gen_root(x, m.skeleton.hip_height())
         true = canon.positions[:-1, 0]
         step = np.linalg.norm(np.diff(true[:, [0, 2]], axis=0), axis=-1).sum()
         path_len += step

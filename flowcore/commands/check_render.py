@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         cases = []
         seen: set[str] = set()
         for path in args.motions:
-            m = load_motion_checked(path, args.topology, args.topology_map)
+            m = load_motion_checked(path, args.topology, args.topology_map, args.up, args.scale)
             name = _stem(path)
             if name in seen:
                 raise InputError(f"two motions named {name!r}; golden file names would collide", path)

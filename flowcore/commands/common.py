@@ -8,18 +8,57 @@ from typing import Any, Iterator
 from contextlib import contextmanager
 
 
-def add_model_options(p: argparse.ArgumentParser, steps: int = 50) -> None:
+def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
+    """--checkpoint/--steps/--seed/--postprocess/--out/--order. `defaults`: flowcore.defaults.GENERATE,
+    EDIT or RETARGET, the values job files use too (steps, seed, postprocess)."""
+    from flowcore import defaults as D
+
+    d = defaults if defaults is not None else D.GENERATE
     g = p.add_argument_group("model and sampling")
     g.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped default model)")
-    g.add_argument("--steps", type=int, default=steps, help=f"integration steps (default {steps}; paper: 100)")
-    g.add_argument("--seed", type=int, default=0, help="random seed (same seed = bit-identical output on a machine)")
-    g.add_argument("--postprocess", action="store_true", help="foot locking + leg IK + smoothing")
+    g.add_argument("--steps", type=int, default=d.steps, help=f"integration steps, >= 1 (default {d.steps}, as in the paper)")
+    g.add_argument("--seed", type=int, default=d.seed,
+                   help=f"random seed (default {d.seed}; same seed = bit-identical output on a machine)")
+    g.add_argument("--postprocess", action=argparse.BooleanOptionalAction, default=d.postprocess,
+                   help="foot locking + leg IK + smoothing (default: " + ("on" if d.postprocess else "off") + ")")
     g.add_argument("--out", required=True, help="output folder (motion.npz, motion.bvh, manifest.json)")
     g.add_argument("--order", default="ZXY", help="rotation order of the written BVH (default ZXY)")
 
 
-def load_source(path: str, what: str = "--source"):
-    """A BVH (mapped onto the canonical topology) or a flowreel .npz motion file."""
+def add_crop_options(p: argparse.ArgumentParser) -> None:
+    """--start/--seconds: the part of the source clip to use (Motion.cropped), as the job keys."""
+    g = p.add_argument_group("source crop")
+    g.add_argument("--start", type=float, default=0.0, metavar="SECONDS",
+                   help="start this many seconds into the source (default 0)")
+    g.add_argument("--seconds", type=float, default=None, metavar="SECONDS",
+                   help="use this many seconds of the source (default: to the end)")
+
+
+def _scale(value: str) -> float:
+    try:
+        f = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"scale must be a number, got {value!r}") from None
+    if not (0 < f < 1e6):
+        raise argparse.ArgumentTypeError(f"scale must be a positive number, got {value!r}")
+    return f
+
+
+def add_source_options(p: argparse.ArgumentParser) -> None:
+    """`--up {auto,y,z}` and `--scale F` for commands that read BVH files (flowcore.upaxis)."""
+    g = p.add_argument_group("BVH input")
+    g.add_argument("--up", choices=("auto", "y", "z"), default="auto",
+                   help="up axis of BVH inputs: auto (default: Z-up data, e.g. Blender's default export, is "
+                        "detected and converted with a warning), y (read as is), z (convert Z-up to Y-up)")
+    g.add_argument("--scale", type=_scale, default=1.0, metavar="F",
+                   help="multiply BVH lengths by F (100 for a file in metres, 0.1 for millimetres; default 1)")
+
+
+def load_source(path: str, what: str = "--source", start: float = 0.0, seconds: float | None = None,
+                up: str = "auto", scale: float = 1.0):
+    """A BVH (mapped onto the canonical topology; `up` / `scale` as in flowcore.motion.load_motion) or
+    a flowreel .npz motion file, cropped to [start, start + seconds) seconds when a crop is given
+    (errors name the option and the clip length)."""
     from flowcore.errors import InputError
     from flowcore.motion import load_motion
 
@@ -27,7 +66,52 @@ def load_source(path: str, what: str = "--source"):
     if not p.is_file():
         raise InputError(f"{what}: no such file", p)
     topo = None if p.suffix == ".npz" else "flowreel22"
-    return load_motion(p, topology=topo)
+    m = load_motion(p, scale=scale) if topo is None else load_motion(p, topology=topo, up=up, scale=scale)
+    if not start and seconds is None:
+        return m
+    try:
+        return m.cropped(start, seconds)
+    except InputError as exc:
+        opts = f"--start {start:g}" + ("" if seconds is None else f" --seconds {seconds:g}")
+        raise InputError(f"{opts}: {exc}") from None
+
+
+def check_number(name: str, value: float | int | None, lo: float | None = None, hi: float | None = None,
+                 hi_open: bool = False, lo_open: bool = False) -> None:
+    """Raise InputError naming option `name` unless lo <= value <= hi (or < with *_open); None passes.
+    Commands call this before loading the model, so a typo costs no model load."""
+    from flowcore.errors import InputError
+
+    if value is None:
+        return
+    bad = ((lo is not None and (value <= lo if lo_open else value < lo))
+           or (hi is not None and (value >= hi if hi_open else value > hi)))
+    if bad:
+        lo_txt = "" if lo is None else f"{lo:g} {'<' if lo_open else '<='} "
+        hi_txt = "" if hi is None else f" {'<' if hi_open else '<='} {hi:g}"
+        raise InputError(f"{name} must satisfy {lo_txt}{name}{hi_txt}, got {value:g}")
+
+
+def check_model_options(args: argparse.Namespace) -> None:
+    """Ranges of the options every model command has (and edit/retarget's transport options when
+    present; the job schema enforces the same ranges) and that --checkpoint names a checkpoint."""
+    check_number("--steps", args.steps, lo=1, hi=10_000)
+    if getattr(args, "checkpoint", None) is not None:
+        from flowcore.checkpoint import resolve_checkpoint_dir
+
+        resolve_checkpoint_dir(args.checkpoint)  # InputError naming the path; reads no weights
+    for opt in ("tau_min", "n_avg", "tail_steps", "w_skel", "w_text", "w_src_text", "w_tgt_text"):
+        if not hasattr(args, opt):
+            continue
+        name, v = "--" + opt.replace("_", "-"), getattr(args, opt)
+        if opt == "tau_min":
+            check_number(name, v, lo=0.0, hi=1.0, hi_open=True)
+        elif opt == "n_avg":
+            check_number(name, v, lo=1, hi=64)
+        elif opt == "tail_steps":
+            check_number(name, v, lo=0, hi=args.steps)
+        else:
+            check_number(name, v, lo=0.0, hi=50.0)
 
 
 @contextmanager

@@ -4,10 +4,13 @@
     flowreel convert walk.npz walk.bvh --order ZXY                   # back to BVH (Blender, MotionBuilder)
     flowreel convert in.bvh out.npz --topology-map my_rig.yaml       # your own map file
     flowreel convert mocap_dir/ out_dir/ --topology flowreel22 --to npz --fps 30   # a whole folder
+    flowreel convert blender_export.bvh walk.npz --up z              # a Z-up BVH (Blender's default axes)
 
 Without --topology the full rig is kept (fingers and all). The output type follows OUT's suffix
 (.npz, .bvh, .bvh.gz); for a folder, --to chooses it. A JSON manifest of what was written goes to
-stdout with --json, and to OUT/manifest.json for folders.
+stdout with --json, and to OUT/manifest.json for folders. BVH inputs are checked on the way in: Z-up
+data is detected and converted with a warning (--up auto, the default; --up y reads the data as is),
+and an implausible character height (< 50 or > 400 cm: metres or millimetres? use --scale) warns.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import sys
 from pathlib import Path
 
 from flowcore.atomic import atomic_write_json
+from flowcore.commands.common import add_source_options
 
 HELP = "convert BVH <-> flowreel motion files (.npz), optionally pruning/mapping onto a topology"
 _IN_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
@@ -58,6 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--to", choices=("npz", "bvh", "bvh.gz"), default="npz",
                    help="output type when converting a folder (default npz)")
     p.add_argument("--json", action="store_true", help="print a JSON manifest instead of the human summary")
+    add_source_options(p)
     p.set_defaults(func=run)
 
 
@@ -79,7 +84,8 @@ def _convert_one(src: Path, dst: Path, args: argparse.Namespace) -> dict:
         raise InputError(f"unsupported output type {_kind(dst)!r}; expected .npz, .bvh or .bvh.gz", dst)
     if src.resolve() == dst.resolve():
         raise InputError("output would overwrite the input", dst)
-    motion = load_motion(src, topology=args.topology, topology_map=args.topology_map)
+    up = {} if _kind(src) == ".npz" else {"up": args.up}  # a .npz motion is Y-up by format
+    motion = load_motion(src, topology=args.topology, topology_map=args.topology_map, scale=args.scale, **up)
     if args.fps is not None:
         motion = motion.resampled(args.fps)
     save_motion(motion, dst, order=args.order)

@@ -3,7 +3,8 @@
     flowreel eval train-evaluator --data cache/data_v1 --out runs/evaluator [--steps 1500]
     flowreel eval generation --checkpoint CK [--ablation CK2] --evaluator runs/evaluator --data cache/data_v1 \\
                              --out runs/eval [--limit N] [--repeats 20] [--solver euler --steps 20]
-    flowreel eval retarget   --checkpoint CK --data cache/data_v1 --out runs/eval [--limit 40 --val-limit 20]
+    flowreel eval retarget   --checkpoint CK --out runs/eval [--data-root ../shared/data --pairs 200 --val-pairs 30]
+    flowreel eval retarget   --protocol cache --checkpoint CK --data cache/data_v1 --out runs/eval [--limit 40]
     flowreel eval edit       --checkpoint CK --evaluator runs/evaluator --data cache/data_v1 --out runs/eval [--limit 32]
 
 Each writes <out>/<name>.json (every number and setting) and <out>/<name>.md (the table); `edit`
@@ -37,8 +38,9 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
-def _common(p: argparse.ArgumentParser, out_default: str = "runs/eval") -> None:
-    p.add_argument("--data", required=True, metavar="DIR", help="data cache (flowreel data build)")
+def _common(p: argparse.ArgumentParser, out_default: str = "runs/eval", data_required: bool = True) -> None:
+    p.add_argument("--data", required=data_required, default=None, metavar="DIR",
+                   help="data cache (flowreel data build)" + ("" if data_required else "; --protocol cache only"))
     p.add_argument("--out", default=out_default, metavar="DIR", help=f"output folder (default {out_default})")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
@@ -92,26 +94,49 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour retrieval baseline")
     g.set_defaults(func=run_generation)
 
-    r = sub.add_parser("retarget", help="paper Table retargeting on Mixamo pairs + unseen skeleton presets",
-                       description="Copy, Copy + foot IK, ours (direct decode, FK, + post-processing); start-step "
-                       "sweep with the setting chosen on the validation pairs. The defaults (60 pairs x 5 start steps + 48 preset "
-                       "targets, 40-step grid) take about 10 minutes for the default model on 2 idle cores.")
-    _common(r)
+    r = sub.add_parser("retarget", help="paper Table retargeting on Mixamo pairs, scored as a user sees the output",
+                       description="--protocol user (default): ground-truth pairs straight from the Mixamo BVH files "
+                       "(whole clips, 60 fps, world frame, real floor), Copy and Copy + IK on all test pairs, ours "
+                       "(api.retarget as a user calls it, + post-processing) on a stratified subset with tau_min "
+                       "chosen on validation pairs; only the first-frame root x/z is aligned (no re-flooring, no "
+                       "canonicalisation). Writes retarget.json (every pair) + retarget.md. Copy and Copy + IK on all "
+                       "703 test pairs take about 2 minutes on 2 cores; ours costs model time per pair (printed). "
+                       "--protocol cache: the older protocol on the data cache (first 120 frames at 30 fps, each "
+                       "motion on its own floor, canonical frames; unseen presets); writes retarget_cache.*.")
+    _common(r, data_required=False)
+    r.add_argument("--protocol", choices=("user", "cache"), default="user",
+                   help="user: BVH pairs scored as delivered (default); cache: the old cache protocol")
+    r.add_argument("--data-root", default=None, metavar="DIR",
+                   help="mocap root with mixamo/ (user protocol; default $FLOWREEL_DATA_ROOT or ../shared/data)")
     r.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
     r.add_argument("--split", default="test", help="target split (default test)")
     r.add_argument("--val-split", default="val", help="split whose pairs choose tau_min (default val)")
-    r.add_argument("--limit", type=int, default=40, help="test pairs (default 40; 0 = all)")
-    r.add_argument("--val-limit", type=int, default=20, help="validation pairs (default 20; 0 = all)")
-    r.add_argument("--taus", type=_floats, default=(0.05, 0.1, 0.2, 0.3, 0.4),
-                   help="start steps tau_min = k/100 to sweep (default 0.05,0.1,0.2,0.3,0.4)")
-    r.add_argument("--steps", type=int, default=40, help="Euler steps of the full [0,1] grid (default 40; paper 100)")
-    r.add_argument("--w-skel", type=float, default=0.8, help="skeleton guidance, both sides (default 0.8, paper)")
-    r.add_argument("--batch", type=int, default=8, help="pairs per batch (default 8)")
+    r.add_argument("--pairs", type=int, default=200,
+                   help="user: test pairs for ours, a stratified hash subset (default 200; 0 = all)")
+    r.add_argument("--baseline-pairs", type=int, default=0,
+                   help="user: test pairs for Copy / Copy + IK (default 0 = all); ours' pairs are always included")
+    r.add_argument("--val-pairs", type=int, default=30, help="user: validation pairs of the tau_min sweep (default 30)")
+    r.add_argument("--max-seconds", type=float, default=None,
+                   help="user: run ours only on pairs up to this length (development; default all)")
+    r.add_argument("--no-ours", action="store_true", help="user: baselines only (no model)")
+    r.add_argument("--no-post", action="store_true", help="user: do not score ours + post-processing")
+    r.add_argument("--worst", type=int, default=10, help="user: worst pairs listed per method (default 10)")
+    r.add_argument("--limit", type=int, default=40, help="cache: test pairs (default 40; 0 = all)")
+    r.add_argument("--val-limit", type=int, default=20, help="cache: validation pairs (default 20; 0 = all)")
+    r.add_argument("--taus", type=_floats, default=None,
+                   help="start steps tau_min to sweep (user default 0.5,0.7,0.8,0.9 on the val pairs; "
+                   "cache default 0.05,0.1,0.2,0.3,0.4)")
+    r.add_argument("--steps", type=int, default=None,
+                   help="FlowEdit steps (user default: `flowreel retarget`'s, flowcore.defaults.RETARGET.steps; "
+                   "cache: Euler steps of the [0,1] grid, default 40)")
+    r.add_argument("--w-skel", type=float, default=0.8, help="skeleton guidance, both sides (default 0.8, paper and "
+                   "`flowreel retarget`)")
+    r.add_argument("--batch", type=int, default=8, help="cache: pairs per batch (default 8)")
     r.add_argument("--presets", type=_csv, default=("tall", "short", "short_legs", "long_legs", "long_arms",
                                                     "short_arms", "child", "wide"),
-                   help="unseen skeleton presets (comma list; empty string = none)")
-    r.add_argument("--preset-sources", type=int, default=6, help="source clips for the preset targets (default 6)")
-    r.add_argument("--frames", type=int, default=None, help="feature frames per pair (default: the model window)")
+                   help="cache: unseen skeleton presets (comma list; empty string = none)")
+    r.add_argument("--preset-sources", type=int, default=6, help="cache: source clips for the preset targets (default 6)")
+    r.add_argument("--frames", type=int, default=None, help="cache: feature frames per pair (default: the model window)")
     r.set_defaults(func=run_retarget)
 
     e = sub.add_parser("edit", help="editing proxies: edit accuracy vs source preservation, with baselines",
@@ -234,17 +259,58 @@ def run_generation(args: argparse.Namespace) -> int:
     return _finish(args, "generation", res, generation_markdown(res), t0)
 
 
+def _data_root(arg: str | None) -> Path:
+    """--data-root, else $FLOWREEL_DATA_ROOT, else ../shared/data (the project's layout)."""
+    from flowcore.errors import InputError
+
+    p = Path(arg or os.environ.get("FLOWREEL_DATA_ROOT") or "../shared/data")
+    if not (p / "mixamo").is_dir():
+        raise InputError("no mixamo/ folder under the data root; pass --data-root DIR", p)
+    return p
+
+
 def run_retarget(args: argparse.Namespace) -> int:
     _setup(args)
-    from flowcore.evaluate import RetargetSettings, evaluate_retarget, retarget_markdown
+    return run_retarget_user(args) if args.protocol == "user" else run_retarget_cache(args)
+
+
+def run_retarget_user(args: argparse.Namespace) -> int:
+    from flowcore.evaluate import (
+        RETARGET_DEFAULTS,
+        USER_RETARGET_TAUS,
+        UserRetargetSettings,
+        evaluate_retarget_user,
+        retarget_user_markdown,
+    )
 
     t0 = time.time()
-    s = RetargetSettings(taus=tuple(args.taus), steps=args.steps, w_skel=args.w_skel, batch=args.batch,
-                         limit=_limit(args.limit), val_limit=_limit(args.val_limit), presets=tuple(args.presets),
-                         preset_sources=args.preset_sources, frames=args.frames, seed=args.seed)
+    s = UserRetargetSettings(pairs=_limit(args.pairs), baseline_pairs=_limit(args.baseline_pairs),
+                             val_pairs=_limit(args.val_pairs), taus=tuple(args.taus or USER_RETARGET_TAUS),
+                             steps=args.steps or RETARGET_DEFAULTS.steps, w_skel=args.w_skel, seed=args.seed, ours=not args.no_ours,
+                             post=not args.no_post, max_seconds=args.max_seconds, worst=args.worst)
+    res = evaluate_retarget_user(_data_root(args.data_root), args.checkpoint, s, split=args.split,
+                                 val_split=args.val_split, progress=not args.quiet)
+    for m, c in res["cost"].items():
+        print(f"cost {m}: {c['s_per_pair']:.3g} s per pair, {c['s_per_motion_s']:.3g} s per second of motion "
+              f"({c['pairs']} pairs)", file=sys.stderr)
+    return _finish(args, "retarget", res, retarget_user_markdown(res), t0)
+
+
+def run_retarget_cache(args: argparse.Namespace) -> int:
+    from flowcore.errors import InputError
+    from flowcore.evaluate import RETARGET_TAUS, RetargetSettings, evaluate_retarget, retarget_markdown
+
+    if not args.data:
+        raise InputError("--protocol cache needs --data (a data cache from `flowreel data build`)")
+    t0 = time.time()
+    s = RetargetSettings(taus=tuple(args.taus or RETARGET_TAUS), steps=args.steps or 40, w_skel=args.w_skel,
+                         batch=args.batch, limit=_limit(args.limit), val_limit=_limit(args.val_limit),
+                         presets=tuple(args.presets), preset_sources=args.preset_sources, frames=args.frames,
+                         seed=args.seed)
     res = evaluate_retarget(args.data, args.checkpoint, s, split=args.split, val_split=args.val_split,
                             progress=not args.quiet)
-    return _finish(args, "retarget", res, retarget_markdown(res), t0)
+    res["protocol"] = "cache (old protocol: own floor, canonical)"
+    return _finish(args, "retarget_cache", res, retarget_markdown(res), t0)
 
 
 def run_edit(args: argparse.Namespace) -> int:

@@ -102,6 +102,12 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--topology", default=None, metavar="NAME",
                    help="map BVH rigs onto this topology first (e.g. flowreel22); default: the full rig")
     g.add_argument("--topology-map", default=None, metavar="FILE", help="map BVH rigs with this map YAML")
+    g.add_argument("--mesh-up", choices=("auto", "y", "z"), default="auto",
+                   help="up axis of the --mesh file: auto (default: a mesh much taller along Z than along Y "
+                        "is taken as Z-up and rotated upright, with a warning), y (as is), z (rotate Z-up to Y-up)")
+    from flowcore.commands.common import add_source_options
+
+    add_source_options(p)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -138,7 +144,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 # -- motion -> renderer.Character ---------------------------------------------------------------------
-def load_motion_checked(path: str, topology: str | None = None, topology_map: str | None = None) -> Any:
+def load_motion_checked(path: str, topology: str | None = None, topology_map: str | None = None,
+                        up: str = "auto", scale: float = 1.0) -> Any:
     """flowcore.motion.load_motion with file checks and every read failure as InputError."""
     from flowcore.errors import FlowreelError, InputError
     from flowcore.motion import load_motion
@@ -149,11 +156,16 @@ def load_motion_checked(path: str, topology: str | None = None, topology_map: st
     if not p.is_file():
         raise InputError("not a file (expected a .npz, .bvh or .bvh.gz motion)", p)
     try:
-        return load_motion(p, topology=topology, topology_map=topology_map)
+        return load_motion(p, topology=topology, topology_map=topology_map, **_bvh_options(p, up, scale))
     except FlowreelError:
         raise
     except (ValueError, KeyError, OSError, EOFError) as exc:
         raise InputError(f"cannot read motion: {exc}", p) from exc
+
+
+def _bvh_options(path: Path, up: str, scale: float) -> dict:
+    """--up applies to BVH inputs only (a .npz motion is Y-up by format); --scale to BVH (an error for .npz)."""
+    return {"scale": scale} if path.name.lower().endswith(".npz") else {"up": up, "scale": scale}
 
 
 def motion_to_character(motion: Any, label: str = "", color: Any = None, style: str = "stick",
@@ -280,14 +292,14 @@ def _run(args: argparse.Namespace) -> int:
         except RenderInputError as exc:
             raise InputError(str(exc)) from exc
 
-    motions = [load_motion_checked(m, args.topology, args.topology_map) for m in args.motions]
+    motions = [load_motion_checked(m, args.topology, args.topology_map, args.up, args.scale) for m in args.motions]
     chars = []
     for i, (m, path) in enumerate(zip(motions, args.motions)):
         mesh = None
         style = args.style
         if args.mesh:
             mesh = MeshBinding.from_mesh(args.mesh, m.skeleton.rest_positions(), list(m.skeleton.parents),
-                                         mode=args.mesh_mode, fit=args.mesh_fit)
+                                         mode=args.mesh_mode, fit=args.mesh_fit, up=args.mesh_up)
             style = "mesh"
         opacity = 0.45 if (args.ghost and i > 0) else 1.0
         chars.append(motion_to_character(m, label=labels[i], color=colors[i], style=style, mesh=mesh,

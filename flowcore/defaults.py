@@ -1,0 +1,91 @@
+"""Default parameters of generate / edit / retarget: the one place both the command line and the
+job files read them from.
+
+Why one place: `flowreel retarget ...` and a `kind: retarget` job task must make the same motion
+when nothing is overridden. The values are the paper's (100 integration steps, post-processing on,
+Sec. Motion Editing / Motion Retargeting weights). `flowcore.jobs` builds its pydantic default
+models from these, `flowcore.commands.*` their argparse defaults; `flowcore.api`'s keyword
+defaults should read them too (`defaults.GENERATE.steps`, `defaults.EDIT.tau_min`, ...).
+
+Units: `seconds` is seconds of motion, `tau_min` is flow time in [0, 1) (the FlowEdit start time;
+smaller = stronger change), weights are classifier-free guidance scales, `steps` solver steps.
+This module imports nothing heavy: it is read by `flowreel --help`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+SOLVERS = ("euler", "heun", "rk4")
+VARIANTS = ("velocity", "x1")  # FlowEdit: the paper's velocity-difference rule, or the x1-difference one
+RETARGET_METHODS = ("flow", "copy", "copy_ik")  # the model, then the model-free baselines (flowcore.baselines)
+
+# Why FlowEdit defaults to the x1-difference rule: with an x1-predicting model the paper's velocity
+# rule is de/dtau = (dx1 - e) / (1 - tau) for the edit e = y - x, i.e. e relaxes toward the
+# prediction difference dx1 at a rate that diverges as tau -> 1, and the last Euler step (h / (1 - tau)
+# = 1) sets e = dx1 outright. Its result is the predictions' difference near tau = 1 whatever tau_min
+# is: measured on real Mixamo retargets, tau_min 0.99 still moved joints 2.2-3.0 cm (mean) away from
+# the zero-transport decode. The x1 rule de/dtau = dx1 integrates to at most (1 - tau_min) max|dx1|
+# and fades out continuously (0.015-0.023 cm at 0.99, 0.17-0.23 cm at 0.9), and it scored better
+# against Mixamo's ground truth at every tau_min tried (tests/test_flowedit_limit.py, docs/RESULTS.md).
+FLOWEDIT_VARIANT_WHY = "x1: fades out as tau_min -> 1; the velocity rule does not (see comment)"
+
+SEED = 0
+STEPS = 100  # paper: 100 integration steps
+SOLVER = "rk4"
+POSTPROCESS = True  # foot locking + leg IK + smoothing (paper Sec. Motion Post-Processing)
+
+
+@dataclass(frozen=True)
+class GenerateDefaults:
+    """Text-to-motion (paper: text guidance 2.0, skeleton 1.0). `seconds`: length when no frame
+    count is given."""
+
+    seconds: float = 4.0
+    solver: str = SOLVER
+    steps: int = STEPS
+    w_text: float = 2.0
+    w_skel: float = 1.0
+    seed: int = SEED
+    postprocess: bool = POSTPROCESS
+
+
+@dataclass(frozen=True)
+class EditDefaults:
+    """FlowEdit text edit (paper Sec. Motion Editing: text guidance 1.5 source / 3.5 target,
+    skeleton 1.0, tau_min about 0.1)."""
+
+    tau_min: float = 0.1
+    steps: int = STEPS
+    w_src: float = 1.5
+    w_tgt: float = 3.5
+    w_skel: float = 1.0
+    n_avg: int = 1
+    tail_steps: int = 0
+    variant: str = "x1"  # see FLOWEDIT_VARIANT_WHY
+    seed: int = SEED
+    postprocess: bool = POSTPROCESS
+
+
+@dataclass(frozen=True)
+class RetargetDefaults:
+    """FlowEdit retargeting (paper Sec. Motion Retargeting: empty text, skeleton guidance 0.8,
+    start step 5..40 of 100, i.e. tau_min 0.05..0.4). `method`: `flow` (the model) or a baseline.
+    Text + skeleton at once (`edit_retarget`, `flowreel edit --target-skeleton`) takes its
+    skeleton weight from here and the rest from EDIT."""
+
+    tau_min: float = 0.2
+    steps: int = STEPS
+    w_skel: float = 0.8
+    w_text: float = 0.0
+    n_avg: int = 1
+    tail_steps: int = 0
+    variant: str = "x1"  # see FLOWEDIT_VARIANT_WHY
+    seed: int = SEED
+    postprocess: bool = POSTPROCESS
+    method: str = "flow"
+
+
+GENERATE = GenerateDefaults()
+EDIT = EditDefaults()
+RETARGET = RetargetDefaults()
