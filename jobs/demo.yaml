@@ -10,7 +10,7 @@ name: demo
 title: flowreel demo
 description: >-
   One generated walk, edited with text (FlowEdit, two edit strengths), retargeted to a taller and
-  to a child-sized skeleton, and edited and retargeted at once.
+  to a child-sized skeleton (beside the Copy baseline), and edited and retargeted at once.
 
 defaults:
   model: default            # the shipped model; or a checkpoint folder / model.safetensors path
@@ -59,6 +59,17 @@ tasks:
     source: walk
     target_skeleton: tall
     label: retargeted (tall)
+  - id: walk-child
+    kind: retarget
+    source: walk
+    target_skeleton: child
+    label: retargeted (child)
+  - id: walk-child-copy
+    kind: retarget
+    source: walk
+    target_skeleton: child
+    method: copy            # the model-free baseline, beside ours on the page
+    label: Copy baseline (child)
   - id: walk-tired-child
     kind: edit_retarget
     source: walk
@@ -72,6 +83,11 @@ comparisons:
     columns: [Generated, Edited, Retargeted, Edited and retargeted]
     rows:
       - {label: a person walks forward, cells: [walk, walk-tired, walk-tall, walk-tired-child]}
+  - id: retarget-vs-copy
+    title: Retargeting against the Copy baseline
+    columns: [Source, Ours (child), Copy (child)]
+    rows:
+      - {label: a person walks forward, cells: [walk, walk-child, walk-child-copy]}
   - id: edit-strength
     title: Edit strength (tau_min)
     columns: [Source, tau_min 0.1, tau_min 0.3]

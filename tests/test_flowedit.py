@@ -124,6 +124,15 @@ def test_nan_names_the_step_and_bad_options_raise():
     with pytest.raises(SamplingError, match="step 6/9") as exc:
         flowedit(model, x, cs, cs.null_text(), tau_min=0.1, steps=9)
     assert exc.value.step == 6
-    for bad in (dict(tau_min=1.0), dict(steps=0), dict(tail_steps=10, steps=5), dict(variant="sdedit"), dict(n_avg=0)):
+    for bad in (dict(tau_min=1.0), dict(steps=-1), dict(tail_steps=10, steps=5), dict(variant="sdedit"), dict(n_avg=0)):
         with pytest.raises(InputError):
             flowedit(model, x, cs, cs, **bad)
+
+
+def test_zero_steps_is_the_zero_transport_point():
+    """steps = 0 returns the source itself (what decodes to the Copy baseline for a retarget)."""
+    cfg = make_config("tiny")
+    model = randomise(FlowTransformer(cfg))
+    cs = make_cond(cfg)
+    x = torch.randn(2, 6, cfg.d_feature)
+    assert torch.equal(flowedit(model, x, cs, cs.null_text(), steps=0), x)

@@ -286,7 +286,8 @@ def run_retarget_user(args: argparse.Namespace) -> int:
     t0 = time.time()
     s = UserRetargetSettings(pairs=_limit(args.pairs), baseline_pairs=_limit(args.baseline_pairs),
                              val_pairs=_limit(args.val_pairs), taus=tuple(args.taus or USER_RETARGET_TAUS),
-                             steps=args.steps or RETARGET_DEFAULTS.steps, w_skel=args.w_skel, seed=args.seed, ours=not args.no_ours,
+                             steps=args.steps or RETARGET_DEFAULTS.steps, w_skel=args.w_skel, seed=args.seed,
+                             ours=not args.no_ours,
                              post=not args.no_post, max_seconds=args.max_seconds, worst=args.worst)
     res = evaluate_retarget_user(_data_root(args.data_root), args.checkpoint, s, split=args.split,
                                  val_split=args.val_split, progress=not args.quiet)
