@@ -21,7 +21,8 @@ def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
                    help=f"random seed (default {d.seed}; same seed = bit-identical output on a machine)")
     g.add_argument("--postprocess", action=argparse.BooleanOptionalAction, default=d.postprocess,
                    help="foot locking + leg IK + smoothing (default: " + ("on" if d.postprocess else "off") + ")")
-    g.add_argument("--out", required=True, help="output folder (motion.npz, motion.bvh, manifest.json)")
+    g.add_argument("--out", default=None, help="output folder (motion.npz, motion.bvh, manifest.json); default "
+                   "out/<command>-<source or prompt>")
     g.add_argument("--order", default="ZXY", help="rotation order of the written BVH (default ZXY)")
 
 
@@ -131,6 +132,17 @@ def progress_bar(desc: str) -> Iterator[Any]:
         yield update
     finally:
         bar.close()
+
+
+def default_out(command: str, name: str) -> str:
+    """out/<command>-<name> with the name reduced to a safe file name (a source's stem or a prompt)."""
+    import re
+
+    stem = Path(name).name
+    for suf in (".gz", ".bvh", ".npz"):
+        stem = stem[: -len(suf)] if stem.endswith(suf) else stem
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "-", stem).strip("-.")[:60] or "motion"
+    return str(Path("out") / f"{command}-{safe}")
 
 
 def write_outputs(motions: list, out: str, order: str) -> list[dict]:

@@ -8,7 +8,7 @@ from typing import Any
 
 from flowcore import defaults as D
 from flowcore.commands.common import (add_crop_options, add_model_options, check_model_options, check_number,
-                                      load_source, progress_bar, write_outputs, add_source_options)
+                                      load_source, progress_bar, write_outputs, default_out, add_source_options)
 
 
 def add_transport_options(p: argparse.ArgumentParser, defaults: Any) -> None:
@@ -80,5 +80,5 @@ def run(args: argparse.Namespace) -> int:
     m.meta["source"] = str(args.source)
     if "crop" in src.meta:  # --start/--seconds, in seconds and frames
         m.meta["crop"] = src.meta["crop"]
-    write_outputs([m], args.out, args.order)
+    write_outputs([m], args.out or default_out("edit", args.source), args.order)
     return 0

@@ -8,7 +8,7 @@ from typing import Any
 
 from flowcore import defaults as D
 from flowcore.commands.common import (add_crop_options, add_model_options, check_model_options, check_number,
-                                      load_source, progress_bar, write_outputs, add_source_options)
+                                      load_source, progress_bar, write_outputs, default_out, add_source_options)
 from flowcore.commands.edit import add_transport_options
 
 
@@ -62,5 +62,5 @@ def run(args: argparse.Namespace) -> int:
     m.meta["method"] = args.method
     if "crop" in src.meta:  # --start/--seconds, in seconds and frames
         m.meta["crop"] = src.meta["crop"]
-    write_outputs([m], args.out, args.order)
+    write_outputs([m], args.out or default_out("retarget", args.source), args.order)
     return 0
