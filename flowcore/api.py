@@ -14,8 +14,9 @@ direct position decode of x_ret is kept in `meta["direct_positions_rms_cm"]` for
 and can be obtained with `Engine.decode_direct`. Foot contacts come from x_gen's contact channels.
 
 What a user gets back from edit / retarget / edit+retarget (`transport`):
-- the source's world: the output starts where the source starts (first-frame root x, z; scaled by
-  the hip-height ratio for a retarget, as Copy scales the path) and faces where it faces;
+- the source's world: the output starts where the source starts (first-frame root x, z) and faces
+  where it faces; a retarget travels the source's path scaled by the hip-height ratio about that
+  start (decoded on the target's scale), as Copy does;
 - the source's frames: T frames in at the source's fps, T frames out at the same fps (the model
   runs at its own fps in between; one extrapolated frame closes the forward differences);
 - any length: a source longer than the model window is cut into overlapping windows, each
@@ -356,7 +357,7 @@ def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, t
     x_all = torch.cat([x for x, _ in encoded])  # [n_windows, L, D]
     parts: list[Motion] = []
     done = [0]
-    total = len(starts) * steps
+    total = -(-len(starts) // batch_windows) * steps  # solver steps over all window batches
 
     def prog(i: int, k: int) -> None:
         if progress is not None:
@@ -369,9 +370,9 @@ def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, t
         ct = engine.condition([prompt] * B, [tgt_skel] * B)
         y = flowedit(engine.model, xb, cs, ct, w_src=w_src, w_tgt=w_tgt, tau_min=tau_min, steps=steps, n_avg=n_avg,
                      tail_steps=tail_steps, seed=seed + b, variant=variant, progress=prog)  # [B, L, D]
-        done[0] += B * steps
+        done[0] += steps
         for i in range(B):
-            parts.append(encoded[b + i][1].place(engine.decode(y[i], tgt_skel, {}), scale))
+            parts.append(encoded[b + i][1].place(engine.decode(y[i], tgt_skel, {})))
     m = parts[0] if len(parts) == 1 else _blend_windows(parts, starts, n, overlap)
     meta = engine.base_meta() | {
         "task": task, "source": source.meta.get("source") or source.meta.get("task_id") or "motion",

@@ -1,8 +1,10 @@
 """Retargeting baselines that need no model: Copy and Copy + foot IK.
 
 Copy (paper Table retargeting) puts the source's local joint rotations on the target skeleton and
-scales the root translation (all three axes, about the world origin and the floor y = 0) by the
-ratio of the two characters' hip heights (`Skeleton.hip_height`). Mixamo's own retargeter is close
+scales the root translation by the ratio of the two characters' hip heights (`Skeleton.hip_height`):
+heights about the floor y = 0, the horizontal path about the first frame's root x/z, so that the
+output starts where the source starts (as flowreel's own retargets do; the evaluation aligns the
+first-frame root x/z anyway, so the error is the paper's Copy). Mixamo's own retargeter is close
 to this, so it is the strongest simple baseline on same-topology pairs (reference notes sec. 6).
 Copy + IK adds flowreel's post-processing (foot locking on the source's contacts, leg IK,
 smoothing) on top, which removes foot skate caused by the changed leg lengths.
@@ -33,7 +35,9 @@ def copy_retarget(source: Motion, target: Skeleton) -> Motion:
     if tuple(target.joint_names) != tuple(source.skeleton.joint_names):
         raise InputError(f"Copy needs the same topology: {target.name!r} vs {source.skeleton.name!r}")
     ratio = root_scale(source.skeleton, target)
-    root = np.asarray(source.root_pos, np.float64) * ratio
+    root = np.asarray(source.root_pos, np.float64)
+    start = root[0] * [1.0, 0.0, 1.0]
+    root = (root - start) * ratio + start  # [T, 3] cm: y about the floor, x/z about the start
     meta = dict(source.meta) | {"task": "retarget", "method": "copy", "skeleton": target.name, "root_scale": ratio}
     return Motion(target, np.array(source.local_rot, copy=True), root, source.fps, meta,
                   None if source.contacts is None else np.array(source.contacts, copy=True))

@@ -2,7 +2,7 @@
 
 Why a hand-written parser: the hierarchy part is tiny and needs precise, line-numbered errors for
 users; the MOTION block is large (Bandai clips hold thousands of frames x 132 channels) and is parsed
-in one call to numpy's C `loadtxt`, after the declared frame and channel counts have been checked
+in chunks by numpy's C `loadtxt` into one preallocated array, after the declared frame and channel counts have been checked
 against the size of the text that is really there, so a lying header can never make us allocate
 more than the file itself justifies.
 
@@ -35,12 +35,21 @@ from flowcore.errors import BVHError
 MAX_JOINTS = 1024
 MAX_FRAMES = 10_000_000
 #: Largest (decompressed) BVH text we accept, bytes (~25 min of a 88-joint rig at 60 fps). Bounds
-#: memory for any input, incl. gzip bombs: peak use is about 4x this.
+#: memory for any input, incl. gzip bombs: peak use is about this plus the MAX_VALUES array.
 MAX_BYTES = 512 << 20
 #: Largest HIERARCHY section, characters (1024 deeply indented joints fit easily).
 MAX_HIERARCHY_CHARS = 16 << 20
 #: Longest HIERARCHY line, characters.
 MAX_LINE_CHARS = 1 << 20
+#: Most MOTION values (frames x channels) we accept: 200 MB as float64, ~25 min of a 88-joint rig at
+#: 60 fps. With MAX_BYTES this bounds the parse (values are read in chunks into one preallocated array,
+#: so peak use is about the text plus this array) and what later stages allocate per frame and joint.
+MAX_VALUES = 25_000_000
+#: Frame rates we accept (Frame Time 0.001 .. 1 s): outside this a file is broken, not slow or fast.
+FPS_RANGE = (1.0, 1000.0)
+#: Largest magnitude of an OFFSET or MOTION value (cm or degrees): 1e7 cm is 100 km; beyond, later
+#: products overflow to inf, so such a file is refused here, naming its line.
+MAX_ABS_VALUE = 1e7
 
 _CHANNELS = {
     "xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition",
@@ -173,24 +182,44 @@ def _axis_rotation(axis: str, angle: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 # reading
 # ------------------------------------------------------------------------------------------------
-def _read_text(path: Path) -> str:
-    """File -> text, at most MAX_BYTES (decompressed), gzip by magic bytes (or .gz suffix)."""
+def _read_raw(path: Path, limit: int = MAX_BYTES) -> tuple[bytes, bool]:
+    """At most `limit` bytes of the file's (decompressed) text and whether that is all of it; gzip by
+    magic bytes (or .gz suffix). Only regular files are opened (a FIFO would block, /dev/zero never
+    ends), and a gzip stream is decompressed no further than limit + 1 bytes."""
+    import stat
+
     try:
+        st = path.stat()
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a folder" if stat.S_ISDIR(st.st_mode) else "a named pipe (FIFO)" if stat.S_ISFIFO(st.st_mode)
+                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a regular file")
+            raise BVHError(f"is {kind}; expected a .bvh or .bvh.gz file", path, None)
         with open(path, "rb") as f:
             head = f.read(2)
         if head == b"\x1f\x8b" or path.suffix == ".gz":
             with gzip.open(path, "rb") as g:
-                raw = g.read(MAX_BYTES + 1)
+                raw = g.read(limit + 1)
         else:
-            if path.stat().st_size > MAX_BYTES:
+            if st.st_size > MAX_BYTES:
                 raise BVHError(f"file is larger than the {MAX_BYTES} byte limit for BVH text", path, None)
-            raw = path.read_bytes()
+            with open(path, "rb") as f:
+                raw = f.read(limit + 1)
     except BVHError:
         raise
     except (OSError, EOFError, zlib.error) as e:  # gzip.BadGzipFile is an OSError
-        raise BVHError(f"cannot read file ({type(e).__name__}: {e})", path, None) from None
-    if len(raw) > MAX_BYTES:
+        raise BVHError(f"cannot read file ({type(e).__name__}: {getattr(e, 'strerror', None) or e})", path, None) from None
+    return raw, len(raw) <= limit  # not sliced: a copy of a large text would double the peak
+
+
+def _read_text(path: Path) -> str:
+    """File -> text, at most MAX_BYTES (decompressed), gzip by magic bytes (or .gz suffix)."""
+    raw, complete = _read_raw(path, MAX_BYTES)
+    if not complete:
         raise BVHError(f"decompressed text exceeds the {MAX_BYTES} byte limit for BVH text", path, None)
+    return _decode(raw)
+
+
+def _decode(raw: bytes) -> str:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
@@ -273,11 +302,20 @@ class _Tokens:
             raise BVHError(f"expected a number for {what}, found {t[:40]!r}", self.path, ln) from None
         if not math.isfinite(v):
             raise BVHError(f"{what} must be finite, found {t[:40]!r}", self.path, ln)
+        if abs(v) > MAX_ABS_VALUE:
+            raise BVHError(f"{what} {t[:40]} is out of range: expected at most {MAX_ABS_VALUE:g} in magnitude",
+                           self.path, ln)
         return v
 
 
 def _parse_hierarchy(text: str, path: Path) -> list[BVHJoint]:
     tk = _Tokens(text, path)
+    first = tk.peek()
+    if first is None or first[0] != "HIERARCHY":
+        # Not a BVH file (e.g. a .bvh symlink to /etc/passwd): say so without quoting its text, so
+        # that no file's contents reach an error page or manifest.
+        raise BVHError("not a BVH file: expected 'HIERARCHY' as its first word (its text is not shown)",
+                       path, first[1] if first else 1)
     tk.expect("HIERARCHY")
     joints: list[BVHJoint] = []
     names: dict[str, int] = {}
@@ -394,6 +432,9 @@ def _locate_data_error(rest: str, first_line: int, n_frames: int, n_ch: int, pat
                 return BVHError(f"non-numeric value {t[:40]!r} in MOTION data", path, ln)
             if not math.isfinite(float(t)):
                 return BVHError(f"non-finite value {t[:40]!r} in MOTION data", path, ln)
+            if abs(float(t)) > MAX_ABS_VALUE:
+                return BVHError(f"value {t[:40]} in MOTION data is out of range: expected at most "
+                                f"{MAX_ABS_VALUE:g} in magnitude", path, ln)
         frame = count // n_ch if n_ch else 0
         if frame >= n_frames:
             return BVHError(f"more MOTION data than the declared {n_frames} frames x {n_ch} channels", path, ln)
@@ -423,12 +464,37 @@ def _header_line(lines: list[str], k: int, start_line: int, label: str, path: Pa
 def read_bvh(path: str | Path) -> BVH:
     """Read a .bvh or .bvh.gz file.
 
-    Raises BVHError(msg, path, line) for every malformed input; memory use is bounded by MAX_BYTES
-    (the declared frame count is checked against the data that is really there before any array of
-    that size exists).
+    Raises BVHError(msg, path, line) for every malformed input; memory use is bounded: at most
+    MAX_BYTES of text are read (and no more than the declared frame count justifies, so a gzip bomb
+    is refused after decompressing what its header promises), MAX_VALUES numbers are kept, and the
+    declared frame count is checked against the data that is really there before any array of that
+    size exists. Peak use is about the text plus the [frames, channels] float64 array.
     """
     path = Path(path)
-    text = _read_text(path)
+    raw, complete = _read_raw(path, _HEAD_BYTES)
+    if not complete:
+        # A large file (or a gzip bomb): read only as much as its header justifies. Each frame line
+        # holds n_ch values of at most 64 characters each (as _locate_data_error assumes).
+        n_frames, n_ch = _parse(_decode(raw), path, header_only=True)
+        limit = min(MAX_BYTES, _HEAD_BYTES + n_frames * 64 * (n_ch + 16))
+        del raw
+        raw, complete = _read_raw(path, limit)
+        if not complete:
+            if limit == MAX_BYTES:
+                raise BVHError(f"decompressed text exceeds the {MAX_BYTES} byte limit for BVH text", path, None)
+            raise BVHError(f"more text than {n_frames} frames x {n_ch} channels can fill (over {limit} bytes): the "
+                           "'Frames:' count is wrong or the file is not a BVH", path, None)
+    text = _decode(raw)
+    del raw
+    return _parse(text, path)
+
+
+#: Bytes read first: the largest HIERARCHY plus the MOTION header lines.
+_HEAD_BYTES = MAX_HIERARCHY_CHARS + 8192
+
+
+def _parse(text: str, path: Path, header_only: bool = False):
+    """BVH text -> BVH; with header_only, stop after the MOTION header and return (frames, channels)."""
     m = _MOTION_RE.search(text, 0, MAX_HIERARCHY_CHARS + 16)
     if m is None:
         if len(text) > MAX_HIERARCHY_CHARS:
@@ -458,6 +524,16 @@ def read_bvh(path: str | Path) -> BVH:
         raise BVHError(f"frame time must be a number of seconds, found {tv[:40]!r}", path, motion_line + k) from None
     if not (math.isfinite(frame_time) and frame_time > 0):
         raise BVHError(f"frame time must be a positive number of seconds, found {tv[:40]!r}", path, motion_line + k)
+    lo, hi = FPS_RANGE
+    if not (1.0 / hi <= frame_time <= 1.0 / lo):
+        raise BVHError(f"frame time {tv[:40]} s is {1.0 / frame_time:.3g} fps; expected {lo:g} to {hi:g} fps "
+                       f"(Frame Time {1.0 / hi:g} to {1.0 / lo:g})", path, motion_line + k)
+    if header_only:
+        n_ch = sum(len(j.channels) for j in joints)
+        if n_frames * n_ch > MAX_VALUES:
+            raise BVHError(f"{n_frames} frames x {n_ch} channels is more than the limit of {MAX_VALUES} MOTION "
+                           "values (about 25 minutes of a 88-joint rig at 60 fps); split the clip", path, frames_line)
+        return n_frames, n_ch
     if k + 1 < len(head):
         data_start = pos + sum(len(s) + 1 for s in head[: k + 1])
     elif pos + 4096 >= len(text):  # the file ends on the Frame Time line
@@ -465,29 +541,58 @@ def read_bvh(path: str | Path) -> BVH:
     else:
         raise BVHError("'Frame Time' line is too long", path, motion_line + k)
     first_data_line = motion_line + k + 1
-    rest = text[data_start:]
+    n_data = len(text) - data_start
 
     n_ch = sum(len(j.channels) for j in joints)
-    last_line = text.rstrip().count("\n") + 1  # last line with content
     # Each value needs >= 1 character plus 1 separator: refuse headers that promise more than is there.
-    if n_frames * n_ch * 2 - 1 > len(rest):
+    if n_frames * n_ch * 2 - 1 > n_data:
         raise BVHError(f"truncated MOTION data: {n_frames} frames x {n_ch} channels declared, but only "
-                       f"{len(rest)} characters of data follow", path, last_line)
+                       f"{n_data} characters of data follow", path, text.rstrip().count("\n") + 1)
     if n_ch == 0 and n_frames > 0:
         raise BVHError(f"{n_frames} frames declared but no joint has CHANNELS", path, frames_line)
-    if n_frames == 0:
-        if rest.strip():
-            raise _locate_data_error(rest, first_data_line, n_frames, n_ch, path)
-        motion = np.zeros((n_frames, n_ch))
-    else:
-        try:
-            # a list of lines: faster than StringIO here and ~2x less peak memory
-            motion = np.loadtxt(rest.split("\n"), dtype=np.float64, comments=None, ndmin=2)
-        except ValueError:
-            raise _locate_data_error(rest, first_data_line, n_frames, n_ch, path) from None
-        if motion.shape != (n_frames, n_ch) or not np.isfinite(motion).all():
-            raise _locate_data_error(rest, first_data_line, n_frames, n_ch, path)
+    if n_frames * n_ch > MAX_VALUES:
+        raise BVHError(f"{n_frames} frames x {n_ch} channels is more than the limit of {MAX_VALUES} MOTION "
+                       "values (about 25 minutes of a 88-joint rig at 60 fps); split the clip", path, frames_line)
+    motion = _parse_motion(text, data_start, first_data_line, n_frames, n_ch, path)
     return BVH(joints=joints, frame_time=frame_time, motion=motion, path=str(path))
+
+
+#: Characters of MOTION text parsed per numpy call (bounds the temporary list of lines).
+_CHUNK_CHARS = 8 << 20
+
+
+def _parse_motion(text: str, start: int, first_line: int, n_frames: int, n_ch: int, path: Path) -> np.ndarray:
+    """MOTION rows of `text[start:]` -> [n_frames, n_ch] float64, read in chunks of whole lines into
+    one preallocated array (its size checked by the caller), so no copy of the text and no list of
+    all its lines is ever made. Any problem is located by _locate_data_error (file and line)."""
+    motion = np.empty((n_frames, n_ch), dtype=np.float64)
+
+    def fail() -> BVHError:
+        return _locate_data_error(text[start:], first_line, n_frames, n_ch, path)
+
+    row, pos, end = 0, start, len(text)
+    while pos < end:
+        stop = min(pos + _CHUNK_CHARS, end)
+        if stop < end:
+            nl = text.find("\n", stop)
+            stop = end if nl < 0 else nl + 1
+        lines = [ln for ln in text[pos:stop].split("\n") if ln.strip()]
+        pos = stop
+        if not lines:
+            continue
+        if row + len(lines) > n_frames:
+            raise fail()
+        try:
+            block = np.loadtxt(lines, dtype=np.float64, comments=None, ndmin=2)
+        except ValueError:
+            raise fail() from None
+        if block.shape[1] != n_ch or not np.isfinite(block).all() or (np.abs(block) > MAX_ABS_VALUE).any():
+            raise fail()
+        motion[row: row + len(block)] = block
+        row += len(block)
+    if row != n_frames:
+        raise fail()
+    return motion
 
 
 # ------------------------------------------------------------------------------------------------

@@ -27,10 +27,13 @@ RETARGET_METHODS = ("flow", "copy", "copy_ik")  # the model, then the model-free
 # is: measured on real Mixamo retargets, tau_min 0.99 still moved joints 2.2-3.0 cm (mean) away from
 # the zero-transport decode. The x1 rule de/dtau = dx1 integrates to at most (1 - tau_min) max|dx1|
 # and fades out continuously (0.015-0.023 cm at 0.99, 0.17-0.23 cm at 0.9), and it scored better
-# against Mixamo's ground truth at every tau_min tried (tests/test_flowedit_limit.py, docs/RESULTS.md).
+# against Mixamo's ground truth at every tau_min tried (tests/test_retarget_world.py, docs/RESULTS.md).
 FLOWEDIT_VARIANT_WHY = "x1: fades out as tau_min -> 1; the velocity rule does not (see comment)"
 
 SEED = 0
+#: Largest seed (job files and --seed): torch generators take signed 64-bit seeds, and samples /
+#: batch members use seed + k, so 2^62 leaves room for every offset.
+MAX_SEED = 2**62
 STEPS = 100  # paper: 100 integration steps
 SOLVER = "rk4"
 POSTPROCESS = True  # foot locking + leg IK + smoothing (paper Sec. Motion Post-Processing)
@@ -74,7 +77,10 @@ class RetargetDefaults:
     Text + skeleton at once (`edit_retarget`, `flowreel edit --target-skeleton`) takes its
     skeleton weight from here and the rest from EDIT."""
 
-    tau_min: float = 0.2
+    # chosen on 20 Mixamo validation pairs among 0.5 / 0.7 / 0.9 (lowest mean world-frame MSE;
+    # `flowreel eval retarget`, docs/RESULTS.md): the paper's 0.05-0.4 moved this model further from
+    # Mixamo's ground truth than Copy is
+    tau_min: float = 0.9
     steps: int = STEPS
     w_skel: float = 0.8
     w_text: float = 0.0

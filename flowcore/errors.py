@@ -32,6 +32,10 @@ class JobError(InputError):
     """Invalid job file: names file, line and column, and what was expected."""
 
 
+class OutputError(InputError):
+    """The output folder cannot be written (read-only, no permission, disk full): names the file."""
+
+
 class InputWarning(UserWarning):
     """A usable but suspicious input (Z-up data converted, implausible character height): issued with
     `warnings.warn`, the message starting with the file; the CLI prints it as "flowreel CMD: warning: ..."."""

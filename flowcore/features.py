@@ -83,8 +83,7 @@ the character's proportions; its size is the decode scale), r = identity, v = 0.
 
 The world frame: `encode_with_frame` also returns the rigid map (`WorldFrame`: first-frame root
 x, z and facing) that canonicalisation removed; `WorldFrame.place` puts a decoded motion back
-there, with the start position scaled as Copy scales it, so edits and retargets start where their
-source starts and face where it faces.
+there, so edits and retargets start where their source starts and face where it faces.
 """
 
 from __future__ import annotations
@@ -309,8 +308,9 @@ def canonicalize(motion: "Motion") -> Canonical:
 class WorldFrame:
     """Where a canonicalised clip was in the world: canonical = R_y(yaw0) (world - (x0, 0, z0)).
 
-    `place` undoes it for a decoded motion; `scale` (target / source hip height) scales the start
-    position as Copy scales the whole root path, so a retarget starts where Copy starts."""
+    `place` undoes it for a decoded motion, so an edit or a retarget starts where its source starts
+    (a retarget's path, decoded on the target's scale, is the source's path scaled by the hip-height
+    ratio about that start, as flowcore.baselines.copy_retarget scales it)."""
 
     yaw0: float  # rad, the yaw canonicalisation applied (minus the first frame's facing angle)
     x0: float    # cm, first-frame root x of the source
@@ -320,12 +320,12 @@ class WorldFrame:
     def of(cls, canon: "Canonical") -> "WorldFrame":
         return cls(float(canon.yaw0), float(canon.shift[0]), float(canon.shift[2]))
 
-    def place(self, motion: "Motion", scale: float = 1.0) -> "Motion":
+    def place(self, motion: "Motion") -> "Motion":
         """A canonical-frame motion moved into this world frame (root path and root rotation)."""
         from flowcore.motion import Motion
 
         Rinv = _yaw_matrix(np.array(-self.yaw0))  # [3, 3] canonical -> world
-        root = np.asarray(motion.root_pos, np.float64) @ Rinv.T + scale * np.array([self.x0, 0.0, self.z0])
+        root = np.asarray(motion.root_pos, np.float64) @ Rinv.T + np.array([self.x0, 0.0, self.z0])
         local = np.array(motion.local_rot, dtype=np.float64, copy=True)
         local[:, 0] = Rinv @ local[:, 0]
         meta = dict(motion.meta) | {"frame": "world"}

@@ -7,8 +7,9 @@ name each other by id. This module only reads and checks: it never runs a model 
 Why the care with locations: a job file is hand-written, so every problem (unknown key, wrong type,
 unknown reference, cycle, duplicate id, unreadable file, tag that would construct an object) is a
 `JobError` that names the file, line and column and says what was expected. YAML is composed into
-nodes with a `yaml.SafeLoader` subclass, converted to plain data by hand (only null/bool/int/float/str
-scalars, plain mappings and sequences are allowed) while recording each node's start mark, and
+nodes by libyaml's C parser with PyYAML's composer (bounded: at most MAX_YAML_NODES nodes and
+MAX_YAML_DEPTH levels; control characters are refused first), converted to plain data by hand
+(only null/bool/int/float/str scalars, plain mappings and sequences are allowed) while recording each node's start mark, and
 pydantic's error locations are mapped back to those marks.
 
 Expansion: `samples: N` (seeds seed..seed+N-1) and `sweep:` blocks (cartesian product of the listed
@@ -65,8 +66,10 @@ SKELETON_PRESETS = ("tall", "short", "short_legs", "long_legs", "long_arms", "sh
 MOTION_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
 TASK_KINDS = ("generate", "edit", "retarget", "edit_retarget", "import")
 MAX_JOB_BYTES = 4 * 1024 * 1024
-MAX_YAML_NODES = 200_000
+MAX_YAML_NODES = 100_000
 MAX_EXPANDED_TASKS = 10_000
+#: Deepest nesting of lists/mappings (the schema needs 6; the composer is recursive).
+MAX_YAML_DEPTH = 64
 PLOT_KINDS = ("contacts", "trajectory", "speed")
 
 DEFAULT_CRITERIA: dict[str, tuple[str, str]] = {
@@ -104,8 +107,48 @@ def job_error(message: str, file: str | Path | None, mark: Mark | None = None) -
 # Safe YAML with marks
 # --------------------------------------------------------------------------------------------------
 
-class _MarkLoader(yaml.SafeLoader):
-    """Composes nodes only; constructing is done by `_to_data` with an allow-list of tags."""
+class _TooManyNodes(Exception):
+    def __init__(self, mark, message: str):
+        self.mark = mark
+        self.message = message
+
+
+if getattr(yaml, "__with_libyaml__", False):
+    from yaml._yaml import CParser as _CParser
+
+    class _Base(yaml.composer.Composer, _CParser, yaml.constructor.SafeConstructor, yaml.resolver.Resolver):
+        """libyaml's C scanner and parser (about 10x faster than PyYAML's pure-Python one on a large
+        file), with PyYAML's Python composer, so that nesting depth is bounded by Python's recursion
+        limit (a RecursionError, reported) instead of the C stack, and nodes can be counted."""
+
+        def __init__(self, stream):
+            _CParser.__init__(self, stream)
+            yaml.composer.Composer.__init__(self)
+            yaml.constructor.SafeConstructor.__init__(self)
+            yaml.resolver.Resolver.__init__(self)
+else:  # pragma: no cover - PyYAML without libyaml
+    _Base = yaml.SafeLoader
+
+
+class _MarkLoader(_Base):
+    """Composes nodes only; constructing is done by `_to_data` with an allow-list of tags. Stops
+    composing after MAX_YAML_NODES nodes (time and memory grow with them)."""
+
+    _composed = 0
+    _depth = 0
+
+    def compose_node(self, parent, index):
+        self._composed += 1
+        if self._composed > MAX_YAML_NODES:
+            raise _TooManyNodes(self.peek_event().start_mark, f"document too large: more than {MAX_YAML_NODES} values")
+        if self._depth >= MAX_YAML_DEPTH:
+            raise _TooManyNodes(self.peek_event().start_mark, f"nested more than {MAX_YAML_DEPTH} levels deep; "
+                                "job files need a few levels")
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
 
 
 _TAG = "tag:yaml.org,2002:"
@@ -142,10 +185,21 @@ def load_yaml(text: str, file: str | Path | None = None) -> tuple[Any, SourceMap
     errors, not objects), duplicate keys, non-text keys, recursive aliases and alias bombs.
     Merge keys (`<<: *defaults`) are allowed. Timestamps stay text.
     """
+    bad = _UNPRINTABLE_RE.search(text)
+    if bad is not None:  # yaml's reader would raise a ReaderError without a line
+        line = text.count("\n", 0, bad.start()) + 1
+        col = bad.start() - (text.rfind("\n", 0, bad.start()) + 1) + 1
+        raise job_error(f"control character {bad.group()!r} is not allowed in a job file (a NUL byte? "
+                        "a binary file?); expected text", file, Mark(line, col))
     loader = _MarkLoader(text)
     try:
         try:
             node = loader.get_single_node()
+        except RecursionError:
+            raise job_error(f"nested too deeply (more than {MAX_YAML_DEPTH} levels expected at most)",
+                            file) from None
+        except _TooManyNodes as exc:
+            raise job_error(exc.message, file, Mark(exc.mark.line + 1, exc.mark.column + 1)) from None
         except yaml.MarkedYAMLError as exc:
             m = exc.problem_mark or exc.context_mark
             mark = Mark(m.line + 1, m.column + 1) if m else None
@@ -156,13 +210,24 @@ def load_yaml(text: str, file: str | Path | None = None) -> tuple[Any, SourceMap
         if node is None:
             return None, smap
         budget = [MAX_YAML_NODES]
-        data = _to_data(loader, node, (), smap, file, budget, set())
+        try:
+            data = _to_data(loader, node, (), smap, file, budget, set())
+        except RecursionError:
+            raise job_error(f"nested too deeply (more than {MAX_YAML_DEPTH} levels expected at most)",
+                            file) from None
         return data, smap
     finally:
         loader.dispose()
 
 
+#: Characters YAML refuses (C0 controls but tab/newline/CR, DEL, C1 but NEL, surrogates, U+FFFE/F).
+_UNPRINTABLE_RE = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x84\x86-\x9f\ud800-\udfff\ufffe\uffff]")
+
+
 def _to_data(loader, node, path, smap, file, budget, active) -> Any:
+    if len(path) > MAX_YAML_DEPTH:
+        raise job_error(f"nested more than {MAX_YAML_DEPTH} levels deep; job files need a few levels",
+                        file, _mark(node))
     budget[0] -= 1
     if budget[0] < 0:
         raise job_error(f"document too large: more than {MAX_YAML_NODES} values after expanding aliases",
@@ -234,6 +299,9 @@ Slug = Annotated[StrictStr, AfterValidator(_check_slug)]
 Solver = Literal["euler", "heun", "rk4"]
 Scalar = Union[StrictBool, StrictInt, StrictFloat, StrictStr]
 Weight = Annotated[float, Field(ge=0.0, le=50.0)]
+#: What a torch generator takes, with room for the +k of samples and batch members.
+Seed = Annotated[int, Field(ge=0, le=D.MAX_SEED)]
+MAX_SAMPLES = 1000
 
 
 class _Model(BaseModel):
@@ -305,7 +373,7 @@ class RetargetDefaults(_Model):
 class Defaults(_Model):
     model: StrictStr = "default"  # "default" (the shipped model) or a checkpoint path
     skeleton: StrictStr = "default"  # default | preset | T-pose BVH | character folder
-    seed: int = D.SEED
+    seed: Seed = D.SEED
     steps: Annotated[int, Field(ge=1, le=10_000)] = D.STEPS
     solver: Solver = D.SOLVER  # type: ignore[assignment]
     postprocess: bool = D.POSTPROCESS
@@ -337,8 +405,8 @@ class _SourceCrop(_Model):
 
 
 class _ModelTask(_TaskBase):
-    seed: int | None = None
-    samples: Annotated[int, Field(ge=1, le=1000)] = 1
+    seed: Seed | None = None
+    samples: Annotated[int, Field(ge=1, le=MAX_SAMPLES)] = 1
     model: StrictStr | None = None
     steps: Annotated[int, Field(ge=1, le=10_000)] | None = None
     solver: Solver | None = None
@@ -425,7 +493,7 @@ _UNSWEEPABLE = {"id", "kind", "source", "sweep", "samples", "render", "label", "
 def _sweepable(kind: str, key: str) -> bool:
     """Whether `key` may be swept for a task of `kind`: parameters yes, structure no. A retarget
     task's `method` (flow / copy / copy_ik) is a parameter: sweep it to put baselines beside the model."""
-    model = _TASK_MODELS.get(kind)
+    model = _TASK_MODELS.get(kind) if isinstance(kind, str) else None
     if model is None or key not in model.model_fields:
         return False
     return key not in _UNSWEEPABLE or (kind == "retarget" and key == "method")
@@ -449,6 +517,7 @@ class Comparison(_Model):
     rows: Annotated[list[ComparisonRow], Field(min_length=1)]
     plots: list[Literal["contacts", "trajectory", "speed"]] = list(PLOT_KINDS)
     metrics: bool = True
+    camera: Literal["shared", "per-clip"] = "shared"  # shared: one camera distance/height per row
 
 
 class Criterion(_Model):
@@ -471,6 +540,21 @@ class AttentionChecks(_Model):
     criteria: list[Slug] | None = None  # criteria checked; default: "quality" if present, else all
 
 
+class StudyRender(_Model):
+    """How study clips are rendered (absent keys inherit the job's `defaults.render`). Study clips
+    never show labels, task ids, methods or frame counters; `caption: prompt` draws the item's
+    target prompt (the same on both sides), `badges` the A/B letters."""
+
+    width: Annotated[int, Field(ge=16, le=4096), AfterValidator(_even)] | None = None
+    height: Annotated[int, Field(ge=16, le=4096), AfterValidator(_even)] | None = None
+    fps: Annotated[float, Field(gt=0, le=240)] | None = None
+    camera: Literal["follow", "fixed"] | None = None
+    shadows: bool | None = None
+    floor: bool | None = None
+    caption: Literal["none", "prompt"] = "none"
+    badges: bool = True
+
+
 class Study(_Model):
     id: Slug = "study"
     title: StrictStr | None = None
@@ -479,8 +563,9 @@ class Study(_Model):
     criteria: list[Union[Slug, Criterion]] = list(DEFAULT_CRITERIA)
     sets: Annotated[int, Field(ge=1, le=100)] = 1
     items_per_set: Annotated[int, Field(ge=1)] | None = None
-    seed: int = 0
+    seed: Seed = 0  # recorded only: sides, order and checks come from a secret in private/key.json
     attention: AttentionChecks = AttentionChecks()
+    render: StudyRender = StudyRender()
 
 
 class JobFile(_Model):
@@ -579,11 +664,12 @@ class PlannedComparison:
     rows: list[tuple[str, list[str | None]]]  # (row label, task ids; None = empty cell)
     plots: list[str]
     metrics: bool
+    camera: str = "shared"  # shared | per-clip
 
     def to_dict(self) -> dict:
         return {"id": self.id, "title": self.title, "description": self.description,
                 "columns": self.columns, "rows": [{"label": l, "cells": c} for l, c in self.rows],
-                "plots": self.plots, "metrics": self.metrics}
+                "plots": self.plots, "metrics": self.metrics, "camera": self.camera}
 
 
 @dataclass
@@ -617,6 +703,7 @@ class PlannedStudy:
     attention_repeat: bool
     attention_obvious: bool
     attention_criteria: list[str]
+    render: dict[str, Any] = field(default_factory=dict)  # study.render keys given in the job
 
     def to_dict(self) -> dict:
         return {
@@ -625,6 +712,7 @@ class PlannedStudy:
             "sets": self.sets, "items_per_set": self.items_per_set, "seed": self.seed,
             "attention": {"repeat": self.attention_repeat, "obvious": self.attention_obvious,
                           "criteria": self.attention_criteria},
+            "render": self.render,
         }
 
 
@@ -710,17 +798,73 @@ def safe_output_path(root: str | Path, *parts: str) -> Path:
 def load_job(path: str | Path, data_root: str | Path | None = None) -> Job:
     """Read, validate, expand and resolve a job file. Raises JobError with file:line:col."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()[: MAX_JOB_BYTES + 1]
-    except OSError as exc:
-        raise JobError(f"cannot read job file: {exc.strerror or exc}", path) from None
-    if len(raw) > MAX_JOB_BYTES:
-        raise JobError(f"job file is larger than {MAX_JOB_BYTES // 1024 // 1024} MiB", path)
+    raw = _read_limited(path, MAX_JOB_BYTES, "job file", JobError)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise JobError(f"job file is not UTF-8 text (byte {exc.start})", path) from None
     return parse_job(text, path, data_root)
+
+
+def _file_kind(st: os.stat_result) -> str:
+    """What a non-regular file is, in words (for errors)."""
+    import stat
+
+    m = st.st_mode
+    if stat.S_ISDIR(m):
+        return "a folder"
+    if stat.S_ISFIFO(m):
+        return "a named pipe (FIFO)"
+    if stat.S_ISCHR(m):
+        return "a character device"
+    if stat.S_ISBLK(m):
+        return "a block device"
+    if stat.S_ISSOCK(m):
+        return "a socket"
+    return "not a regular file"
+
+
+def _read_limited(path: Path, limit: int, what: str, error=InputError) -> bytes:
+    """The bytes of a regular file of at most `limit` bytes. The kind and size are checked before
+    reading (a FIFO, /dev/zero or a folder is refused without opening it for reading), and at most
+    limit + 1 bytes are read (a file that grows meanwhile cannot make us read more)."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise error(f"cannot read {what}: no such file", path) from None
+    except OSError as exc:
+        raise error(f"cannot read {what}: {exc.strerror or exc}", path) from None
+    import stat
+
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{what} is {_file_kind(st)}; expected a regular file", path)
+    if st.st_size > limit:
+        raise error(f"{what} is {st.st_size} bytes, larger than the {limit // 1024 // 1024} MiB limit", path)
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(limit + 1)
+    except OSError as exc:
+        raise error(f"cannot read {what}: {exc.strerror or exc}", path) from None
+    if len(raw) > limit:
+        raise error(f"{what} is larger than the {limit // 1024 // 1024} MiB limit", path)
+    return raw
+
+
+def _sniff(path: Path, head: bytes) -> str | None:
+    """Whether the first bytes of a motion / checkpoint file fit its suffix; a problem in words, else
+    None. Catches, at validation, a `.bvh` that is something else (a symlink to /etc/passwd) without
+    quoting any of it."""
+    name = path.name.lower()
+    if not head:
+        return "is empty"
+    if name.endswith(".gz") or head[:2] == b"\x1f\x8b":
+        return None if head[:2] == b"\x1f\x8b" else "is not gzip data"
+    if name.endswith(".npz"):
+        return None if head[:2] == b"PK" else "is not a .npz (zip) file"
+    if name.endswith(".bvh"):
+        text = head.lstrip(b"\xef\xbb\xbf \t\r\n")
+        return None if text[:9].upper() == b"HIERARCHY" else "is not a BVH file (it does not begin with HIERARCHY)"
+    return None
 
 
 def parse_job(text: str, file: str | Path, data_root: str | Path | None = None) -> Job:
@@ -886,13 +1030,38 @@ class _Resolver:
         if suffixes and not p.name.lower().endswith(suffixes):
             raise self.err(f"{what}: expected a {' / '.join(suffixes)} file, got {value!r}", path)
         if not p.is_file():
-            raise self.err(f"{what}: file not found: {p}", path)
+            raise self.err(f"{what}: {self._not_a_file(p, value)}", path)
         try:
             with open(p, "rb") as fh:
-                fh.read(1)
+                head = fh.read(64)
         except OSError as exc:
             raise self.err(f"{what}: cannot read {p}: {exc.strerror or exc}", path) from None
+        if suffixes and set(suffixes) & set(MOTION_SUFFIXES + (".safetensors",)):
+            problem = _sniff(p, head)
+            if problem:
+                link = f" ({p} is a symlink to {p.resolve()})" if p.is_symlink() else ""
+                raise self.err(f"{what}: {p} {problem}{link}; its contents are not shown", path)
         return p
+
+    def _not_a_file(self, p: Path, value: str) -> str:
+        """Why `p` is not a usable file, in words: what it is, or that it is missing (with how to set
+        the data root when the path is under it)."""
+        try:
+            st = p.stat()
+        except OSError:
+            st = None
+        if st is not None:
+            return f"{p} is {_file_kind(st)}; expected a regular file"
+        if p.is_symlink():
+            return f"{p} is a broken symlink (to {os.readlink(p)})"
+        return f"file not found: {p}" + self._root_hint(p, value)
+
+    def _root_hint(self, p: Path, value: str) -> str:
+        """For a missing path under the data root: which root was used and how to set it."""
+        if "${data_root}" not in value and not p.is_relative_to(self.data_root):
+            return ""
+        return (f" (the data root is {self.data_root}" + ("" if self.data_root.is_dir() else ", which does not exist")
+                + "; set it with --data-root or $FLOWREEL_DATA_ROOT)")
 
     def skeleton(self, value: str, path: tuple, what: str) -> SkeletonRef:
         if value == "default":
@@ -921,6 +1090,9 @@ class _Resolver:
                 raise self.err(f"{what}: character folder {p} has no T-pose (../tpose/{p.name}.bvh.gz or "
                                "tpose.bvh[.gz]) and no .bvh files", path)
             return SkeletonRef("character", p.name, str(p), tpose)
+        if not p.exists() and not p.name.lower().endswith((".bvh", ".bvh.gz")):
+            raise self.err(f"{what}: character folder not found: {p}" + self._root_hint(p, value)
+                           + "; expected a character folder or a T-pose .bvh/.bvh.gz file", path)
         f = self.file_path(value, path, what, suffixes=(".bvh", ".bvh.gz"))
         return SkeletonRef("bvh", f.name, str(f))
 
@@ -1111,6 +1283,22 @@ class _Resolver:
             if key in raw:
                 raise self.err(f"'{key}' is given both as a value and in sweep; keep one",
                                base + ("sweep", key), key=True)
+        # Count the members before building any: a product of sweeps, samples and source members.
+        src = getattr(task, "source", None)
+        factors = [(f"sweep {k}", len(v)) for k, v in sweep.items()]
+        factors.append(("samples", getattr(task, "samples", 1)))
+        if task.kind != "import" and src in groups:
+            factors.append((f"members of source '{src}'", len(groups[src])))
+        n = 1
+        for _, f in factors:
+            n *= f
+            if n > MAX_EXPANDED_TASKS:
+                break
+        if len(done) + n > MAX_EXPANDED_TASKS:
+            prod = " x ".join(f"{f} ({what})" for what, f in factors if f != 1) or "1"
+            total = "" if not done else f" after the {len(done)} tasks before it"
+            raise self.err(f"task '{task.id}' expands into {prod} tasks{total}: more than the limit of "
+                           f"{MAX_EXPANDED_TASKS} tasks in a job; sweep fewer values or split the job", base)
         combos: list[tuple[str, dict]] = [("", {})]
         for key, values in sweep.items():
             slugs = [_value_slug(v) for v in values]
@@ -1274,7 +1462,8 @@ class _Resolver:
             rows.append((label, cells))
         columns = list(c.columns) if c.columns is not None else [f"{k + 1}" for k in range(width or 0)]
         return PlannedComparison(id=c.id, title=c.title or c.id, description=c.description, columns=columns,
-                                 rows=rows, plots=list(dict.fromkeys(c.plots)), metrics=c.metrics)
+                                 rows=rows, plots=list(dict.fromkeys(c.plots)), metrics=c.metrics,
+                                 camera=c.camera)
 
     def _study(self, base: tuple, s: Study, tasks, groups) -> PlannedStudy:
         criteria: list[PlannedCriterion] = []
@@ -1328,7 +1517,8 @@ class _Resolver:
         return PlannedStudy(id=s.id, title=s.title or s.id, instructions=s.instructions, criteria=criteria,
                             items=items, sets=s.sets, items_per_set=s.items_per_set, seed=s.seed,
                             attention_repeat=s.attention.repeat, attention_obvious=s.attention.obvious,
-                            attention_criteria=list(att))
+                            attention_criteria=list(att),
+                            render={k: v for k, v in s.render.model_dump().items() if v is not None})
 
 
 def _display_method(t: Any) -> str:
@@ -1360,7 +1550,8 @@ def _with_sweep_placeholders(data: dict) -> tuple[dict, set[tuple[int, str]]]:
     out_tasks, marks = [], set()
     for i, t in enumerate(tasks):
         sweep = t.get("sweep") if isinstance(t, dict) else None
-        model = _TASK_MODELS.get(t.get("kind")) if isinstance(t, dict) else None
+        kind = t.get("kind") if isinstance(t, dict) else None
+        model = _TASK_MODELS.get(kind) if isinstance(kind, str) else None
         if isinstance(sweep, dict) and model is not None:
             t = dict(t)
             for k, values in sweep.items():

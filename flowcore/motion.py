@@ -22,6 +22,7 @@ command reads. Keys (FORMAT_VERSION 1):
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -255,7 +256,14 @@ class Motion:
                     raise ValueError(f"key 'local_rot_quat' must be [T, {J}, 4], got {q.shape}")
                 if not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=-1) < 1e-6):
                     raise ValueError("key 'local_rot_quat' holds non-finite or zero quaternions")
-                motion = cls(skel, _to_matrix(q), get("root_pos"), float(get("fps")), meta, get("contacts"))
+                fps = float(get("fps"))
+                if not 1.0 <= fps <= 1000.0:  # flowcore.bvh.FPS_RANGE
+                    raise ValueError(f"key 'fps' is {fps:g}; expected 1 to 1000 frames per second")
+                for key in ("root_pos", "offsets"):  # flowcore.bvh.MAX_ABS_VALUE: beyond, products overflow
+                    a = np.asarray(get(key), dtype=np.float64)
+                    if a.size and not (np.isfinite(a).all() and np.abs(a).max() <= 1e7):
+                        raise ValueError(f"key {key!r} holds non-finite values or values beyond 1e7 cm")
+                motion = cls(skel, _to_matrix(q), get("root_pos"), fps, meta, get("contacts"))
             except ValueError as exc:
                 raise InputError(f"inconsistent motion file: {exc}", path) from None
         return motion
@@ -300,6 +308,14 @@ def motion_from_bvh(bvh: Any, topology: str | None = None, topology_map: str | P
     return m.with_contacts()
 
 
+def require_frames(motion: Motion, path: str | Path) -> Motion:
+    """`motion` unless it has no frames (e.g. a BVH with `Frames: 0`, which only a T-pose may be):
+    then an InputError naming the file, so nothing downstream meets a [0, J, 3] array."""
+    if motion.n_frames < 1:
+        raise InputError("the motion has no frames (Frames: 0); expected at least 1 frame of motion", path)
+    return motion
+
+
 def load_motion(path: str | Path, topology: str | None = None, topology_map: str | Path | None = None,
                 up: str = "auto", scale: float = 1.0) -> Motion:
     """Read a motion from `.npz` (flowreel motion file) or `.bvh` / `.bvh.gz`.
@@ -315,6 +331,9 @@ def load_motion(path: str | Path, topology: str | None = None, topology_map: str
 
     suffix = _suffix(path)
     check_up(up, path)
+    if os.path.exists(path) and not os.path.isfile(path):  # a FIFO would block, a device never end
+        what = "a folder" if os.path.isdir(path) else "not a regular file (a FIFO or device?)"
+        raise InputError(f"is {what}; expected a .npz, .bvh or .bvh.gz motion file", path)
     if suffix == ".npz" and (up == "z" or scale != 1.0):
         raise InputError("flowreel .npz motion files are always Y-up in centimetres: --up z / --scale apply "
                          "to BVH files only", path)

@@ -41,7 +41,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 import flowcore
-from flowcore.errors import FlowreelError, InputError
+from flowcore.errors import FlowreelError, InputError, OutputError
 from flowcore.jobs import Job, PlannedTask, SkeletonRef, safe_output_path
 
 KEY_VERSION = 1
@@ -306,12 +306,16 @@ def _npz_arrays(path: str | Path) -> dict[str, Any]:
     return out
 
 
+PAGE_CHECKER_CM = 50.0  # floor tile size of page renders (cm)
+
+
 def render_task(req: dict) -> dict:
     """Render one task's motion with the renderer: video (H.264 MP4), poster (middle frame PNG)
     and filmstrip (poses over time in one PNG). Runs in worker processes.
 
     req: {"motion": npz path, "video": path, "poster": path or None, "filmstrip": path or None,
-          "filmstrip_frames": int, "render": RenderSpec dict, "label": str, "caption": str or None}.
+          "filmstrip_frames": int, "render": RenderSpec dict, "label": str, "caption": str or None,
+          optional "camera_distance" / "camera_target_y" (cm: a comparison row's shared camera)}.
     Returns {"files": [paths written], "seconds": float, "frames": int, "fps": float, "notes": [...]}.
     """
     import renderer
@@ -319,8 +323,12 @@ def render_task(req: dict) -> dict:
     t0 = time.perf_counter()
     a = _npz_arrays(req["motion"])
     spec = dict(req["render"])
+    # The floor is always y = 0 with world-sized tiles (never moved to the lowest joint, never
+    # scaled with the figure), so a sunk, floating or small character shows as such.
     settings = renderer.RenderSettings(width=spec["width"], height=spec["height"], fps=spec.get("fps"),
-                                       camera=spec["camera"], shadows=spec["shadows"], floor=spec["floor"])
+                                       camera=spec["camera"], shadows=spec["shadows"], floor=spec["floor"],
+                                       floor_y=0.0, checker_size=PAGE_CHECKER_CM,
+                                       distance=req.get("camera_distance"), target_y=req.get("camera_target_y"))
     contacts = a.get("contacts") if a.get("contact_joints") is not None else None
     char = renderer.Character(positions=a["positions"], parents=a["parents"], fps=float(a["fps"]),
                               joint_names=[str(n) for n in a.get("joint_names", [])] or None,
@@ -396,6 +404,34 @@ def _flock(path: Path, shared: bool, what: str) -> Iterator[None]:
         yield
     finally:
         os.close(fd)  # releases the lock
+
+
+def _output_error(exc: OSError, where: Path, doing: str) -> OutputError:
+    """An OSError met while writing outputs as one line naming the file (or folder) and the cause."""
+    path = exc.filename or where
+    reason = exc.strerror or str(exc)
+    hint = {errno.ENOSPC: "; free some space and run again (finished tasks are kept)",
+            errno.EROFS: "; choose a writable output root with --out-root",
+            errno.EACCES: "; choose a writable output root with --out-root",
+            errno.EPERM: "; choose a writable output root with --out-root",
+            errno.EDQUOT: "; free some space and run again (finished tasks are kept)"}.get(exc.errno, "")
+    return OutputError(f"cannot write ({doing}): {reason}{hint}", path)
+
+
+def _check_writable(root: Path) -> None:
+    """Make the output folder (and parents) and check that a file can be created in it, so that a
+    read-only or foreign folder is one clear error before any work (not a traceback at the lock)."""
+    import tempfile
+
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".flowreel-probe.", dir=root)
+        os.close(fd)
+        os.unlink(probe)
+    except FileExistsError:
+        raise OutputError("the output folder is a file (or a path through one); expected a folder", root) from None
+    except OSError as exc:
+        raise _output_error(exc, root, "the output folder") from None
 
 
 @contextlib.contextmanager
@@ -499,6 +535,7 @@ class Runner:
         self.codes = code_versions()
         self._ckpt: dict[str, str] = {}
         self._motions: dict[str, Any] = {}
+        self._floors: dict[str, dict | None] = {}  # floor checks (flowcore.grounding), per task
         self.records: dict[str, TaskRecord] = {t: TaskRecord(t) for t in job.tasks}
         for ids, what in ((force or [], "--force"), (only or [], "--only")):
             unknown = [i for i in ids if i not in job.tasks and i not in job.groups]
@@ -565,7 +602,8 @@ class Runner:
 
     def render_key(self, t: PlannedTask, mkey: str) -> str:
         return sha256_bytes(_canonical({"v": KEY_VERSION, "motion": mkey, "render": t.render, "label": t.label,
-                                        "caption": t.params.get("prompt"), "code": self.codes["render_code"]}))
+                                        "caption": t.params.get("prompt"), "code": self.codes["render_code"],
+                                        "floor": [0.0, PAGE_CHECKER_CM]}))
 
     # ---- cache
     def _read_task_json(self, tid: str) -> dict | None:
@@ -601,6 +639,17 @@ class Runner:
         return names
 
     def _write_task_json(self, t: PlannedTask, rec: TaskRecord) -> None:
+        if rec.status in ("done", "cached"):  # an error.txt of an earlier failed run is stale now
+            with contextlib.suppress(FileNotFoundError):
+                self.layout.error_txt(t.id).unlink()
+        try:
+            self._write_task_json_file(t, rec)
+        except OSError as exc:  # disk full while recording: the task failed, the run goes on
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+                raise
+            self._fail(t, rec, exc, phase="write")
+
+    def _write_task_json_file(self, t: PlannedTask, rec: TaskRecord) -> None:
         write_json_atomic(self.layout.task_json(t.id), {
             "format": "flowreel-task", "version": 1, "id": t.id, "kind": t.kind, "group": t.group,
             "label": t.label, "method": t.method, "spec": t.spec(), "status": rec.status,
@@ -621,7 +670,7 @@ class Runner:
         return self._motions[tid]
 
     def _make_motion(self, t: PlannedTask, bar) -> Any:
-        from flowcore.motion import Motion, load_motion
+        from flowcore.motion import Motion, load_motion, require_frames
 
         if t.kind == "import":
             topo = t.params.get("topology")
@@ -634,10 +683,10 @@ class Runner:
                 kwargs["topology"] = topo
             if not str(t.source.file).endswith(".npz"):  # BVH up axis (a .npz is Y-up by format)
                 kwargs["up"] = t.params.get("up", "auto")
-            return self._crop(t, load_motion(t.source.file, **kwargs))
+            return self._crop(t, require_frames(load_motion(t.source.file, **kwargs), t.source.file))
         source = self._load_motion(t.source.task) if (t.source and t.source.task) else None
         if t.source and t.source.file:
-            source = load_motion(t.source.file, topology="flowreel22")
+            source = require_frames(load_motion(t.source.file, topology="flowreel22"), t.source.file)
         if source is not None:
             source = self._crop(t, source)
         if not t.uses_model:
@@ -729,7 +778,7 @@ class Runner:
         from tqdm import tqdm
 
         lay = self.layout
-        lay.root.mkdir(parents=True, exist_ok=True)
+        _check_writable(lay.root)
         started = datetime.now(timezone.utc)
         t_start = time.perf_counter()
         with run_lock(lay, self.shard):
@@ -786,10 +835,13 @@ class Runner:
                 bar.close()
             self._load_unselected()
             index = None
-            if self.shard is None and self.pages:
-                index = self.build_pages()
-                self.build_studies()
-            manifest = self._manifest(started, time.perf_counter() - t_start)
+            try:
+                if self.shard is None and self.pages:
+                    index = self.build_pages()
+                    self.build_studies()
+                manifest = self._manifest(started, time.perf_counter() - t_start)
+            except OSError as exc:  # disk full, folder made read-only meanwhile: one line, naming the file
+                raise _output_error(exc, lay.root, "writing pages, studies and run.json") from None
         return RunResult(out_dir=lay.root, index=index, records=self.records, manifest=manifest)
 
     def _model_step(self, t: PlannedTask, rec: TaskRecord, bar) -> None:
@@ -850,6 +902,13 @@ class Runner:
         lay = self.layout
         if self.shard is None:
             remove_stale_temps(lay.root)
+            # Work folders of a study build killed mid-way (flowcore.study builds in
+            # study/<id>/.participant.<random>/ and renames it into place when done).
+            import shutil
+
+            for work in lay.root.joinpath("study").glob("*/.participant.*"):
+                if work.is_dir() and not work.is_symlink():
+                    shutil.rmtree(work, ignore_errors=True)
         else:
             for tid in self.selected:
                 remove_stale_temps(lay.task_dir(tid))
@@ -874,6 +933,8 @@ class Runner:
 
     def _fail(self, t: PlannedTask, rec: TaskRecord, exc: BaseException, phase: str = "model") -> None:
         rec.status = "failed"
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+            exc = _output_error(exc, self.layout.task_dir(t.id), f"writing the outputs of task {t.id}")
         msg = str(exc) if isinstance(exc, FlowreelError) else f"{type(exc).__name__}: {exc}"
         rec.error = f"{phase}: {msg}"
         try:
@@ -912,7 +973,7 @@ class Runner:
                 rec.status = "missing"
 
     # ---- pages
-    def _clip(self, tid: str | None, page_dir: Path):
+    def _clip(self, tid: str | None, page_dir: Path, shared: tuple[Path, Path | None] | None = None):
         from renderer import report
 
         if tid is None:
@@ -936,13 +997,71 @@ class Runner:
             links = {"MP4": rel(self.layout.video(tid)), **links}
         vfps = float(rec.video_fps or t.render.get("fps") or rec.fps or 30.0)
         vframes = rec.video_frames or int(round((rec.frames or 0) * vfps / (rec.fps or vfps)))
+        floor = self._floor(tid)
+        if floor is not None:
+            metrics = {**metrics, "floor offset (cm)": floor["offset_cm"]}
+        video = self.layout.video(tid) if has("video.mp4") else None
+        poster = self.layout.poster(tid) if has("poster.png") else None
+        if shared is not None:  # the comparison row's render with its shared camera
+            video, poster = shared
         return report.Clip(
             label=t.label, kind=t.kind, fps=vfps, frames=int(vframes),
-            video=rel(self.layout.video(tid)) if has("video.mp4") else None,
-            poster=rel(self.layout.poster(tid)) if has("poster.png") else None,
+            video=rel(video) if video else None, poster=rel(poster) if poster else None,
             filmstrip=rel(self.layout.filmstrip(tid)) if has("filmstrip.png") else None,
             prompt=t.params.get("prompt") or None, source_prompt=t.params.get("source_prompt"),
-            params=params, metrics=metrics, links=links)
+            params=params, metrics=metrics, links=links,
+            warnings=[floor["warning"]] if floor and floor["warning"] else [])
+
+    def _floor(self, tid: str) -> dict | None:
+        """The floor check of a finished task's motion (flowcore.grounding), computed once per run."""
+        if tid not in self._floors:
+            self._floors[tid] = None
+            if self.records[tid].status in ("done", "cached") and "motion.npz" in self.records[tid].files:
+                from flowcore.grounding import floor_check
+
+                with contextlib.suppress(OSError, ValueError, KeyError):
+                    a = _npz_arrays(self.layout.motion_npz(tid))
+                    self._floors[tid] = floor_check(a["positions"], a.get("contacts"), a.get("contact_joints"))
+        return self._floors[tid]
+
+    def _shared_row(self, c, r: int, cells: Sequence[str | None], used: set[Path]) -> dict[int, tuple[Path, Path | None]]:
+        """Videos (and posters) of a comparison row rendered with one camera distance and height for
+        every cell (`camera: shared`), so size differences between the characters show. Cached by
+        content under compare/<comparison id>/; cells keep their own video when fewer than two cells
+        have one or their frame sizes differ."""
+        import renderer
+        from renderer.camera import shared_framing
+
+        ok = [(k, tid) for k, tid in enumerate(cells) if tid and self.records[tid].status in ("done", "cached")
+              and "video.mp4" in self.records[tid].files]
+        sizes = {(self.job.tasks[tid].render["width"], self.job.tasks[tid].render["height"]) for _, tid in ok}
+        if len(ok) < 2 or len(sizes) != 1:
+            return {}
+        arrays = {tid: _npz_arrays(self.layout.motion_npz(tid)) for _, tid in ok}
+        spec = self.job.tasks[ok[0][1]].render
+        w, h = sizes.pop()
+        settings = renderer.RenderSettings(width=w, height=h, camera=spec["camera"])
+        dist, ty = shared_framing([a["positions"] for a in arrays.values()], float(arrays[ok[0][1]]["fps"]),
+                                  settings, 0.0, w, h)
+        dist, ty = round(dist, 2), round(ty, 2)
+        out: dict[int, tuple[Path, Path | None]] = {}
+        for k, tid in ok:
+            t, rec = self.job.tasks[tid], self.records[tid]
+            key = sha256_bytes(_canonical([self.render_key(t, rec.motion_key or ""), dist, ty]))[:16]
+            video = self.layout._p("compare", c.id, f"r{r}-c{k}-{key}.mp4")
+            poster = video.with_suffix(".png") if t.render.get("poster", True) else None
+            if not (video.is_file() and (poster is None or poster.is_file())):
+                req = {**self._render_request(t), "video": str(video), "poster": str(poster) if poster else None,
+                       "filmstrip": None, "filmstrip_frames": 0, "camera_distance": dist, "camera_target_y": ty}
+                try:
+                    render_task(req)
+                except Exception as exc:  # noqa: BLE001 - the cell falls back to the task's own video
+                    print(f"flowreel run: comparison {c.id} row {r + 1}: shared-camera render of {tid} failed "
+                          f"({exc}); showing its own video", file=sys.stderr)
+                    continue
+            used.update(p for p in (video, poster) if p is not None)
+            out[k] = (video, poster)
+        return out
 
     def build_pages(self) -> Path:
         """Index page and one page per comparison (plots are cached by content)."""
@@ -952,11 +1071,13 @@ class Runner:
         report.copy_assets(lay.assets)
         links = []
         used_plots: set[str] = set()
+        used_rows: set[Path] = set()
         for c in self.job.comparisons:
             page_path = lay.compare_page(c.id)
             rows = []
             for r, (label, cells) in enumerate(c.rows):
-                clips = [self._clip(tid, page_path.parent) for tid in cells]
+                row = self._shared_row(c, r, cells, used_rows) if getattr(c, "camera", "shared") == "shared" else {}
+                clips = [self._clip(tid, page_path.parent, row.get(k)) for k, tid in enumerate(cells)]
                 plots = []
                 ok = [tid for tid in cells if tid and self.records[tid].status in ("done", "cached")]
                 if c.plots and ok:
@@ -977,7 +1098,8 @@ class Runner:
                     used_plots |= {Path(p.src).name for p in plots}
                 rows.append(report.Row(label=label, clips=clips, plots=plots))
             page = report.ComparisonPage(title=c.title, columns=c.columns, rows=rows, description=c.description,
-                                         job_title=self.job.title, index_href="../index.html")
+                                         job_title=self.job.title, index_href="../index.html",
+                                         shared_camera=getattr(c, "camera", "shared") == "shared")
             report.write_comparison_page(page_path, page, assets="../assets")
             n_missing = sum(1 for _, cells in c.rows for tid in cells
                             if tid and self.records[tid].status not in ("done", "cached"))
@@ -986,6 +1108,11 @@ class Runner:
         if lay.plots.is_dir():  # drop plots no page refers to any more
             for p in lay.plots.glob("*.png"):
                 if p.name not in used_plots:
+                    p.unlink()
+        for c in self.job.comparisons:  # ... and shared-camera row renders
+            d = lay._p("compare", c.id)
+            for p in (d.glob("r*-c*-*.*") if d.is_dir() else []):
+                if p not in used_rows:
                     p.unlink()
         studies = []
         for s in self.job.studies:
@@ -1005,10 +1132,12 @@ class Runner:
                            "metrics": rel(lay.metrics(tid))})
             status = rec.status + (f": {rec.error}" if rec.error else "")
             secs = None if rec.model_s is None and rec.render_s is None else (rec.model_s or 0) + (rec.render_s or 0)
+            floor = self._floor(tid)
             tasks.append(report.IndexTask(id=tid, kind=t.kind, label=t.label, method=t.method,
                                           prompt=t.params.get("prompt") or None, status=status,
                                           poster=rel(lay.poster(tid)) if "poster.png" in rec.files else None,
-                                          links=tl, seconds=secs))
+                                          links=tl, seconds=secs,
+                                          warnings=[floor["warning"]] if floor and floor["warning"] else []))
         counts: dict[str, int] = {}
         for rec in self.records.values():
             counts[rec.status] = counts.get(rec.status, 0) + 1
@@ -1028,18 +1157,21 @@ class Runner:
             Path(__file__).resolve().parents[1] / "templates", ["study_*.html", "assets/survey.js"], set())
         for s in self.job.studies:
             tids = sorted({t for it in s.items for t in (it.a, it.b, it.source) if t})
-            bad = [t for t in tids if "video.mp4" not in self.records[t].files]
+            bad = [t for t in tids if "motion.npz" not in self.records[t].files]
             if bad:
-                print(f"flowreel run: study {s.id} not built: no video for {', '.join(bad)}", file=sys.stderr)
+                print(f"flowreel run: study {s.id} not built: no motion for {', '.join(bad)}", file=sys.stderr)
                 continue
-            key = sha256_bytes(_canonical([s.to_dict(), [self.records[t].files["video.mp4"] for t in tids],
-                                           study_code]))
+            # Study clips are rendered from the motions with the study's own spec (never the task videos).
+            spec = S.study_render_spec(self.job.defaults.render.model_dump(), s.render)
+            key = sha256_bytes(_canonical([s.to_dict(), spec, [self.records[t].files["motion.npz"] for t in tids],
+                                           study_code, self.codes["render_code"]]))
             d = self.layout.study_dir(s.id)
             stamp = d / "private" / "build.json"
             with contextlib.suppress(OSError, ValueError):
                 if json.loads(stamp.read_text()).get("key") == key and (d / "participant" / "index.html").is_file():
                     continue
-            S.build_study(s, {t: self.layout.video(t) for t in tids}, d, progress=bool(self.progress))
+            S.build_study(s, {t: self.layout.motion_npz(t) for t in tids}, d, render=spec,
+                          progress=bool(self.progress))
             write_json_atomic(stamp, {"key": key})
 
     # ---- manifest
@@ -1058,7 +1190,7 @@ class Runner:
             "versions": versions, "checkpoints": self._ckpt,
             "tasks": {tid: {"status": r.status, "error": r.error, "seed": self.job.tasks[tid].params.get("seed"),
                             "motion_key": r.motion_key, "render_key": r.render_key, "files": r.files,
-                            "model_s": r.model_s, "render_s": r.render_s}
+                            "model_s": r.model_s, "render_s": r.render_s, "floor": self._floor(tid)}
                       for tid, r in self.records.items() if r.status != "pending"},
             "resolved_job": self.job.to_dict(),
         }

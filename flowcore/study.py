@@ -1,18 +1,28 @@
 """A/B user studies (paper Sec. Perceptual Evaluation): participant packages and their analysis.
 
-Packaging (`build_study`) turns a job's `study:` section plus the rendered videos of its tasks into
+Packaging (`build_study`) turns a job's `study:` section plus the motions of its tasks into
 
 - `participant/`: one survey page per set (`set-1.html`, ...), an index to pick the set, and the
-  side-by-side clips (`clips/<opaque>.mp4`, labelled only "A" and "B", left/right balanced and
-  randomised per item and set from the study seed). Nothing in this folder names a method or a
-  task: file names are random tokens, the clips are re-encoded without metadata, and the pages
-  carry only the prompts, the criteria and opaque trial ids. Each set also holds two attention
-  checks: one pair shown again later with the sides swapped (the answers must agree), and an
-  obvious pair (a clip against its own frozen first frame: the moving one must win).
+  side-by-side clips (`clips/<random>.mp4`). The clips are rendered from the motions with the
+  study's own render spec (`study.render`, inheriting the job's `defaults.render`), never reused
+  from the task videos: no label, task id, method, parameter or frame counter is drawn, both sides
+  of a pair use exactly the same settings (one colour, one fixed floor tile size) and run for the
+  same length (a shorter motion holds its last pose); the only text drawn in the frames is what
+  the study settings name (`caption: prompt` draws the item's target prompt on both sides) and
+  the A/B letters in a strip under the panels. Each set also holds two attention checks: one pair
+  shown again later with the sides swapped (the answers must agree), and an obvious pair (a clip
+  against its own frozen first frame: the moving one must win).
   The page records answers with the participant id and offers them as JSON and CSV downloads
   (Blob + download link, works offline from file://).
-- `private/key.json`: what every trial showed (item, methods and tasks on each side). Keep it away
-  from participants.
+- `private/key.json`: what every trial showed (item, methods and tasks on each side) and the
+  study's secret. Keep it away from participants.
+
+Blinding: trial order, sides and which trials are attention checks come from a 256-bit secret
+(`secrets.token_bytes`) that is written only to `private/key.json`; a rebuild reuses it (and the
+recorded tokens), so a package can be rebuilt identically. Every token a participant sees (the
+study token, trial ids, clip file names) is drawn from `secrets` on its own, independent of the
+secret, so nothing in the participant folder lets anyone recompute the sides (the job's `seed:`
+is recorded in the key but plays no part in the plan).
 
 Analysis (`analyze`) reads response files (JSON or CSV, as downloaded) and the key, drops
 participants who fail an attention check, and reports per criterion (and per item) the share of
@@ -24,18 +34,19 @@ such studies; the results page says so.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
-import math
 import os
 import random
 import re
+import secrets
 import shutil
 import tempfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
@@ -48,70 +59,67 @@ CSV_FIELDS = ("study", "set", "participant", "trial", "criterion", "choice", "ti
 GAP_PX = 8
 FONT_CANDIDATES = ("/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf",
                    "/usr/share/fonts/TTF/DejaVuSans-Bold.ttf")
+#: Render settings of study clips when neither `study.render` nor the job's defaults give them.
+STUDY_RENDER = {"width": 384, "height": 384, "fps": 30.0, "camera": "follow", "shadows": True, "floor": True,
+                "caption": "none", "badges": True}
+CHECKER_CM = 50.0  # one floor tile size for every clip (the default scales with the figure)
+TOKEN_ALPHABET = "0123456789abcdefghijklmnopqrstuvwxyz"
+
+
+def study_render_spec(job_render: Mapping[str, Any] | None, study_render: Mapping[str, Any] | None) -> dict:
+    """The study's clip render spec: STUDY_RENDER <- the job's defaults.render <- study.render."""
+    out = dict(STUDY_RENDER)
+    for src in (job_render or {}), (study_render or {}):
+        out.update({k: v for k, v in src.items() if k in STUDY_RENDER and v is not None})
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
-# Video: decode, compose side by side with labels, encode (imageio-ffmpeg's ffmpeg, libx264)
+# Video: render panels from motions, compose side by side, encode (imageio-ffmpeg's ffmpeg, libx264)
 # --------------------------------------------------------------------------------------------------
 
-class _FrameSource:
-    """Sequential frames of a video as [H, W, 3] uint8, sampled at output times; holds the last
-    frame once the video has ended (so shorter clips freeze at their end), or the first frame
-    throughout when `freeze` is set (the attention check's frozen clip)."""
+class Panel(Protocol):
+    """Frames of one side of a clip: n_frames, frame(k) -> [H, W, 3] uint8, close()."""
 
-    def __init__(self, path: str | Path, height: int | None = None, freeze: bool = False):
-        import imageio_ffmpeg
+    n_frames: int
 
-        self.path = Path(path)
-        if not self.path.is_file():
-            raise InputError("video not found", self.path)
-        try:
-            self._gen = imageio_ffmpeg.read_frames(str(self.path))
-            meta = next(self._gen)
-        except (RuntimeError, OSError, StopIteration) as exc:
-            raise InputError(f"cannot decode video: {exc}", self.path) from None
-        self.size = tuple(meta["size"])  # (W, H)
-        self.fps = float(meta.get("fps") or 30.0)
-        self.duration = float(meta.get("duration") or 0.0)
-        self.freeze = freeze
-        self._index = -1
-        self._frame: np.ndarray | None = None
-        self._done = False
-        self.height = height or self.size[1]
-        w = self.size[0] * self.height / self.size[1]
-        self.width = max(2, int(round(w / 2)) * 2)
+    def frame(self, k: int) -> np.ndarray: ...
 
-    def _advance(self) -> bool:
-        if self._done:
-            return False
-        try:
-            raw = next(self._gen)
-        except StopIteration:
-            self._done = True
-            return False
-        f = np.frombuffer(raw, np.uint8).reshape(self.size[1], self.size[0], 3)
-        if (self.width, self.height) != self.size:
-            from PIL import Image
+    def close(self) -> None: ...
 
-            f = np.asarray(Image.fromarray(f).resize((self.width, self.height), Image.BILINEAR))
-        self._frame = f
-        self._index += 1
-        return True
 
-    def at(self, t: float) -> np.ndarray:
-        """The frame shown at time t (s); times must not decrease between calls."""
-        want = 0 if self.freeze else int(math.floor(t * self.fps + 1e-6))
-        while self._index < want and self._advance():
-            pass
-        if self._frame is None:
-            raise InputError("video has no frames", self.path)
-        return self._frame
+PanelFactory = Callable[[str, Mapping[str, Any], "str | None"], Panel]
+
+
+class MotionPanel:
+    """A task's motion rendered with the study spec: one colour, no label, no frame counter,
+    floor at y = 0 with a fixed tile size, an optional caption (the study's own text)."""
+
+    def __init__(self, motion: str | Path, spec: Mapping[str, Any], caption: str | None = None):
+        import renderer
+        from flowcore.runner import _npz_arrays
+
+        path = Path(motion)
+        if not path.is_file():
+            raise InputError("motion not found (run the job's tasks first)", path)
+        a = _npz_arrays(path)
+        contacts = a.get("contacts") if a.get("contact_joints") is not None else None
+        char = renderer.Character(positions=a["positions"], parents=a["parents"], fps=float(a["fps"]),
+                                  joint_names=[str(n) for n in a.get("joint_names", [])] or None, label="",
+                                  color=(0.22, 0.47, 0.85), contacts=contacts,
+                                  contact_joints=a.get("contact_joints") if contacts is not None else None)
+        settings = renderer.RenderSettings(
+            width=int(spec["width"]), height=int(spec["height"]), fps=float(spec.get("fps") or 30.0),
+            camera=spec["camera"], shadows=bool(spec["shadows"]), floor=bool(spec["floor"]), floor_y=0.0,
+            checker_size=CHECKER_CM, show_labels=False, show_frame_counter=False, caption=caption or None)
+        self._fs = renderer.FrameStream(renderer.Scene([char], caption=caption or None), settings)
+        self.n_frames = self._fs.n_frames
+
+    def frame(self, k: int) -> np.ndarray:
+        return self._fs.frame(k)
 
     def close(self) -> None:
-        try:
-            self._gen.close()
-        except Exception:  # noqa: BLE001 - best effort cleanup of the ffmpeg reader
-            pass
+        self._fs.close()
 
 
 def _font(size: int):
@@ -123,30 +131,21 @@ def _font(size: int):
     return ImageFont.load_default(size=size)
 
 
-def _label_patch(text: str, height: int) -> np.ndarray:
-    """An RGBA patch with a large, high-contrast label (white text on a dark rounded box)."""
+def _badge_strip(letters: Sequence[str], widths: Sequence[int], height: int) -> np.ndarray:
+    """A white strip under the panels with one large dark letter centred under each panel."""
     from PIL import Image, ImageDraw
 
-    size = max(12, int(height * 0.09))
-    font = _font(size)
-    box = ImageDraw.Draw(Image.new("RGBA", (1, 1))).textbbox((0, 0), text, font=font)
-    pad = max(4, size // 4)
-    w, h = box[2] - box[0] + 2 * pad, box[3] - box[1] + 2 * pad
-    im = Image.new("RGBA", (w, h), (0, 0, 0, 0))
+    total = sum(widths) + GAP_PX * (len(widths) - 1)
+    im = Image.new("RGB", (total, height), (255, 255, 255))
     d = ImageDraw.Draw(im)
-    d.rounded_rectangle((0, 0, w - 1, h - 1), radius=pad, fill=(20, 24, 32, 200))
-    d.text((pad - box[0], pad - box[1]), text, font=font, fill=(255, 255, 255, 255))
+    font = _font(max(10, int(height * 0.72)))
+    x = 0
+    for letter, w in zip(letters, widths):
+        box = d.textbbox((0, 0), letter, font=font)
+        tw, th = box[2] - box[0], box[3] - box[1]
+        d.text((x + (w - tw) // 2 - box[0], (height - th) // 2 - box[1]), letter, font=font, fill=(20, 24, 32))
+        x += w + GAP_PX
     return np.asarray(im)
-
-
-def _blend(frame: np.ndarray, patch: np.ndarray, x: int, y: int) -> None:
-    h, w = patch.shape[:2]
-    h, w = min(h, frame.shape[0] - y), min(w, frame.shape[1] - x)
-    if h <= 0 or w <= 0:
-        return
-    a = patch[:h, :w, 3:4].astype(np.float32) / 255.0
-    region = frame[y:y + h, x:x + w].astype(np.float32)
-    frame[y:y + h, x:x + w] = (region * (1 - a) + patch[:h, :w, :3] * a).astype(np.uint8)
 
 
 def _writer(path: Path, size: tuple[int, int], fps: float, crf: int = 20):
@@ -156,31 +155,32 @@ def _writer(path: Path, size: tuple[int, int], fps: float, crf: int = 20):
         str(path), size, fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=2,
         ffmpeg_log_level="error",
         output_params=["-crf", str(crf), "-preset", "veryfast", "-movflags", "+faststart",
-                       "-map_metadata", "-1", "-fflags", "+bitexact"])
+                       "-map_metadata", "-1", "-map_chapters", "-1", "-fflags", "+bitexact",
+                       "-flags:v", "+bitexact", "-metadata", "encoder=", "-metadata:s:v", "encoder=",
+                       "-metadata:s:v", "handler_name="])
     w.send(None)
     return w
 
 
-def compose_clip(out: str | Path, panels: Sequence[tuple[str | Path, str | None, bool]],
-                 height: int | None = None, fps: float | None = None) -> Path:
+def compose_clip(out: str | Path, panels: Sequence[tuple[Panel, bool]], fps: float,
+                 badges: Sequence[str] | None = None) -> Path:
     """Write `panels` side by side into one H.264 MP4 (atomic, no metadata).
 
-    panels = [(video path, label or None, freeze)]; `height` scales every panel to that many
-    pixels (default: the tallest input); the output runs as long as the longest input, shorter
-    ones hold their last frame. A white gap of GAP_PX separates panels.
+    panels = [(panel, freeze)]: a frozen panel shows its first frame throughout. All panels must
+    have the same frame size. The clip runs as long as the longest moving panel; shorter ones hold
+    their last frame. A white gap of GAP_PX separates panels; `badges` (e.g. "A", "B") are drawn
+    in a strip under them, never over the motion.
     """
     out = Path(out)
-    probe = [_FrameSource(p) for p, _, _ in panels]
-    h = height or max(s.size[1] for s in probe)
-    h += h % 2
-    rate = fps or probe[0].fps
-    duration = max((s.duration for s, (_, _, fr) in zip(probe, panels) if not fr), default=0.0) or probe[0].duration
-    for s in probe:
-        s.close()
-    sources = [_FrameSource(p, height=h, freeze=fr) for p, _, fr in panels]
-    n_out = max(1, int(round(duration * rate)))
-    width = sum(s.width for s in sources) + GAP_PX * (len(sources) - 1)
-    patches = [(_label_patch(lbl, h) if lbl else None) for _, lbl, _ in panels]
+    first = [p.frame(0) for p, _ in panels]
+    h, w0 = first[0].shape[:2]
+    if any(f.shape != first[0].shape for f in first):
+        raise InputError("study clip panels must have one frame size")
+    n_out = max((p.n_frames for p, fr in panels if not fr), default=1)
+    widths = [f.shape[1] for f in first]
+    width = sum(widths) + GAP_PX * (len(panels) - 1)
+    strip = _badge_strip(badges, widths, max(20, int(round(0.11 * h)) // 2 * 2)) if badges else None
+    height = h + (strip.shape[0] if strip is not None else 0)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".tmp.mp4", dir=out.parent)
     mask = os.umask(0)
@@ -190,24 +190,21 @@ def compose_clip(out: str | Path, panels: Sequence[tuple[str | Path, str | None,
     tmp = Path(tmp_name)
     writer = None
     try:
-        writer = _writer(tmp, (width, h), rate)
-        canvas = np.full((h, width, 3), 255, np.uint8)
+        writer = _writer(tmp, (width, height), fps)
+        canvas = np.full((height, width, 3), 255, np.uint8)
+        if strip is not None:
+            canvas[h:] = strip
         for k in range(n_out):
-            t = (k + 0.5) / rate
             x = 0
-            for s, patch in zip(sources, patches):
-                canvas[:, x:x + s.width] = s.at(t)
-                if patch is not None:
-                    m = max(4, h // 40)
-                    _blend(canvas, patch, x + m, m)
-                x += s.width + GAP_PX
+            for (p, freeze), f0 in zip(panels, first):
+                img = f0 if (freeze or k == 0) else p.frame(min(k, p.n_frames - 1))
+                canvas[:h, x:x + img.shape[1]] = img
+                x += img.shape[1] + GAP_PX
             writer.send(np.ascontiguousarray(canvas))
         writer.close()
         writer = None
         os.replace(tmp, out)
     finally:
-        for s in sources:
-            s.close()
         if writer is not None:
             try:
                 writer.close()
@@ -231,12 +228,18 @@ class StudyPackage:
     trials_per_set: list[int]
 
 
-def _token(rng: random.Random, prefix: str, used: set[str]) -> str:
+def _token(prefix: str, used: set[str]) -> str:
+    """A participant-visible token: random (secrets), independent of the study secret."""
     while True:
-        t = prefix + "".join(rng.choice("0123456789abcdefghijklmnopqrstuvwxyz") for _ in range(10))
+        t = prefix + "".join(secrets.choice(TOKEN_ALPHABET) for _ in range(12))
         if t not in used:
             used.add(t)
             return t
+
+
+def plan_rng(secret: bytes) -> random.Random:
+    """The generator of trial order, sides and attention checks: seeded by the secret only."""
+    return random.Random(hashlib.sha256(b"flowreel-study-plan\0" + secret).digest())
 
 
 def _check_no_method_names(study: PlannedStudy) -> None:
@@ -255,6 +258,15 @@ def _check_no_method_names(study: PlannedStudy) -> None:
                                  "would see it. Reword it or rename the method.")
 
 
+def _balanced_sides(n: int, rng: random.Random) -> list[bool]:
+    """n booleans, half True; an odd one out is a coin flip (so one item is not always `a` left)."""
+    lefts = [j % 2 == 0 for j in range(n - n % 2)]
+    if n % 2:
+        lefts.append(rng.random() < 0.5)
+    rng.shuffle(lefts)
+    return lefts
+
+
 def _plan_sets(study: PlannedStudy, rng: random.Random) -> list[list[dict]]:
     """Per set, the ordered trials as dicts: kind item/repeat/obvious, item index, a_left, ..."""
     n = len(study.items)
@@ -265,9 +277,7 @@ def _plan_sets(study: PlannedStudy, rng: random.Random) -> list[list[dict]]:
     for s in range(study.sets):
         chosen = [base[(s * k + j) % n] for j in range(k)] if k < n else list(range(n))
         rng.shuffle(chosen)
-        # Balanced sides within the set: half the items show `a` on the left.
-        lefts = [j % 2 == 0 for j in range(len(chosen))]
-        rng.shuffle(lefts)
+        lefts = _balanced_sides(len(chosen), rng)
         trials = [{"kind": "item", "item": i, "a_left": left} for i, left in zip(chosen, lefts)]
         if study.attention_repeat and len(trials) >= 2:
             src = rng.randrange(0, max(1, len(trials) // 2))
@@ -288,50 +298,89 @@ def _plan_sets(study: PlannedStudy, rng: random.Random) -> list[list[dict]]:
     return sets
 
 
-def build_study(study: PlannedStudy, videos: Mapping[str, str | Path], out_dir: str | Path,
-                clip_height: int | None = None, progress: bool = False) -> StudyPackage:
+def _previous_key(out_dir: Path, study: PlannedStudy) -> dict | None:
+    with_key = out_dir / "private" / "key.json"
+    try:
+        key = json.loads(with_key.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(key, dict) or key.get("format") != KEY_FORMAT or key.get("study") != study.id:
+        return None
+    return key if isinstance(key.get("secret"), str) else None
+
+
+def build_study(study: PlannedStudy, motions: Mapping[str, str | Path], out_dir: str | Path,
+                render: Mapping[str, Any] | None = None, secret: bytes | None = None,
+                progress: bool = False, panels: PanelFactory | None = None) -> StudyPackage:
     """Build the participant folder and the private key for one study.
 
-    `videos` maps task ids to their rendered videos. The participant folder is written to a
-    temporary folder and swapped in whole, so a half-built package is never left in place.
+    `motions` maps task ids to their motion files (.npz as the runner writes them); the clips are
+    rendered from them with `render` (see `study_render_spec`; default STUDY_RENDER). `secret`
+    (bytes) fixes the plan; None reuses the one in an existing `private/key.json` of the same
+    study (with its tokens, so the rebuilt package is the same), else draws a new one with
+    `secrets.token_bytes(32)`. `panels(task, spec, caption)` replaces the motion renderer (tests).
+    The participant folder is written to a temporary folder and swapped in whole, so a half-built
+    package is never left in place.
     """
     from renderer import report  # pages only (no GL); allowed by docs/ARCHITECTURE.md
 
     _check_no_method_names(study)
     out_dir = Path(out_dir)
+    spec = study_render_spec(None, render)
+    make_panel = panels or (lambda task, sp, caption: MotionPanel(motions[task], sp, caption))
     needed = {t for it in study.items for t in (it.a, it.b, it.source) if t}
-    missing = sorted(t for t in needed if t not in videos or not Path(videos[t]).is_file())
-    if missing:
-        raise InputError(f"study '{study.id}': no rendered video for task(s) {', '.join(missing)} "
-                         "(render them first, with render.video: true)")
-    rng = random.Random(f"flowreel-study:{study.seed}")
-    used: set[str] = set()
-    token = _token(rng, "s", used)
+    if panels is None:
+        missing = sorted(t for t in needed if t not in motions or not Path(motions[t]).is_file())
+        if missing:
+            raise InputError(f"study '{study.id}': no motion for task(s) {', '.join(missing)} (run them first)")
+    prev = _previous_key(out_dir, study) if secret is None else None
+    if secret is None:
+        secret = bytes.fromhex(prev["secret"]) if prev else secrets.token_bytes(32)
+    rng = plan_rng(secret)
     sets = _plan_sets(study, rng)
+    caption_mode = spec.get("caption", "none")
+
+    # Tokens: reused from the previous key when it planned the same trials, else fresh.
+    old_tokens = (prev or {}).get("tokens") or {}
+    shape = [len(t) for t in sets]
+    reuse = bool(old_tokens) and old_tokens.get("shape") == shape
+    used: set[str] = set()
+    token = old_tokens["study"] if reuse else _token("s", used)
+    used.add(token)
+    old_clips = list(old_tokens.get("clips", [])) if reuse else []  # clip names in the order drawn
+    used |= set(old_clips)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=".participant.", dir=out_dir))
     try:
         clips_dir = work / "clips"
         clips_dir.mkdir()
-        jobs: dict[tuple, str] = {}  # clip spec -> file name
+        # Every trial gets clip files of its own (identical specs are rendered once and copied), so
+        # the number of files never depends on the sides or on which items share a set.
+        jobs: dict[tuple, list[str]] = {}  # clip spec -> file names
+        names: list[str] = []
 
-        def clip_for(spec: tuple) -> str:
-            if spec not in jobs:
-                jobs[spec] = _token(rng, "c", used) + ".mp4"
-            return "clips/" + jobs[spec]
+        def clip_for(cspec: tuple) -> str:
+            name = old_clips[len(names)] if len(names) < len(old_clips) else _token("c", used) + ".mp4"
+            names.append(name)
+            jobs.setdefault(cspec, []).append(name)
+            return "clips/" + name
 
         key_sets = []
         page_sets = []
         for s, trials in enumerate(sets):
             key_trials, page_trials = [], []
-            ids = [_token(rng, "t", used) for _ in trials]
+            if reuse:
+                ids = list(old_tokens["trials"][s])
+                used.update(ids)
+            else:
+                ids = [_token("t", used) for _ in trials]
             for j, t in enumerate(trials):
                 it: PlannedItem = study.items[t["item"]]
-                src_clip = clip_for(("source", it.source)) if it.source else None
+                src_clip = clip_for(("source", it.source, it.source_prompt or "")) if it.source else None
                 if t["kind"] == "obvious":
                     real_left = t["real_left"]
-                    clip = clip_for(("obvious", it.a, real_left))
+                    clip = clip_for(("obvious", t["item"], real_left))
                     left = {"method": "attention:real" if real_left else "attention:frozen", "task": it.a}
                     right = {"method": "attention:frozen" if real_left else "attention:real", "task": it.a}
                     extra = {"expected": "A" if real_left else "B"}
@@ -349,26 +398,39 @@ def build_study(study: PlannedStudy, videos: Mapping[str, str | Path], out_dir: 
             key_sets.append({"set": s + 1, "trials": key_trials})
             page_sets.append(page_trials)
 
-        # Encode the clips (each spec once).
-        specs = list(jobs.items())
+        # Render and encode the clips (each spec once), in a fixed order (not the token order).
+        specs = sorted(jobs.items(), key=lambda kv: json.dumps(list(kv[0])))
         it_specs: Iterable = specs
         if progress:
             from tqdm import tqdm
 
             it_specs = tqdm(specs, desc=f"study {study.id}: clips", unit="clip")
-        for spec, name in it_specs:
-            out = clips_dir / name
-            if spec[0] == "source":
-                compose_clip(out, [(videos[spec[1]], None, False)], height=clip_height)
-            elif spec[0] == "obvious":
-                _, task, real_left = spec
-                panels = [(videos[task], "A", not real_left), (videos[task], "B", real_left)]
-                compose_clip(out, panels, height=clip_height)
+        fps = float(spec.get("fps") or 30.0)
+        badges = ["A", "B"] if spec.get("badges", True) else None
+        for cspec, copies in it_specs:
+            out = clips_dir / copies[0]
+            if cspec[0] == "source":
+                _, task, sprompt = cspec
+                cap = sprompt if caption_mode == "prompt" and sprompt else None
+                sides = [(make_panel(task, spec, cap), False)]
+                letters = None
             else:
-                _, i, a_left = spec
-                it = study.items[i]
-                first, second = (it.a, it.b) if a_left else (it.b, it.a)
-                compose_clip(out, [(videos[first], "A", False), (videos[second], "B", False)], height=clip_height)
+                it = study.items[cspec[1]]
+                cap = it.prompt if caption_mode == "prompt" and it.prompt else None
+                if cspec[0] == "obvious":
+                    real_left = cspec[2]
+                    sides = [(make_panel(it.a, spec, cap), not real_left), (make_panel(it.a, spec, cap), real_left)]
+                else:
+                    first, second = (it.a, it.b) if cspec[2] else (it.b, it.a)
+                    sides = [(make_panel(first, spec, cap), False), (make_panel(second, spec, cap), False)]
+                letters = badges
+            try:
+                compose_clip(out, sides, fps, letters)
+            finally:
+                for p, _ in sides:
+                    p.close()
+            for other in copies[1:]:
+                shutil.copyfile(out, clips_dir / other)
 
         # Pages.
         report.copy_assets(work / "assets", ("report.css", "survey.js"))
@@ -399,20 +461,24 @@ def build_study(study: PlannedStudy, videos: Mapping[str, str | Path], out_dir: 
     private = out_dir / "private"
     private.mkdir(exist_ok=True)
     key = {
-        "format": KEY_FORMAT, "version": 1, "study": study.id, "token": token, "title": study.title,
-        "seed": study.seed, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "criteria": criteria,
+        "format": KEY_FORMAT, "version": 2, "study": study.id, "token": token, "title": study.title,
+        "secret": secret.hex(), "seed": study.seed,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "render": spec, "criteria": criteria,
         "attention": {"repeat": study.attention_repeat, "obvious": study.attention_obvious,
                       "criteria": study.attention_criteria},
         "items": [{"item": f"i{k + 1:02d}", "a": it.a, "b": it.b, "method_a": it.method_a,
                    "method_b": it.method_b, "source": it.source, "prompt": it.prompt,
                    "source_prompt": it.source_prompt} for k, it in enumerate(study.items)],
         "sets": key_sets,
+        "tokens": {"shape": shape, "study": token, "trials": [[t["trial"] for t in s["trials"]] for s in key_sets],
+                   "clips": names, "specs": [{"spec": list(k), "clips": v} for k, v in jobs.items()]},
     }
     key_path = private / "key.json"
     report.write_text_atomic(key_path, json.dumps(key, indent=1))
     report.write_text_atomic(private / "README.txt",
-                             "This folder holds the key of the study (which method is on which side).\n"
+                             "This folder holds the key of the study (which method is on which side) and\n"
+                             "the secret the trial order, sides and attention checks were drawn from.\n"
                              "Do not give it to participants. Analyse responses with:\n"
                              f"  flowreel study analyze responses/*.json --key {key_path} --out results/\n")
     return StudyPackage(participant_dir=out_dir / "participant", private_dir=private, key_path=key_path,

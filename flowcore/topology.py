@@ -696,6 +696,10 @@ def full_rig(bvh: "BVH", name: str = "") -> tuple[Skeleton, np.ndarray, np.ndarr
     parents = [-1] + [src.index(rig.parents[s]) for s in src[1:]]
     pr = keep_joints(rig, [rig.names[s] for s in src], parents, src, getattr(bvh, "path", None))
     warnings = []
+    if len(dropped) > 1 or (dropped and len(src) == 1):  # Bandai's one joint_Root is expected
+        warnings.append(f"{len(dropped)} motionless joints with one child each ({rig.names[dropped[0]]} ... "
+                        f"{rig.names[dropped[-1]]}) were dropped from the root of the chain; {len(src)} of {J} "
+                        "joint(s) remain")
     for s in src[1:]:
         spread = float(np.ptp(rig.translations[:, s], axis=0).max()) if rig.translations.shape[0] else 0.0
         if spread > 1e-3:

@@ -156,7 +156,7 @@ def camera_path(points: np.ndarray, fps: float, settings: RenderSettings, floor_
     hi = points.max(axis=1)
     centre = 0.5 * (lo + hi)                          # [N, 3]
     y_lo = min(float(lo[:, 1].min()), floor_y)
-    y_mid = 0.5 * (y_lo + float(hi[:, 1].max()))
+    y_mid = 0.5 * (y_lo + float(hi[:, 1].max())) if settings.target_y is None else float(settings.target_y)
     proj = settings.projection
     times = np.arange(N) / fps
 
@@ -215,3 +215,22 @@ def camera_path(points: np.ndarray, fps: float, settings: RenderSettings, floor_
         cams.append(Camera(eye=eye, target=targets[k].copy(), projection=proj, fov_deg=settings.fov_deg,
                            ortho_height=oh, near=max(1.0, dist * 0.02), far=dist * 60.0 + 1e4))
     return cams
+
+
+def shared_framing(clips: list[np.ndarray], fps: float, settings: RenderSettings, floor_y: float,
+                   width: int, height: int) -> tuple[float, float]:
+    """One camera distance and look-at height for several clips (positions [T, J, 3] each) shown
+    side by side, so they share one scale: the height is the middle between the floor (or the
+    lowest joint) and the highest joint of all clips, the distance the largest any clip needs at
+    that height. Pass them as `settings.distance` / `settings.target_y` to each clip's render."""
+    pts = [np.asarray(c, dtype=np.float64) for c in clips]
+    y_lo = min([float(floor_y)] + [float(p[..., 1].min()) for p in pts])
+    y_hi = max(float(p[..., 1].max()) for p in pts)
+    target_y = 0.5 * (y_lo + y_hi)
+    s = settings.replace(target_y=target_y, distance=settings.distance)
+    dist = 0.0
+    for p in pts:
+        stride = max(1, p.shape[0] // 300)
+        cams = camera_path(p[::stride], fps / stride, s, y_lo, width, height)
+        dist = max(dist, max(float(np.linalg.norm(np.asarray(c.eye) - np.asarray(c.target))) for c in cams))
+    return dist, target_y

@@ -59,6 +59,7 @@ class Clip:
     metrics: Mapping[str, Any] = field(default_factory=dict)
     links: Mapping[str, str] = field(default_factory=dict)  # e.g. {"BVH": "../tasks/x/motion.bvh"}
     note: str | None = None  # e.g. "failed: ..." shown in place of the video
+    warnings: list[str] = field(default_factory=list)  # shown prominently on the cell (e.g. feet off the floor)
 
 
 @dataclass
@@ -83,6 +84,7 @@ class ComparisonPage:
     description: str | None = None
     job_title: str = ""
     index_href: str = "index.html"
+    shared_camera: bool = False  # the rows' videos share one camera distance and height (says so on the page)
 
 
 @dataclass
@@ -96,6 +98,7 @@ class IndexTask:
     poster: str | None = None
     links: Mapping[str, str] = field(default_factory=dict)
     seconds: float | None = None  # run time
+    warnings: list[str] = field(default_factory=list)
 
 
 @dataclass

@@ -43,6 +43,7 @@ class RenderSettings:
     azimuth_deg: float = 30.0              # around +Y, 0 = camera on +Z looking at the character's front
     elevation_deg: float = 15.0            # above the horizon
     distance: float | None = None          # cm from the target; None = auto-framing
+    target_y: float | None = None          # look-at height in cm; None = middle of the clip's extent
     margin: float = 1.12                   # auto-framing slack (>1 leaves room around the figure)
     follow_smoothing_s: float = 0.6        # Gaussian sigma of the follow target (seconds)
     orbit_period_s: float = 10.0           # one full turn of the orbit camera
@@ -57,7 +58,8 @@ class RenderSettings:
     floor: bool = True
     floor_colors: tuple[RGB, RGB] = ((0.87, 0.88, 0.90), (0.77, 0.79, 0.82))
     checker_size: float | None = None      # cm per tile; None = ~0.3 x figure height
-    floor_y: float | None = None           # None = 0 cm, lowered to the lowest joint if the motion goes below
+    floor_y: float | None = None           # None = 0 cm, lowered to the lowest joint if the motion goes below;
+                                           # 0.0 = always y=0 (pages: a sunk or floating motion shows as such)
     fog: bool = False
     fog_density: float = 1.0               # relative; 1 = background reached at ~4x the camera distance
     trail: bool = True                     # root trajectory on the floor
@@ -132,6 +134,8 @@ class RenderSettings:
             raise RenderInputError("msaa_samples must be 2, 4, 8 or 16")
         if self.distance is not None and not (self.distance > 0 and math.isfinite(self.distance)):
             raise RenderInputError(f"distance={self.distance}: expected a positive number of cm")
+        if self.target_y is not None and not math.isfinite(self.target_y):
+            raise RenderInputError(f"target_y={self.target_y}: expected a finite height in cm")
         for name in ("background", "contact_color"):
             _check_rgb(name, getattr(self, name))
         for c in self.floor_colors:

@@ -66,7 +66,7 @@ stage() {
     retarget)
         # the user protocol: BVH pairs scored as delivered (old cache protocol: add --protocol cache --data "$DATA")
         flowreel eval retarget --checkpoint "$CHECKPOINT" --data-root ../shared/data --out "$OUT" \
-            --threads "$THREADS" --pairs 200 --val-pairs 30 --taus 0.5,0.7,0.8,0.9 ;;
+            --threads "$THREADS" --pairs 200 --val-pairs 20 --taus 0.5,0.7,0.9 ;;
     edit)
         need runs/evaluator/evaluator.safetensors "retrieval evaluator" evaluator
         flowreel eval edit --checkpoint "$CHECKPOINT" --evaluator runs/evaluator --data "$DATA" \

@@ -7,6 +7,7 @@ from __future__ import annotations
 import gzip
 import math
 import os
+import re
 import time
 from pathlib import Path
 
@@ -389,7 +390,7 @@ TOKENS = ["{", "}", "JOINT", "ROOT", "End", "Site", "OFFSET", "CHANNELS", "MOTIO
 def mutated(draw) -> str:
     text = draw(st.sampled_from(SEEDS))
     for _ in range(draw(st.integers(1, 3))):
-        kind = draw(st.sampled_from(["truncate", "byte", "token", "frames", "dupline", "delline"]))
+        kind = draw(st.sampled_from(["truncate", "byte", "token", "frames", "frametime", "dupline", "delline"]))
         if kind == "truncate":
             text = text[: draw(st.integers(0, len(text)))]
         elif kind == "byte" and text:
@@ -403,6 +404,9 @@ def mutated(draw) -> str:
         elif kind == "frames":
             n = draw(st.sampled_from([0, 1, 3, 4, 10**7, 10**7 + 1, 10**12, 2**64]))
             text = text.replace("Frames: 2", f"Frames: {n}").replace("Frames: 3", f"Frames: {n}")
+        elif kind == "frametime":  # issue 14: absurd frame rates are refused (1..1000 fps)
+            ft = draw(st.sampled_from(["3600", "1e300", "1e-300", "0.00028", "0.001", "1", "0", "-0.04"]))
+            text = re.sub(r"Frame Time:[^\n]*", f"Frame Time: {ft}", text)
         else:
             lines = text.split("\n")
             i = draw(st.integers(0, len(lines) - 1))
@@ -428,6 +432,7 @@ def test_fuzz_valid_parse_or_bvherror(text: str, gz: bool, tmp_path: Path) -> No
     n_ch = sum(len(j.channels) for j in b.joints)
     assert b.motion.shape == (b.n_frames, n_ch) and np.isfinite(b.motion).all()
     assert 1 <= len(b.joints) <= MAX_JOINTS and b.frame_time > 0 and math.isfinite(b.frame_time)
+    assert 1e-3 <= b.frame_time <= 1.0 and (b.motion.size == 0 or np.abs(b.motion).max() <= 1e7)
     assert all(0 <= p_ < j for j, p_ in enumerate(b.parents.tolist()) if j)
     assert b.local_rotations().shape == (b.n_frames, len(b.joints), 3, 3)
     assert np.isfinite(b.local_translations()).all()

@@ -55,7 +55,9 @@ def test_copy_between_characters_has_error_and_scales_the_root(view):
     cp = E.copy_retarget(src, gt.skeleton)
     ratio = E.hip_height(gt.skeleton) / E.hip_height(src.skeleton)
     assert abs(ratio - 1.0) > 0.02  # Aj and Kaya differ in size
-    assert np.allclose(cp.root_pos, src.root_pos * ratio)
+    start = src.root_pos[0] * [1, 0, 1]  # the path is scaled about the start; heights about the floor
+    assert np.allclose(cp.root_pos, (src.root_pos - start) * ratio + start)
+    assert np.allclose(cp.root_pos[0, [0, 2]], src.root_pos[0, [0, 2]])
     err = E.retarget_errors(cp.positions(), gt.positions(), gt.skeleton, cp.contacts, gt.contacts, view.fps)
     # Mixamo's own retarget is close to Copy (reference notes: median ~0.5 x10^3), but not equal
     print(f"Copy {view.character[a]} -> {view.character[t]} '{view.name[t]}': MSE x10^3 {err['mse']:.3f}, "

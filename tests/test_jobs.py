@@ -139,7 +139,7 @@ def test_unreadable_job_files(tmp_path):
         load_job(bad)
     (tmp_path / "dir.bvh").mkdir()
     e = err("tasks:\n  - {id: a, kind: import, source: dir.bvh}\n", tmp_path)
-    assert "file not found" in str(e) and where(e) == (2, 35)
+    assert "dir.bvh is a folder; expected a regular file" in str(e) and where(e) == (2, 35)  # says what it is
     if os.geteuid() != 0:  # root reads everything
         f = tmp_path / "locked.bvh"
         f.write_text("x")
@@ -228,9 +228,10 @@ def test_paths_are_relative_to_the_job_file_and_data_root(tmp_path):
     data = tmp_path / "data"
     (data / "chars" / "Zed").mkdir(parents=True)
     (data / "chars" / "tpose").mkdir()
-    (data / "chars" / "tpose" / "Zed.bvh.gz").write_bytes(b"x")
-    (data / "clip.bvh").write_text("x")
-    (tmp_path / "local.npz").write_bytes(b"x")
+    # first bytes that fit the suffixes (validation sniffs them: gzip, BVH text, zip)
+    (data / "chars" / "tpose" / "Zed.bvh.gz").write_bytes(b"\x1f\x8bx")
+    (data / "clip.bvh").write_text("HIERARCHY\n")
+    (tmp_path / "local.npz").write_bytes(b"PK\x03\x04")
     text = """
 tasks:
   - {id: a, kind: import, source: ../local.npz, prompt: p}

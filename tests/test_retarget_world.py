@@ -88,8 +88,8 @@ def test_flowedit_fades_out_to_the_zero_transport_decode(engine, data_root):
 
 @pytest.mark.data
 def test_outputs_stay_in_the_source_world(engine, bandai_files):
-    """A clip starting at (300, 0, -200) cm facing 135 degrees: retargets start there scaled as Copy
-    scales the path, keep the path and the facing; edits start there and keep the facing."""
+    """A clip starting at (300, 0, -200) cm facing 135 degrees: retargets start there, travel the
+    source's path scaled as Copy scales it and keep the facing; edits start there and keep the facing."""
     from flowcore.presets import skeleton_preset
 
     walk = next(p for p in bandai_files if p.name.startswith("dataset-2_walk_normal_"))
@@ -100,9 +100,10 @@ def test_outputs_stay_in_the_source_world(engine, bandai_files):
         k = tgt.hip_height() / src.skeleton.hip_height()
         out = api.retarget(engine, src, tgt, steps=6)
         assert out.n_frames == src.n_frames
-        assert np.allclose(out.root_pos[0, [0, 2]], k * np.array([300.0, -200.0]), atol=0.5)
+        assert np.allclose(out.root_pos[0, [0, 2]], [300.0, -200.0], atol=0.01)
         assert abs(_facing_deg(out) - 135.0) < 3.0
-        path_dev = np.linalg.norm(out.root_pos[:, [0, 2]] - k * src.root_pos[:, [0, 2]], axis=-1).mean()
+        start = np.array([300.0, -200.0])
+        path_dev = np.linalg.norm(out.root_pos[:, [0, 2]] - start - k * (src.root_pos[:, [0, 2]] - start), axis=-1).mean()
         assert path_dev < 2.0, (preset, path_dev)
     ed = api.edit(engine, src, "a person walks forward", "a person walks forward in an exhausted way", steps=6)
     assert ed.n_frames == src.n_frames
@@ -141,3 +142,21 @@ def test_any_length_without_seams(engine, data_root):
     # and the path is still Copy's (root x/z is integrated across windows: a few cm over a minute)
     cp = copy_retarget(slow, tgt)
     assert np.linalg.norm(out.root_pos[:, [0, 2]] - cp.root_pos[:, [0, 2]], axis=-1).mean() < 5.0
+
+
+@pytest.mark.data
+def test_long_edits_and_generation_keep_their_length(engine, data_root):
+    """Edit (text) and edit + retarget of a 30-s clip, and a 10-s generation: the asked length out."""
+    src = _mixamo(data_root, "Kaya", "Catwalk Walk")
+    slow = src.resampled(2 * src.fps)
+    slow = Motion(slow.skeleton, slow.local_rot, slow.root_pos, src.fps, {})  # 30 s at 60 fps
+    tgt = _mixamo(data_root, "Goblin_m", "Catwalk Walk").skeleton
+    for target in (None, tgt):
+        out = api.edit(engine, slow, "", "a person walks forward happily", tau_min=0.9, steps=1, target_skeleton=target,
+                       postprocess=False)
+        assert out.n_frames == slow.n_frames and out.meta["windows"] > 5
+        assert np.isfinite(out.positions()).all()
+    gen = api.generate(engine, "a person walks forward", frames=300, solver="euler", steps=2, postprocess=False)[0]
+    assert gen.n_frames == 300
+    acc = _accel(gen.positions())
+    assert acc.max() < 50 * np.median(acc) + 1.0  # no blow-up at the window joins of the sampler

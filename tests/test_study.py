@@ -74,18 +74,33 @@ study:
 """
 
 
+class ColorPanel:
+    """A stand-in for the motion renderer: one colour per method and a white bar sweeping right."""
+
+    def __init__(self, color, n: int = 24):
+        self.color, self.n_frames = color, n
+
+    def frame(self, k: int) -> np.ndarray:
+        f = np.zeros((H, W, 3), np.uint8)
+        f[:] = self.color
+        f[:, (3 * k) % W: (3 * k) % W + 3] = 255
+        return f
+
+    def close(self) -> None:
+        pass
+
+
 @pytest.fixture(scope="module")
 def package(tmp_path_factory):
     root = tmp_path_factory.mktemp("study")
     (root / "m.bvh").write_text("HIERARCHY\n")
     job = parse_job(JOB, root / "zq.yaml")
-    vids = root / "videos"
-    vids.mkdir()
-    videos = {}
-    for tid, t in job.tasks.items():
-        color = COLORS["src"] if t.method == "zqsource" else COLORS[t.method]
-        videos[tid] = write_h264(vids / f"{tid}.mp4", 24, color)
-    pkg = S.build_study(job.studies[0], videos, root / "out")
+
+    def panels(tid, spec, caption):
+        t = job.tasks[tid]
+        return ColorPanel(COLORS["src"] if t.method == "zqsource" else COLORS[t.method])
+
+    pkg = S.build_study(job.studies[0], {}, root / "out", panels=panels)
     return job, pkg, S.load_key(pkg.key_path)
 
 
@@ -167,21 +182,24 @@ def test_obvious_pair_is_a_moving_clip_against_its_frozen_first_frame(package):
         t = next(t for t in s["trials"] if t["kind"] == "obvious")
         frames = read_frames(pkg.participant_dir / t["clip"]).astype(int)
         half = (frames.shape[2] - S.GAP_PX) // 2
-        halves = {"A": frames[:, H // 2:, :half], "B": frames[:, H // 2:, half + S.GAP_PX:]}
+        halves = {"A": frames[:, H // 2:H, :half], "B": frames[:, H // 2:H, half + S.GAP_PX:]}
         motion = {k: np.abs(np.diff(v, axis=0)).mean() for k, v in halves.items()}
         real, frozen = t["expected"], "B" if t["expected"] == "A" else "A"
         assert motion[real] > 5 and motion[frozen] < 0.5, motion
         assert len(frames) == 24
 
 
-def test_labels_a_and_b_are_drawn(package):
+def test_labels_a_and_b_are_drawn_under_the_panels_not_over_them(package):
     _, pkg, key = package
     t = key["sets"][0]["trials"][0]
     f = read_frames(pkg.participant_dir / t["clip"])[0].astype(int)
+    assert f.shape[0] > H  # a strip under the panels
     half = (f.shape[1] - S.GAP_PX) // 2
     for x0 in (0, half + S.GAP_PX):
-        box = f[2:12, x0 + 2:x0 + 12]
-        assert box.max() > 200 and box.min() < 60  # dark box with white glyph strokes
+        strip = f[H + 1:, x0 + 4:x0 + half - 4]
+        assert strip.max() > 200 and strip.min() < 80  # dark letter on white
+        corner = f[2:14, x0 + 8:x0 + 24]  # where the old badge covered the caption: one flat colour now
+        assert np.abs(corner - np.median(corner.reshape(-1, 3), axis=0)).max() < 25
 
 
 def test_method_name_in_participant_text_is_refused(tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 from typing import Any, Iterator
 from contextlib import contextmanager
@@ -17,13 +18,35 @@ def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
     g = p.add_argument_group("model and sampling")
     g.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped default model)")
     g.add_argument("--steps", type=int, default=d.steps, help=f"integration steps, >= 1 (default {d.steps}, as in the paper)")
-    g.add_argument("--seed", type=int, default=d.seed,
+    g.add_argument("--seed", type=seed_value, default=d.seed,
                    help=f"random seed (default {d.seed}; same seed = bit-identical output on a machine)")
     g.add_argument("--postprocess", action=argparse.BooleanOptionalAction, default=d.postprocess,
                    help="foot locking + leg IK + smoothing (default: " + ("on" if d.postprocess else "off") + ")")
     g.add_argument("--out", default=None, help="output folder (motion.npz, motion.bvh, manifest.json); default "
                    "out/<command>-<source or prompt>")
-    g.add_argument("--order", default="ZXY", help="rotation order of the written BVH (default ZXY)")
+    g.add_argument("--order", type=rotation_order, default="ZXY",
+                   help="rotation order of the written BVH (default ZXY)")
+
+
+def seed_value(value: str) -> int:
+    """argparse type of --seed: an integer 0..MAX_SEED (what the torch generator can take)."""
+    from flowcore.defaults import MAX_SEED
+
+    try:
+        v = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a whole number 0..{MAX_SEED}, got {value[:40]!r}") from None
+    if not 0 <= v <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"seed must be in 0..{MAX_SEED} (2^62), got {value[:40]}")
+    return v
+
+
+def rotation_order(value: str) -> str:
+    """argparse type of --order: a permutation of XYZ (e.g. ZXY)."""
+    v = value.upper()
+    if len(v) != 3 or sorted(v) != ["X", "Y", "Z"]:
+        raise argparse.ArgumentTypeError(f"rotation order must be a permutation of XYZ (e.g. ZXY), got {value[:40]!r}")
+    return v
 
 
 def add_crop_options(p: argparse.ArgumentParser) -> None:
@@ -61,13 +84,17 @@ def load_source(path: str, what: str = "--source", start: float = 0.0, seconds: 
     a flowreel .npz motion file, cropped to [start, start + seconds) seconds when a crop is given
     (errors name the option and the clip length)."""
     from flowcore.errors import InputError
-    from flowcore.motion import load_motion
+    from flowcore.motion import load_motion, require_frames
 
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise InputError(f"{what}: no such file", p)
+    if not p.is_file():
+        raise InputError(f"{what}: {'a folder' if p.is_dir() else 'not a regular file'}; expected a .bvh, "
+                         ".bvh.gz or .npz file", p)
     topo = None if p.suffix == ".npz" else "flowreel22"
     m = load_motion(p, scale=scale) if topo is None else load_motion(p, topology=topo, up=up, scale=scale)
+    require_frames(m, p)
     if not start and seconds is None:
         return m
     try:
@@ -85,6 +112,8 @@ def check_number(name: str, value: float | int | None, lo: float | None = None, 
 
     if value is None:
         return
+    if not math.isfinite(value):
+        raise InputError(f"{name} must be a finite number, got {value}")
     bad = ((lo is not None and (value <= lo if lo_open else value < lo))
            or (hi is not None and (value >= hi if hi_open else value > hi)))
     if bad:
@@ -93,10 +122,25 @@ def check_number(name: str, value: float | int | None, lo: float | None = None, 
         raise InputError(f"{name} must satisfy {lo_txt}{name}{hi_txt}, got {value:g}")
 
 
+def check_out(out: str | None) -> None:
+    """--out must be a folder or not exist yet (checked before any model loads)."""
+    from flowcore.errors import InputError
+
+    if out is None:
+        return
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise InputError("--out names an existing file; expected a folder (new or existing)", p)
+    parent = next((a for a in p.absolute().parents if a.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise InputError(f"--out: {parent} is a file, so no folder can be made under it", p)
+
+
 def check_model_options(args: argparse.Namespace) -> None:
     """Ranges of the options every model command has (and edit/retarget's transport options when
     present; the job schema enforces the same ranges) and that --checkpoint names a checkpoint."""
     check_number("--steps", args.steps, lo=1, hi=10_000)
+    check_out(getattr(args, "out", None))
     if getattr(args, "checkpoint", None) is not None:
         from flowcore.checkpoint import resolve_checkpoint_dir
 

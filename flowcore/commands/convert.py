@@ -39,8 +39,11 @@ def _fps(value: str) -> float:
         f = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"fps must be a number, got {value!r}") from None
-    if not (f > 0 and f < 10000):
-        raise argparse.ArgumentTypeError(f"fps must be in (0, 10000), got {value!r}")
+    from flowcore.bvh import FPS_RANGE
+
+    lo, hi = FPS_RANGE
+    if not (lo <= f <= hi):  # also refuses nan / inf
+        raise argparse.ArgumentTypeError(f"fps must be in {lo:g}..{hi:g}, got {value!r}")
     return f
 
 
@@ -76,7 +79,7 @@ def _kind(path: Path) -> str:
 
 def _convert_one(src: Path, dst: Path, args: argparse.Namespace) -> dict:
     from flowcore.errors import InputError
-    from flowcore.motion import load_motion, save_motion
+    from flowcore.motion import load_motion, require_frames, save_motion
 
     if _kind(src) not in _IN_SUFFIXES:
         raise InputError(f"unsupported input type {_kind(src)!r}; expected .bvh, .bvh.gz or .npz", src)
@@ -85,7 +88,8 @@ def _convert_one(src: Path, dst: Path, args: argparse.Namespace) -> dict:
     if src.resolve() == dst.resolve():
         raise InputError("output would overwrite the input", dst)
     up = {} if _kind(src) == ".npz" else {"up": args.up}  # a .npz motion is Y-up by format
-    motion = load_motion(src, topology=args.topology, topology_map=args.topology_map, scale=args.scale, **up)
+    motion = require_frames(load_motion(src, topology=args.topology, topology_map=args.topology_map,
+                                        scale=args.scale, **up), src)
     if args.fps is not None:
         motion = motion.resampled(args.fps)
     save_motion(motion, dst, order=args.order)

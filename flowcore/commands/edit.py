@@ -29,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Transport a source motion from its prompt to a new prompt with FlowEdit. "
                        "With --target-skeleton it also retargets (c_t = (P', S')).")
     p.add_argument("--source", required=True, help="source motion: BVH of the topology or flowreel .npz")
-    p.add_argument("--source-prompt", default=None, help="prompt of the source (default: the one in its meta)")
+    p.add_argument("--source-prompt", default=None,
+                   help="prompt of the source (default: the one in its meta; for a BVH or other file without one, "
+                   "the empty text, i.e. the source branch is unconditioned on text)")
     p.add_argument("--prompt", required=True, help="target prompt")
     p.add_argument("--target-skeleton", default=None, help="also retarget to this skeleton")
     p.add_argument("--w-src-text", type=float, default=D.EDIT.w_src,
@@ -56,13 +58,11 @@ def check_inputs(args: argparse.Namespace) -> tuple[Any, str, Any]:
     if args.w_skel is None:
         args.w_skel = D.RETARGET.w_skel if args.target_skeleton else D.EDIT.w_skel
     check_model_options(args)
-    check_number("--start", args.start, lo=0.0)
-    check_number("--seconds", args.seconds, lo=0.0, lo_open=True)
+    check_number("--start", args.start, lo=0.0, hi=86_400)
+    check_number("--seconds", args.seconds, lo=0.0, lo_open=True, hi=86_400)
     src = load_source(args.source, start=args.start, seconds=args.seconds, up=args.up,
                       scale=args.scale)
-    src_prompt = args.source_prompt if args.source_prompt is not None else src.meta.get("prompt")
-    if src_prompt is None:
-        raise InputError("the source has no prompt in its meta; pass --source-prompt", args.source)
+    src_prompt = args.source_prompt if args.source_prompt is not None else src.meta.get("prompt", "")
     tgt = api.resolve_skeleton(args.target_skeleton, src.skeleton) if args.target_skeleton else None
     return src, src_prompt, tgt
 

@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from flowcore.commands.common import seed_value as _seed
+
 HELP = "evaluation: train the retrieval evaluator; generation, retargeting and editing metrics"
 
 
@@ -42,7 +44,7 @@ def _common(p: argparse.ArgumentParser, out_default: str = "runs/eval", data_req
     p.add_argument("--data", required=data_required, default=None, metavar="DIR",
                    help="data cache (flowreel data build)" + ("" if data_required else "; --protocol cache only"))
     p.add_argument("--out", default=out_default, metavar="DIR", help=f"output folder (default {out_default})")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of every random choice (default 0)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

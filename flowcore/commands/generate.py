@@ -37,8 +37,8 @@ def check_inputs(args: argparse.Namespace) -> None:
     check_model_options(args)
     if args.frames is not None and args.seconds is not None:
         raise InputError("give either --frames or --seconds, not both")
-    check_number("--frames", args.frames, lo=2)
-    check_number("--seconds", args.seconds, lo=0.0, lo_open=True)
+    check_number("--frames", args.frames, lo=2, hi=100_000)  # the job schema's bounds
+    check_number("--seconds", args.seconds, lo=0.0, lo_open=True, hi=3600)
     check_number("--samples", args.samples, lo=1, hi=1000)
     if args.skeleton not in ("", "default") and args.skeleton not in list_presets():
         api.resolve_skeleton(args.skeleton, None)  # a T-pose file or character folder, else the error listing choices

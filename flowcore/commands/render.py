@@ -148,7 +148,7 @@ def load_motion_checked(path: str, topology: str | None = None, topology_map: st
                         up: str = "auto", scale: float = 1.0) -> Any:
     """flowcore.motion.load_motion with file checks and every read failure as InputError."""
     from flowcore.errors import FlowreelError, InputError
-    from flowcore.motion import load_motion
+    from flowcore.motion import load_motion, require_frames
 
     p = Path(path)
     if not p.exists():
@@ -156,7 +156,8 @@ def load_motion_checked(path: str, topology: str | None = None, topology_map: st
     if not p.is_file():
         raise InputError("not a file (expected a .npz, .bvh or .bvh.gz motion)", p)
     try:
-        return load_motion(p, topology=topology, topology_map=topology_map, **_bvh_options(p, up, scale))
+        return require_frames(load_motion(p, topology=topology, topology_map=topology_map,
+                                          **_bvh_options(p, up, scale)), p)
     except FlowreelError:
         raise
     except (ValueError, KeyError, OSError, EOFError) as exc:

@@ -37,8 +37,8 @@ def check_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
     from flowcore import api
 
     check_model_options(args)
-    check_number("--start", args.start, lo=0.0)
-    check_number("--seconds", args.seconds, lo=0.0, lo_open=True)
+    check_number("--start", args.start, lo=0.0, hi=86_400)
+    check_number("--seconds", args.seconds, lo=0.0, lo_open=True, hi=86_400)
     src = load_source(args.source, start=args.start, seconds=args.seconds, up=args.up,
                       scale=args.scale)
     return src, api.resolve_skeleton(args.target_skeleton, src.skeleton)

@@ -51,11 +51,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         print("tasks: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
         for k, r in result.records.items():
-            if r.status in ("failed", "blocked", "missing") and (shard is None or r.status != "missing"):
+            if r.status in ("failed", "blocked", "missing") and (
+                    (shard is None and not args.only) or r.status != "missing"):
                 print(f"  {k}: {r.status}" + (f" ({r.error})" if r.error else ""), file=sys.stderr)
         print(f"manifest: {result.manifest}")
         if result.index:
             print(result.index)
     if shard is not None:
         return 0 if all(r.status != "failed" for r in result.records.values()) else 1
+    if args.only:  # tasks not asked for (and not needed) are not computed: they do not count
+        return 0 if all(result.records[t].status in ("done", "cached", "skipped") for t in runner.selected) else 1
     return 0 if result.ok else 1

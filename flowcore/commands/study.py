@@ -1,7 +1,7 @@
 """`flowreel study`: user-study packages and their analysis.
 
   flowreel study analyze RESPONSES... --key private/key.json --out results/
-  flowreel study build JOB [--out-root out]   (re-package from an existing run's videos)
+  flowreel study build JOB [--out-root out] [--new-secret]   (re-package from an existing run's motions)
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ def register(subparsers) -> None:
         "study", help="build A/B user-study packages and analyse the responses",
         description="A/B user studies (paper Sec. Perceptual Evaluation). `analyze` reads the JSON/CSV files "
                     "participants downloaded, drops those failing attention checks, and writes a results page, "
-                    "a bar chart and a JSON summary. `build` re-packages the studies of a job from the videos "
+                    "a bar chart and a JSON summary. `build` re-packages the studies of a job from the motions "
                     "of an existing run.")
     sub = p.add_subparsers(dest="study_command", metavar="SUBCOMMAND")
     a = sub.add_parser("analyze", help="analyse downloaded responses against the private key",
@@ -30,13 +30,18 @@ def register(subparsers) -> None:
     a.add_argument("--json", action="store_true", help="print the summary as JSON instead of text")
     a.set_defaults(func=run_analyze)
     b = sub.add_parser("build", help="(re)build the study packages of a job from an existing run",
-                       description="Builds participant/ and private/ for each study of JOB from the videos a "
-                                   "previous `flowreel run` rendered under the output folder.")
+                       description="Builds participant/ and private/ for each study of JOB from the motions a "
+                                   "previous `flowreel run` wrote under the output folder; the clips are "
+                                   "rendered with the study's own render spec (no labels). The secret that "
+                                   "decides order and sides is reused from private/key.json unless "
+                                   "--new-secret is given.")
     b.add_argument("job", type=Path, help="job file (YAML)")
     b.add_argument("--out-root", type=Path, default=Path("out"), help="output root of the run (default: out)")
     b.add_argument("--data-root", type=Path, default=None, help="data root for ${data_root} (default: "
                    "$FLOWREEL_DATA_ROOT or ../shared/data)")
     b.add_argument("--study", action="append", default=None, help="only this study id (repeatable)")
+    b.add_argument("--new-secret", action="store_true",
+                   help="draw a new secret (new order and sides; earlier responses no longer match the key)")
     b.set_defaults(func=run_build)
     p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
 
@@ -80,8 +85,12 @@ def run_build(args: argparse.Namespace) -> int:
     if not chosen:
         raise InputError("the job has no study" + (f" named {', '.join(args.study)}" if args.study else ""), args.job)
     for st in chosen:
-        videos = {t: layout.video(t) for it in st.items for t in (it.a, it.b, it.source) if t}
-        pkg = S.build_study(st, videos, layout.study_dir(st.id), progress=sys.stderr.isatty())
+        import secrets
+
+        motions = {t: layout.motion_npz(t) for it in st.items for t in (it.a, it.b, it.source) if t}
+        spec = S.study_render_spec(job.defaults.render.model_dump(), st.render)
+        pkg = S.build_study(st, motions, layout.study_dir(st.id), render=spec, progress=sys.stderr.isatty(),
+                            secret=secrets.token_bytes(32) if args.new_secret else None)
         print(f"study {st.id}: participant folder {pkg.participant_dir} ({', '.join(map(str, pkg.trials_per_set))} "
               f"trials per set); key {pkg.key_path} (keep private)")
     return 0
