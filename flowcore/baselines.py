@@ -37,7 +37,7 @@ def copy_retarget(source: Motion, target: Skeleton) -> Motion:
     ratio = root_scale(source.skeleton, target)
     root = np.asarray(source.root_pos, np.float64)
     start = root[0] * [1.0, 0.0, 1.0]
-    root = (root - start) * ratio + start  # [T, 3] cm: y about the floor, x/z about the start
+    root = root * ratio + start * (1.0 - ratio)  # [T, 3] cm: y about the floor, x/z about the start (exact at 1)
     meta = dict(source.meta) | {"task": "retarget", "method": "copy", "skeleton": target.name, "root_scale": ratio}
     return Motion(target, np.array(source.local_rot, copy=True), root, source.fps, meta,
                   None if source.contacts is None else np.array(source.contacts, copy=True))
