@@ -95,6 +95,7 @@ import torch
 
 from flowcore import defaults as _defaults
 from flowcore.baselines import copy_retarget
+from flowcore.defaults import EDIT
 from flowcore.errors import InputError
 from flowcore.evaluator import CacheView, Evaluator, TextTable
 from flowcore.metrics import (
@@ -113,7 +114,7 @@ Progress = Callable[[str, int], Any] | None
 
 LOWER_BODY_ROLES = ("left_hip", "left_knee", "left_ankle", "left_toe", "right_hip", "right_knee", "right_ankle",
                     "right_toe")
-CONTACT_ROLES = ("left_ankle", "left_toe", "right_ankle", "right_toe")
+from flowcore.skeleton import CONTACT_ROLES  # noqa: E402  (the one contact-role order)
 DEFAULT_PRESETS = ("tall", "short", "short_legs", "long_legs", "long_arms", "short_arms", "child", "wide")
 RETARGET_TAUS = (0.05, 0.10, 0.20, 0.30, 0.40)
 EDIT_TAUS = (0.05, 0.10, 0.20, 0.35, 0.50)
@@ -1367,8 +1368,8 @@ def retarget_user_markdown(res: dict[str, Any]) -> str:
 class EditSettings:
     taus: tuple[float, ...] = EDIT_TAUS
     steps: int = 40  # FlowEdit grid over [0, 1]; a start at tau integrates round((1 - tau) * steps) steps
-    w_src: tuple[float, float] = (1.0, 1.5)  # (w_skel, w_text), paper
-    w_tgt: tuple[float, float] = (1.0, 3.5)
+    w_src: tuple[float, float] = (EDIT.w_skel, EDIT.w_src)  # (w_skel, w_text), paper (flowcore.defaults)
+    w_tgt: tuple[float, float] = (EDIT.w_skel, EDIT.w_tgt)
     gen_solver: str = "euler"  # regeneration / inpainting baselines
     gen_steps: int = 20
     w_text: float = 2.0

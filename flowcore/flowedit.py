@@ -37,6 +37,7 @@ from collections.abc import Callable
 
 import torch
 
+from flowcore.defaults import EDIT, VARIANTS  # VARIANTS: ("velocity", "x1"), the one list
 from flowcore.errors import InputError
 from flowcore.flow import (
     Condition,
@@ -48,11 +49,9 @@ from flowcore.flow import (
     velocity,
 )
 
-VARIANTS = ("velocity", "x1")
-
 
 def flowedit(model: torch.nn.Module, x_src: torch.Tensor, cond_src: Condition, cond_tgt: Condition,
-             w_src: tuple[float, float] = (1.0, 1.5), w_tgt: tuple[float, float] = (1.0, 3.5),
+             w_src: tuple[float, float] = (EDIT.w_skel, EDIT.w_src), w_tgt: tuple[float, float] = (EDIT.w_skel, EDIT.w_tgt),
              tau_min: float = 0.1, steps: int = 100, n_avg: int = 1, tail_steps: int = 0, seed: int = 0,
              variant: str = "velocity", frame_mask: torch.Tensor | None = None,
              progress: Callable[[int, int], None] | None = None, window_overlap: int | None = None,
