@@ -57,7 +57,7 @@ def file_digest(paths: Sequence[Path]) -> str:
 
 
 # ----------------------------------------------------------------------------- skeletons
-def resolve_skeleton(spec: str | Path | Skeleton | None, base: Skeleton, data_root: Path | None = None) -> Skeleton:
+def resolve_skeleton(spec: str | Path | Skeleton | None, base: Skeleton) -> Skeleton:
     """A skeleton from a preset name (`tall`, `child`, ... applied to `base`), `default`/None (= base),
     a T-pose BVH file, a Mixamo character folder, or a flowreel motion file (its skeleton)."""
     from flowcore.presets import list_presets, skeleton_preset
@@ -182,8 +182,11 @@ class Engine:
         self.check_topology(motion.skeleton, what)
         if motion.n_frames < 2:
             raise InputError(f"{what} is too short ({motion.n_frames} frame(s)); need at least 2")
-        m = extend_one_frame(motion)
-        return m.resampled(self.fps) if abs(m.fps - self.fps) > 1e-6 else m
+        if abs(motion.fps - self.fps) <= 1e-6:
+            return extend_frames(motion, 1)
+        # at another rate, extend far enough that the model-rate clip still has a frame after the
+        # source's last one, so that the decode covers the whole source (then cut to its T frames)
+        return extend_frames(motion, int(np.ceil(motion.fps / self.fps)) + 1).resampled(self.fps)
 
     def encode(self, motion: Motion, what: str = "source"):
         """A motion at the model's fps (see `at_model_rate`) of at most max_frames + 1 frames ->
@@ -264,11 +267,12 @@ def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, fram
     return out
 
 
-def extend_one_frame(m: Motion) -> Motion:
-    """`m` with one frame more at the end: root extrapolated linearly, rotations and contacts held."""
-    root = np.concatenate([m.root_pos, 2 * m.root_pos[-1:] - m.root_pos[-2:-1]])
-    local = np.concatenate([m.local_rot, m.local_rot[-1:]])
-    contacts = None if m.contacts is None else np.concatenate([m.contacts, m.contacts[-1:]])
+def extend_frames(m: Motion, k: int) -> Motion:
+    """`m` with k frames more at the end: root extrapolated linearly, rotations and contacts held."""
+    step = m.root_pos[-1] - m.root_pos[-2]  # [3] cm per frame
+    root = np.concatenate([m.root_pos, m.root_pos[-1] + step * np.arange(1, k + 1)[:, None]])
+    local = np.concatenate([m.local_rot, np.repeat(m.local_rot[-1:], k, axis=0)])
+    contacts = None if m.contacts is None else np.concatenate([m.contacts, np.repeat(m.contacts[-1:], k, axis=0)])
     return Motion(m.skeleton, local, root, m.fps, dict(m.meta), contacts)
 
 
@@ -320,8 +324,8 @@ def _blend_windows(parts: Sequence[Motion], starts: Sequence[int], n: int, overl
 
 
 def _at_source_frames(m: Motion, fps: float, T: int) -> Motion:
-    """`m` resampled to the source's `fps` with exactly T frames (the last frame held if the
-    resampling falls one short)."""
+    """`m` resampled to the source's `fps` and cut to its T frames (`at_model_rate` makes `m` cover
+    the whole source; the last frame is held should rounding still fall short)."""
     out = m.resampled(fps) if abs(m.fps - fps) > 1e-6 else m
     if out.n_frames < T:
         idx = np.minimum(np.arange(T), out.n_frames - 1)
@@ -382,9 +386,24 @@ def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, t
         "frame": "world", "root_scale": scale, "windows": len(starts), "frames": source.n_frames,
         "direct_positions_rms_cm": parts[0].meta.get("direct_positions_rms_cm")}
     m.meta = meta
-    if postprocess:
-        m = _post(m)
-    return _at_source_frames(m, source.fps, source.n_frames)
+    m = _restore_detail(_at_source_frames(m, source.fps, source.n_frames), source, base, scale)
+    return _post(m) if postprocess else m
+
+
+def _restore_detail(out: Motion, source: Motion, base: Motion, scale: float) -> Motion:
+    """Give back what the round trip through the model's fps took from the source: per frame and
+    joint the rotation R_src R_rt^T (rt = the source resampled to the model's fps and back) is
+    applied to the output's local rotations, and the root offset src - rt (times the hip-height
+    ratio) to its root. A no-op when the source is at the model's fps; with it, zero transport is
+    exactly Copy at any fps (a 60-fps Mixamo clip loses up to ~2 cm of hand detail otherwise)."""
+    if abs(source.fps - base.fps) <= 1e-6:
+        return out
+    rt = _at_source_frames(base, source.fps, source.n_frames)  # the source through the same round trip
+    D = np.einsum("tjab,tjcb->tjac", np.asarray(source.local_rot, np.float64),
+                  np.asarray(rt.local_rot, np.float64))  # [T, J, 3, 3] R_src R_rt^T
+    local = np.einsum("tjab,tjbc->tjac", D, np.asarray(out.local_rot, np.float64))
+    root = out.root_pos + scale * (source.root_pos - rt.root_pos)
+    return Motion(out.skeleton, local, root, out.fps, out.meta, out.contacts)
 
 
 def edit(engine: Engine, source: Motion, source_prompt: str, prompt: str, tau_min: float = EDIT.tau_min,

@@ -31,13 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"flowreel {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"flowcore.commands.{name}")
-        except ModuleNotFoundError as exc:  # a command not built yet
-            if exc.name == f"flowcore.commands.{name}":
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(f"flowcore.commands.{name}").register(sub)
     return parser
 
 

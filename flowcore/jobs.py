@@ -35,7 +35,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, Mapping, Union
+from typing import Annotated, Any, Literal, Mapping, Sequence, Union
 
 import yaml
 from pydantic import (
@@ -314,6 +314,33 @@ def _even(v: int | None) -> int | None:
     return v
 
 
+#: Okabe & Ito's colour-blind-safe palette, in the order methods get it (`ours` is always the first
+#: colour, other methods take the rest in order of first appearance in the job).
+OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#000000", "#F0E442")
+RENDER_STYLES = ("stick", "mannequin")
+_HEX_RE = re.compile(r"^#(?:[0-9a-fA-F]{3}|[0-9a-fA-F]{6})$")
+
+
+def _check_color(value: str) -> str:
+    """'#rrggbb', '#rgb' or a named colour (matplotlib / CSS names such as `orange`, `tab:blue`)."""
+    if _HEX_RE.match(value):
+        return value
+    try:
+        from matplotlib.colors import to_rgb
+
+        to_rgb(value)
+    except (ValueError, ImportError):
+        raise ValueError(f"expected a colour ('#rrggbb', '#rgb' or a name such as 'orange'), got {value!r}") from None
+    return value
+
+
+Color = Annotated[StrictStr, AfterValidator(_check_color)]
+PosterFrame = Union[Literal["first", "middle"], Annotated[StrictInt, Field(ge=0, le=10_000_000)]]
+Distance = Union[Literal["auto"], Annotated[float, Field(gt=0, le=100_000)]]
+Azimuth = Annotated[float, Field(ge=-360.0, le=360.0)]
+Elevation = Annotated[float, Field(ge=-89.0, le=89.0)]
+
+
 class RenderSpec(_Model):
     """Render settings (turned into the renderer's RenderSettings by the runner)."""
 
@@ -323,13 +350,23 @@ class RenderSpec(_Model):
     video: bool = True
     poster: bool = True
     filmstrip: Annotated[int, Field(ge=0, le=64)] = 8  # frames in the filmstrip; 0 = none
-    camera: Literal["follow", "fixed"] = "follow"
+    camera: Literal["follow", "fixed", "orbit"] = "follow"
     shadows: bool = True
     floor: bool = True
+    style: Literal["stick", "mannequin"] = "stick"
+    colors: dict[StrictStr, Color] = {}  # method -> colour; methods not named get the Okabe-Ito palette
+    azimuth: Azimuth = 30.0  # degrees around +Y; 0 = in front of a +Z-facing character
+    elevation: Elevation = 15.0  # degrees above the horizon
+    distance: Distance = "auto"  # cm from the look-at point; auto = framed on the clip (or the row)
+    labels: bool = True  # the task's label drawn in the video
+    caption: Literal["prompt", "label", "none"] = "prompt"  # text across the top of the video
+    counter: bool = True  # frame counter drawn in the video (top right)
+    poster_frame: PosterFrame = "first"  # first | middle | a frame index of the video (clamped)
 
 
 class RenderOverride(_Model):
-    """Per-task overrides of RenderSpec (absent keys inherit the job's `defaults.render`)."""
+    """Per-task (or per-comparison) overrides of RenderSpec (absent keys inherit the job's
+    `defaults.render`; `colors` entries are added to the inherited ones)."""
 
     width: Annotated[int, Field(ge=16, le=4096), AfterValidator(_even)] | None = None
     height: Annotated[int, Field(ge=16, le=4096), AfterValidator(_even)] | None = None
@@ -337,9 +374,59 @@ class RenderOverride(_Model):
     video: bool | None = None
     poster: bool | None = None
     filmstrip: Annotated[int, Field(ge=0, le=64)] | None = None
-    camera: Literal["follow", "fixed"] | None = None
+    camera: Literal["follow", "fixed", "orbit"] | None = None
     shadows: bool | None = None
     floor: bool | None = None
+    style: Literal["stick", "mannequin"] | None = None
+    colors: dict[StrictStr, Color] | None = None
+    color: Color | None = None  # this task's colour (wins over `colors`)
+    azimuth: Azimuth | None = None
+    elevation: Elevation | None = None
+    distance: Distance | None = None
+    labels: bool | None = None
+    caption: Literal["prompt", "label", "none"] | None = None
+    counter: bool | None = None
+    poster_frame: PosterFrame | None = None
+
+
+class ComparisonRender(RenderOverride):
+    """A comparison's `render:`: RenderOverride keys that style the page's videos. Per-task outputs
+    (`video`, `filmstrip`) and one colour for every cell (`color`) are task keys, refused here."""
+
+    @model_validator(mode="after")
+    def _page_keys(self):
+        for k in ("video", "filmstrip", "color"):
+            if getattr(self, k) is not None:
+                raise ValueError(f"'{k}' is a task key; a comparison's render takes the styling keys "
+                                 "(style, colors, camera, azimuth, elevation, distance, labels, caption, counter, "
+                                 "poster_frame, width, height, fps, shadows, floor, poster)")
+        return self
+
+
+def merge_render(base: Mapping[str, Any], override: Mapping[str, Any] | None) -> dict[str, Any]:
+    """`base` (a resolved render dict) with the non-null keys of `override`; `colors` maps merge."""
+    out = dict(base)
+    for k, v in (override or {}).items():
+        if v is None:
+            continue
+        out[k] = {**out.get("colors", {}), **v} if k == "colors" else v
+    return out
+
+
+def method_colors(methods: Sequence[str], given: Mapping[str, str]) -> dict[str, str]:
+    """Method -> colour: `given` first, then the Okabe-Ito palette (`ours` gets its first colour,
+    the other methods the next unused ones in the order given)."""
+    out = dict(given)
+    free = [c for c in OKABE_ITO if c.lower() not in {v.lower() for v in given.values()}] or list(OKABE_ITO)
+    if "ours" in methods and "ours" not in out:
+        out["ours"] = OKABE_ITO[0]
+        free = [c for c in free if c != OKABE_ITO[0]] or list(OKABE_ITO)
+    k = 0
+    for m in methods:
+        if m not in out:
+            out[m] = free[k % len(free)]
+            k += 1
+    return out
 
 
 class GenerateDefaults(_Model):
@@ -518,6 +605,7 @@ class Comparison(_Model):
     plots: list[Literal["contacts", "trajectory", "speed"]] = list(PLOT_KINDS)
     metrics: bool = True
     camera: Literal["shared", "per-clip"] = "shared"  # shared: one camera distance/height per row
+    render: ComparisonRender | None = None  # styling of this page's videos (over each task's render)
 
 
 class Criterion(_Model):
@@ -665,11 +753,12 @@ class PlannedComparison:
     plots: list[str]
     metrics: bool
     camera: str = "shared"  # shared | per-clip
+    render: dict[str, Any] = field(default_factory=dict)  # the comparison's render keys given in the job
 
     def to_dict(self) -> dict:
         return {"id": self.id, "title": self.title, "description": self.description,
                 "columns": self.columns, "rows": [{"label": l, "cells": c} for l, c in self.rows],
-                "plots": self.plots, "metrics": self.metrics, "camera": self.camera}
+                "plots": self.plots, "metrics": self.metrics, "camera": self.camera, "render": self.render}
 
 
 @dataclass
@@ -1233,6 +1322,13 @@ class _Resolver:
                 origin[m.id] = i
             if len(tasks) > MAX_EXPANDED_TASKS:
                 raise self.err(f"the job expands into more than {MAX_EXPANDED_TASKS} tasks", ("tasks", i))
+        # One colour per method across the job (defaults.render.colors, then the Okabe-Ito palette);
+        # a task's own `color` or `colors` entry wins. The resolved colour is in the task's render dict.
+        methods = list(dict.fromkeys(t.method for t in sorted(tasks.values(), key=lambda t: t.index)))
+        palette = method_colors(methods, spec.defaults.render.colors)
+        for t in tasks.values():
+            colors = t.render.pop("colors", None) or {}
+            t.render["color"] = t.render.get("color") or colors.get(t.method) or palette[t.method]
         # Fill prompts that default from the source (edits' source_prompt), in run order.
         for t in tasks.values():
             if t.kind in ("edit", "edit_retarget") and t.params.get("source_prompt") is None:
@@ -1366,9 +1462,7 @@ class _Resolver:
         def at(key: str) -> tuple:  # where a field's value is written: in the task or in its sweep list
             return swept.get(key, base + (key,))
 
-        render = d.render.model_dump()
-        if t.render is not None:
-            render.update({k: v for k, v in t.render.model_dump().items() if v is not None})
+        render = merge_render(d.render.model_dump(), t.render.model_dump() if t.render is not None else None)
         method = _display_method(t)
         label = t.label or tid
         where = self.smap.value(base)
@@ -1463,7 +1557,8 @@ class _Resolver:
         columns = list(c.columns) if c.columns is not None else [f"{k + 1}" for k in range(width or 0)]
         return PlannedComparison(id=c.id, title=c.title or c.id, description=c.description, columns=columns,
                                  rows=rows, plots=list(dict.fromkeys(c.plots)), metrics=c.metrics,
-                                 camera=c.camera)
+                                 camera=c.camera, render={k: v for k, v in (c.render.model_dump() if c.render
+                                                                            else {}).items() if v is not None})
 
     def _study(self, base: tuple, s: Study, tasks, groups) -> PlannedStudy:
         criteria: list[PlannedCriterion] = []

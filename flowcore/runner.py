@@ -309,43 +309,85 @@ def _npz_arrays(path: str | Path) -> dict[str, Any]:
 PAGE_CHECKER_CM = 50.0  # floor tile size of page renders (cm)
 
 
-def render_task(req: dict) -> dict:
-    """Render one task's motion with the renderer: video (H.264 MP4), poster (middle frame PNG)
-    and filmstrip (poses over time in one PNG). Runs in worker processes.
+def hex_rgb(color: str | None) -> tuple[float, float, float] | None:
+    """'#rrggbb' / '#rgb' / a colour name (validated by the job schema) -> an sRGB triple."""
+    if not color:
+        return None
+    from renderer.settings import parse_color
 
-    req: {"motion": npz path, "video": path, "poster": path or None, "filmstrip": path or None,
-          "filmstrip_frames": int, "render": RenderSpec dict, "label": str, "caption": str or None,
-          optional "camera_distance" / "camera_target_y" (cm: a comparison row's shared camera)}.
-    Returns {"files": [paths written], "seconds": float, "frames": int, "fps": float, "notes": [...]}.
+    c = color.strip()
+    if len(c) == 4 and c.startswith("#"):
+        c = "#" + "".join(ch * 2 for ch in c[1:])
+    return parse_color(c)
+
+
+def render_settings(spec: Mapping[str, Any], distance: float | None = None, target_y: float | None = None) -> Any:
+    """renderer.RenderSettings of a job's render dict (RenderSpec keys; absent new keys keep the
+    renderer's defaults). The floor is always y = 0 with world-sized tiles (never moved to the lowest
+    joint, never scaled with the figure), so a sunk, floating or small character shows as such.
+    `distance` / `target_y` (cm) are a comparison row's shared camera; a `distance` in the spec wins."""
+    import renderer
+
+    d = spec.get("distance", "auto")
+    kw: dict[str, Any] = {}
+    if "azimuth" in spec:
+        kw["azimuth_deg"] = float(spec["azimuth"])
+    if "elevation" in spec:
+        kw["elevation_deg"] = float(spec["elevation"])
+    return renderer.RenderSettings(width=spec["width"], height=spec["height"], fps=spec.get("fps"),
+                                   camera=spec["camera"], shadows=spec["shadows"], floor=spec["floor"],
+                                   floor_y=0.0, checker_size=PAGE_CHECKER_CM,
+                                   distance=float(d) if d not in (None, "auto") else distance,
+                                   target_y=target_y, show_labels=bool(spec.get("labels", True)),
+                                   show_frame_counter=bool(spec.get("counter", True)), **kw)
+
+
+def render_task(req: dict) -> dict:
+    """Render one task's motion with the renderer: video (H.264 MP4), poster (PNG of the frame
+    `poster_frame` names, the frame the page's scrubber starts at) and filmstrip (poses over time in
+    one PNG). Runs in worker processes.
+
+    req: {"motion": npz path, "video": path or None (poster only), "poster": path or None,
+          "filmstrip": path or None, "filmstrip_frames": int, "render": RenderSpec dict (with the
+          resolved "color"), "label": str, "caption": str or None, optional "poster_frame" (wins over
+          the spec's), "camera_distance" / "camera_target_y" (cm: a comparison row's shared camera)}.
+    Returns {"files": [paths written], "seconds": float, "frames": int, "fps": float,
+             "poster_frame": int or None, "notes": [...]}.
     """
     import renderer
+    from renderer.api import poster_index
 
     t0 = time.perf_counter()
     a = _npz_arrays(req["motion"])
     spec = dict(req["render"])
-    # The floor is always y = 0 with world-sized tiles (never moved to the lowest joint, never
-    # scaled with the figure), so a sunk, floating or small character shows as such.
-    settings = renderer.RenderSettings(width=spec["width"], height=spec["height"], fps=spec.get("fps"),
-                                       camera=spec["camera"], shadows=spec["shadows"], floor=spec["floor"],
-                                       floor_y=0.0, checker_size=PAGE_CHECKER_CM,
-                                       distance=req.get("camera_distance"), target_y=req.get("camera_target_y"))
+    settings = render_settings(spec, req.get("camera_distance"), req.get("camera_target_y"))
     contacts = a.get("contacts") if a.get("contact_joints") is not None else None
     char = renderer.Character(positions=a["positions"], parents=a["parents"], fps=float(a["fps"]),
                               joint_names=[str(n) for n in a.get("joint_names", [])] or None,
                               label=req.get("label") or "", contacts=contacts,
-                              contact_joints=a.get("contact_joints") if contacts is not None else None)
+                              contact_joints=a.get("contact_joints") if contacts is not None else None,
+                              color=hex_rgb(spec.get("color")), style=spec.get("style", "stick"))
     scene = renderer.Scene([char], caption=req.get("caption") or None)
-    res = renderer.render_video(scene, settings, req["video"])
-    files = [req["video"]]
+    files: list[str] = []
+    notes: list[str] = []
+    if req.get("video"):
+        res = renderer.render_video(scene, settings, req["video"])
+        files.append(req["video"])
+        n, fps, notes = int(res.frames), float(res.fps), list(res.notes)
+    else:
+        with renderer.FrameStream(scene, settings) as fs:
+            n, fps = int(fs.n_frames), float(fs.fps)
+    k = None
     if req.get("poster"):
-        renderer.render_poster(scene, settings, req["poster"])
+        k = poster_index(req.get("poster_frame", spec.get("poster_frame", "first")), n)
+        renderer.render_poster(scene, settings, req["poster"], frame=k)
         files.append(req["poster"])
     if req.get("filmstrip") and req.get("filmstrip_frames", 0) > 0:
         strip = settings.replace(height=min(settings.height, 320), width=min(settings.width, 320))
         renderer.render_filmstrip(char, strip, req["filmstrip"], n_poses=int(req["filmstrip_frames"]))
         files.append(req["filmstrip"])
-    return {"files": files, "seconds": time.perf_counter() - t0, "frames": int(res.frames), "fps": float(res.fps),
-            "notes": list(res.notes)}
+    return {"files": files, "seconds": time.perf_counter() - t0, "frames": n, "fps": fps, "poster_frame": k,
+            "notes": notes}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -600,10 +642,13 @@ class Runner:
             "skeleton": self._skeleton_key(t.skeleton), "checkpoint": ckpt,
             "code": self.codes["model_code"] if t.kind in MODEL_KINDS or t.kind == "import" else None}))
 
-    def render_key(self, t: PlannedTask, mkey: str) -> str:
-        return sha256_bytes(_canonical({"v": KEY_VERSION, "motion": mkey, "render": t.render, "label": t.label,
-                                        "caption": t.params.get("prompt"), "code": self.codes["render_code"],
-                                        "floor": [0.0, PAGE_CHECKER_CM]}))
+    def render_key(self, t: PlannedTask, mkey: str, spec: Mapping[str, Any] | None = None) -> str:
+        """Every input of a render: the motion, all render settings (style, colour, camera, text,
+        poster frame, ...), the label and caption drawn, the render code and the page floor."""
+        spec = t.render if spec is None else spec
+        return sha256_bytes(_canonical({"v": KEY_VERSION, "motion": mkey, "render": spec,
+                                        "label": _drawn_label(t, spec), "caption": _caption(t, spec),
+                                        "code": self.codes["render_code"], "floor": [0.0, PAGE_CHECKER_CM]}))
 
     # ---- cache
     def _read_task_json(self, tid: str) -> dict | None:
@@ -758,14 +803,14 @@ class Runner:
         rec.files = {n: sha256_file(self.layout.task_dir(t.id) / n) for n in self._motion_files(t)}
 
     # ---- render phase
-    def _render_request(self, t: PlannedTask) -> dict:
+    def _render_request(self, t: PlannedTask, spec: Mapping[str, Any] | None = None) -> dict:
         lay = self.layout
-        r = t.render
+        r = dict(t.render if spec is None else spec)
         return {"motion": str(lay.motion_npz(t.id)), "video": str(lay.video(t.id)),
                 "poster": str(lay.poster(t.id)) if r.get("poster", True) else None,
                 "filmstrip": str(lay.filmstrip(t.id)) if r.get("filmstrip", 0) > 0 else None,
-                "filmstrip_frames": r.get("filmstrip", 0), "render": r, "label": t.label,
-                "caption": t.params.get("prompt")}
+                "filmstrip_frames": r.get("filmstrip", 0), "render": r, "label": _drawn_label(t, r),
+                "caption": _caption(t, r)}
 
     def _finish_render(self, t: PlannedTask, rec: TaskRecord, result: dict) -> None:
         rec.render_s = float(result.get("seconds", 0.0))
@@ -973,7 +1018,8 @@ class Runner:
                 rec.status = "missing"
 
     # ---- pages
-    def _clip(self, tid: str | None, page_dir: Path, shared: tuple[Path, Path | None] | None = None):
+    def _clip(self, tid: str | None, page_dir: Path, shared: tuple[Path | None, Path | None] | None = None,
+              spec: Mapping[str, Any] | None = None):
         from renderer import report
 
         if tid is None:
@@ -995,15 +1041,14 @@ class Runner:
                  "metrics": rel(self.layout.metrics(tid))}
         if has("video.mp4"):
             links = {"MP4": rel(self.layout.video(tid)), **links}
-        vfps = float(rec.video_fps or t.render.get("fps") or rec.fps or 30.0)
-        vframes = rec.video_frames or int(round((rec.frames or 0) * vfps / (rec.fps or vfps)))
+        vfps, vframes = self._video_length(tid, spec)
         floor = self._floor(tid)
         if floor is not None:
             metrics = {**metrics, "floor offset (cm)": floor["offset_cm"]}
         video = self.layout.video(tid) if has("video.mp4") else None
         poster = self.layout.poster(tid) if has("poster.png") else None
-        if shared is not None:  # the comparison row's render with its shared camera
-            video, poster = shared
+        if shared is not None:  # the comparison row's render (shared camera, page styling or poster frame)
+            video, poster = shared[0] or video, shared[1]
         return report.Clip(
             label=t.label, kind=t.kind, fps=vfps, frames=int(vframes),
             video=rel(video) if video else None, poster=rel(poster) if poster else None,
@@ -1024,44 +1069,84 @@ class Runner:
                     self._floors[tid] = floor_check(a["positions"], a.get("contacts"), a.get("contact_joints"))
         return self._floors[tid]
 
-    def _shared_row(self, c, r: int, cells: Sequence[str | None], used: set[Path]) -> dict[int, tuple[Path, Path | None]]:
-        """Videos (and posters) of a comparison row rendered with one camera distance and height for
-        every cell (`camera: shared`), so size differences between the characters show. Cached by
-        content under compare/<comparison id>/; cells keep their own video when fewer than two cells
-        have one or their frame sizes differ."""
-        import renderer
+    def _video_length(self, tid: str, spec: Mapping[str, Any] | None = None) -> tuple[float, int]:
+        """(fps, frames) of a task's video, or of its render with `spec` (a comparison's fps)."""
+        t, rec = self.job.tasks[tid], self.records[tid]
+        if spec is not None and spec.get("fps") != t.render.get("fps"):
+            vfps = float(spec.get("fps") or rec.fps or 30.0)
+            return vfps, int(round((rec.frames or 0) * vfps / (rec.fps or vfps)))
+        vfps = float(rec.video_fps or t.render.get("fps") or rec.fps or 30.0)
+        return vfps, int(rec.video_frames or round((rec.frames or 0) * vfps / (rec.fps or vfps)))
+
+    def _cell_spec(self, c, tid: str) -> dict:
+        """A comparison cell's render dict: the task's, with the comparison's `render:` keys over it
+        (its `colors` entry for the task's method replaces the task's colour)."""
+        from flowcore.jobs import merge_render
+
+        t = self.job.tasks[tid]
+        over = dict(getattr(c, "render", None) or {})
+        colors = over.pop("colors", None) or {}
+        spec = merge_render(t.render, over)
+        if t.method in colors:
+            spec["color"] = colors[t.method]
+        return spec
+
+    def _row_renders(self, c, r: int, cells: Sequence[str | None], used: set[Path]
+                     ) -> tuple[dict[int, tuple[Path | None, Path | None]], dict[int, dict], int]:
+        """Renders of a comparison row under compare/<comparison id>/, cached by content: with
+        `camera: shared` every cell again with one camera distance and height (so size differences
+        between the characters show; cells keep their own video when fewer than two cells have one
+        or their frame sizes differ), a cell whose comparison styling differs from its task's, and
+        posters of the row's start frame where a task's own poster shows another frame.
+        Returns ({cell: (video or None = the task's own, poster)}, {cell: render dict}, start frame),
+        the start frame being the row's `poster_frame` (the page's scrubber and counter start there)."""
+        from renderer.api import poster_index
         from renderer.camera import shared_framing
 
         ok = [(k, tid) for k, tid in enumerate(cells) if tid and self.records[tid].status in ("done", "cached")
               and "video.mp4" in self.records[tid].files]
-        sizes = {(self.job.tasks[tid].render["width"], self.job.tasks[tid].render["height"]) for _, tid in ok}
-        if len(ok) < 2 or len(sizes) != 1:
-            return {}
-        arrays = {tid: _npz_arrays(self.layout.motion_npz(tid)) for _, tid in ok}
-        spec = self.job.tasks[ok[0][1]].render
-        w, h = sizes.pop()
-        settings = renderer.RenderSettings(width=w, height=h, camera=spec["camera"])
-        dist, ty = shared_framing([a["positions"] for a in arrays.values()], float(arrays[ok[0][1]]["fps"]),
-                                  settings, 0.0, w, h)
-        dist, ty = round(dist, 2), round(ty, 2)
-        out: dict[int, tuple[Path, Path | None]] = {}
+        specs = {k: self._cell_spec(c, tid) for k, tid in ok}
+        if not ok:
+            return {}, specs, 0
+        lengths = {k: self._video_length(tid, specs[k])[1] for k, tid in ok}
+        start = poster_index(specs[ok[0][0]].get("poster_frame", "first"), max(lengths.values()))
+        sizes = {(specs[k]["width"], specs[k]["height"]) for k, _ in ok}
+        dist = ty = None
+        if getattr(c, "camera", "shared") == "shared" and len(ok) >= 2 and len(sizes) == 1:
+            arrays = {tid: _npz_arrays(self.layout.motion_npz(tid)) for _, tid in ok}
+            spec0 = specs[ok[0][0]]
+            w, h = next(iter(sizes))
+            settings = render_settings(spec0)
+            dist, ty = shared_framing([a["positions"] for a in arrays.values()], float(arrays[ok[0][1]]["fps"]),
+                                      settings, 0.0, w, h)
+            dist, ty = round(dist, 2), round(ty, 2)
+        out: dict[int, tuple[Path | None, Path | None]] = {}
         for k, tid in ok:
             t, rec = self.job.tasks[tid], self.records[tid]
-            key = sha256_bytes(_canonical([self.render_key(t, rec.motion_key or ""), dist, ty]))[:16]
-            video = self.layout._p("compare", c.id, f"r{r}-c{k}-{key}.mp4")
-            poster = video.with_suffix(".png") if t.render.get("poster", True) else None
-            if not (video.is_file() and (poster is None or poster.is_file())):
-                req = {**self._render_request(t), "video": str(video), "poster": str(poster) if poster else None,
+            spec = specs[k]
+            want = min(start, max(lengths[k] - 1, 0))
+            own = "poster.png" in rec.files and poster_index(t.render.get("poster_frame", "first"),
+                                                              rec.video_frames or lengths[k]) == want
+            restyled = dist is not None or spec != t.render
+            if not restyled and (own or not spec.get("poster", True)):
+                continue  # the task's own video and poster show what the row shows
+            key = sha256_bytes(_canonical([self.render_key(t, rec.motion_key or "", spec), dist, ty, want]))[:16]
+            video = self.layout._p("compare", c.id, f"r{r}-c{k}-{key}.mp4") if restyled else None
+            poster = (self.layout._p("compare", c.id, f"r{r}-c{k}-{key}.png") if spec.get("poster", True)
+                      else None)
+            if not ((video is None or video.is_file()) and (poster is None or poster.is_file())):
+                req = {**self._render_request(t, spec), "video": str(video) if video else None,
+                       "poster": str(poster) if poster else None, "poster_frame": want,
                        "filmstrip": None, "filmstrip_frames": 0, "camera_distance": dist, "camera_target_y": ty}
                 try:
                     render_task(req)
                 except Exception as exc:  # noqa: BLE001 - the cell falls back to the task's own video
-                    print(f"flowreel run: comparison {c.id} row {r + 1}: shared-camera render of {tid} failed "
+                    print(f"flowreel run: comparison {c.id} row {r + 1}: render of {tid} for the page failed "
                           f"({exc}); showing its own video", file=sys.stderr)
                     continue
             used.update(p for p in (video, poster) if p is not None)
             out[k] = (video, poster)
-        return out
+        return out, specs, start
 
     def build_pages(self) -> Path:
         """Index page and one page per comparison (plots are cached by content)."""
@@ -1076,8 +1161,8 @@ class Runner:
             page_path = lay.compare_page(c.id)
             rows = []
             for r, (label, cells) in enumerate(c.rows):
-                row = self._shared_row(c, r, cells, used_rows) if getattr(c, "camera", "shared") == "shared" else {}
-                clips = [self._clip(tid, page_path.parent, row.get(k)) for k, tid in enumerate(cells)]
+                row, specs, start = self._row_renders(c, r, cells, used_rows)
+                clips = [self._clip(tid, page_path.parent, row.get(k), specs.get(k)) for k, tid in enumerate(cells)]
                 plots = []
                 ok = [tid for tid in cells if tid and self.records[tid].status in ("done", "cached")]
                 if c.plots and ok:
@@ -1096,7 +1181,7 @@ class Runner:
                     else:
                         plots = report.row_plots(lay.plots, page_path.parent, name, arrays, c.plots)
                     used_plots |= {Path(p.src).name for p in plots}
-                rows.append(report.Row(label=label, clips=clips, plots=plots))
+                rows.append(report.Row(label=label, clips=clips, plots=plots, start=start))
             page = report.ComparisonPage(title=c.title, columns=c.columns, rows=rows, description=c.description,
                                          job_title=self.job.title, index_href="../index.html",
                                          shared_camera=getattr(c, "camera", "shared") == "shared")
@@ -1197,6 +1282,22 @@ class Runner:
         path = self.layout.shard_json(*self.shard) if self.shard else self.layout.run_json
         write_json_atomic(path, man)
         return path
+
+
+def _caption(t: PlannedTask, spec: Mapping[str, Any]) -> str | None:
+    """The caption drawn across a task's video: `caption: prompt` (default; nothing for an empty
+    prompt), `label` (the task's label) or `none`."""
+    mode = spec.get("caption", "prompt")
+    if mode == "label":
+        return t.label or None
+    if mode == "none":
+        return None
+    return t.params.get("prompt") or None
+
+
+def _drawn_label(t: PlannedTask, spec: Mapping[str, Any]) -> str:
+    """The label drawn in a task's video ('' with `labels: false`)."""
+    return t.label if spec.get("labels", True) else ""
 
 
 def _baseline_target(ref: SkeletonRef | None, model: str) -> Any:

@@ -69,8 +69,10 @@ TOKEN_ALPHABET = "0123456789abcdefghijklmnopqrstuvwxyz"
 def study_render_spec(job_render: Mapping[str, Any] | None, study_render: Mapping[str, Any] | None) -> dict:
     """The study's clip render spec: STUDY_RENDER <- the job's defaults.render <- study.render."""
     out = dict(STUDY_RENDER)
-    for src in (job_render or {}), (study_render or {}):
-        out.update({k: v for k, v in src.items() if k in STUDY_RENDER and v is not None})
+    # `caption` and `badges` are study keys: the job's `caption` (prompt | label | none) styles task videos.
+    out.update({k: v for k, v in (job_render or {}).items()
+                if k in STUDY_RENDER and k not in ("caption", "badges") and v is not None})
+    out.update({k: v for k, v in (study_render or {}).items() if k in STUDY_RENDER and v is not None})
     return out
 
 

@@ -250,11 +250,6 @@ def load_map(name_or_path: str | Path) -> TopologyMap:
     return _load_map_cached(str(_resolve(name_or_path, "topology map").resolve()))
 
 
-def list_topologies() -> list[str]:
-    """Built-in topology names."""
-    return sorted(p.stem for p in TOPOLOGY_DIR.glob("*.yaml") if "joints" in (_read_yaml(p) or {}))
-
-
 def default_skeleton(topology: str | Path = CANONICAL) -> Skeleton:
     """The topology's default skeleton (flowreel22: the mean Bandai-Namco T-pose, cm), stored in the
     YAML so that no data is needed at run time."""

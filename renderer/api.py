@@ -118,12 +118,28 @@ def render_frames(scene: Scene | Character | Sequence[Character], settings: Rend
         return write_png_sequence(gen(), directory)
 
 
+def poster_index(frame: int | str | None, n_frames: int) -> int:
+    """The output frame a poster shows: "first" = 0, "middle" (or None) = n // 2, an index clamped
+    to the clip. Pages start their scrubber and counter at the same index."""
+    n = max(1, int(n_frames))
+    if frame is None or frame == "middle":
+        k = n // 2
+    elif frame == "first":
+        k = 0
+    elif isinstance(frame, str) and frame.strip().isdigit():
+        k = int(frame)
+    elif isinstance(frame, int) and not isinstance(frame, bool):
+        k = frame
+    else:
+        raise RenderInputError(f"poster frame {frame!r}: expected 'first', 'middle' or a frame index")
+    return min(max(k, 0), n - 1)
+
+
 def render_poster(scene: Scene | Character | Sequence[Character], settings: RenderSettings | None,
-                  path: str | Path, frame: int | None = None) -> Path:
-    """One frame (default: the middle one) as PNG."""
+                  path: str | Path, frame: int | str | None = None) -> Path:
+    """One frame as PNG: `frame` is an output frame index, "first" or "middle" (default)."""
     with FrameStream(_as_scene(scene), settings) as fs:
-        k = fs.n_frames // 2 if frame is None else int(frame)
-        return save_png(path, fs.frame(min(max(k, 0), fs.n_frames - 1)))
+        return save_png(path, fs.frame(poster_index(frame, fs.n_frames)))
 
 
 def render_thumbnail(scene: Scene | Character | Sequence[Character], settings: RenderSettings | None,

@@ -74,6 +74,7 @@ class Row:
     label: str
     clips: list[Clip | None]
     plots: list[Plot] = field(default_factory=list)
+    start: int = 0  # the frame the row's scrubber, counter and videos start at (the posters' frame)
 
 
 @dataclass
@@ -437,9 +438,11 @@ def write_comparison_page(path: str | Path, page: ComparisonPage, assets: str = 
         # the row's frame count in the row's fps (clips may have other rates: they sync by time)
         frames = max([int(round(c.frames * fps / c.fps)) for c in r.clips if c is not None and c.video and c.fps]
                      or [0])
-        rows.append({"r": r, "i": i, "fps": fps, "frames": frames,
+        start = min(max(int(r.start), 0), max(frames - 1, 0))
+        rows.append({"r": r, "i": i, "fps": fps, "frames": frames, "start": start,
                      "clips": [_clip_context(c) for c in r.clips]})
-    data = {"rows": [{"label": x["r"].label, "fps": x["fps"], "frames": x["frames"]} for x in rows]}
+    data = {"rows": [{"label": x["r"].label, "fps": x["fps"], "frames": x["frames"], "start": x["start"]}
+                     for x in rows]}
     ncols = max([len(page.columns)] + [len(r.clips) for r in page.rows])
     ctx = {"page": page, "rows": rows, "data": data, "assets": assets, "ncols": ncols,
            "params": _table(page.rows, "params"), "metrics": _table(page.rows, "metrics")}

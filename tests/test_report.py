@@ -214,7 +214,7 @@ def test_page_in_chromium_plays_videos_in_sync_without_errors(tmp_path):
         page.evaluate("""(() => { const s = document.querySelector('#row-0 .scrub'); s.value = '30';
                           s.dispatchEvent(new Event('input', {bubbles: true})); })()""")
         assert at_frame(30)(until(at_frame(30))), _times(page)
-        assert page.evaluate("document.querySelector('#row-0 .time').textContent").startswith("frame 30 / 89")
+        assert page.evaluate("document.querySelector('#row-0 .time').textContent").startswith("frame 31 / 90")
 
         _click(page, "#row-0 [data-act='next']")
         assert at_frame(31)(until(at_frame(31))), _times(page)

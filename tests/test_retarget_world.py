@@ -156,7 +156,35 @@ def test_long_edits_and_generation_keep_their_length(engine, data_root):
                        postprocess=False)
         assert out.n_frames == slow.n_frames and out.meta["windows"] > 5
         assert np.isfinite(out.positions()).all()
+    # the longest shared Mixamo clip as it comes (909 frames at 60 fps)
+    longest = api.retarget(engine, src, tgt, steps=1, postprocess=False)
+    assert longest.n_frames == src.n_frames == 909 and longest.fps == 60.0
     gen = api.generate(engine, "a person walks forward", frames=300, solver="euler", steps=2, postprocess=False)[0]
     assert gen.n_frames == 300
     acc = _accel(gen.positions())
     assert acc.max() < 50 * np.median(acc) + 1.0  # no blow-up at the window joins of the sampler
+
+
+def test_window_blend_joins_disagreeing_windows_without_a_jump():
+    """Two world-frame windows that disagree on position (an edit that slowed the walk) join with
+    continuous root velocity and rotations: no jump at either end of the overlap."""
+    from flowcore.topology import default_skeleton
+
+    sk = default_skeleton()
+    n, L, K = 200, 120, 40
+    starts = [0, n - L]
+    t = np.arange(n, dtype=np.float64)
+    parts = []
+    for s, speed, yaw in zip(starts, (2.0, 1.5), (0.0, 0.3)):
+        tt = t[s:s + L]
+        root = np.stack([0 * tt, 90 + 0 * tt, speed * tt], -1)  # window 2 starts 40 cm "behind"
+        local = np.broadcast_to(np.eye(3), (L, sk.num_joints, 3, 3)).copy()
+        local[:, 0] = axis_angle_to_matrix(torch.tensor([0.0, yaw, 0.0], dtype=torch.float64)).numpy()
+        parts.append(Motion(sk, local, root, 30.0, {}))
+    out = api._blend_windows(parts, starts, n, K)
+    assert out.n_frames == n
+    v = np.diff(out.root_pos[:, 2])
+    assert np.abs(np.diff(v)).max() < 0.05  # velocity changes smoothly from 2.0 to 1.5 cm/frame
+    assert v[:60] == pytest.approx(2.0) and v[-60:] == pytest.approx(1.5)
+    yaw = np.arctan2(out.local_rot[:, 0, 0, 2], out.local_rot[:, 0, 0, 0])
+    assert np.abs(np.diff(yaw)).max() < 0.3 / 20 and yaw[0] == pytest.approx(0.0) and yaw[-1] == pytest.approx(0.3)

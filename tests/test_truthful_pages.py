@@ -43,7 +43,8 @@ def _sink(req: TaskRequest):
 JOB = f"""
 name: tp
 defaults:
-  render: {{width: 128, height: 128, fps: 10, filmstrip: 0, shadows: false}}
+  render: {{width: 128, height: 128, fps: 10, filmstrip: 0, shadows: false, poster_frame: middle,
+            colors: {{reference: "#3878d9", ours: "#3878d9"}}}}  # one blue: the figure masks below
 tasks:
   - {{id: walk, kind: import, source: "{WALK}", prompt: a person walks, seconds: 1}}
   - {{id: small, kind: retarget, source: walk, target_skeleton: child, label: small one}}

@@ -26,6 +26,9 @@ def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
                    "out/<command>-<source or prompt>")
     g.add_argument("--order", type=rotation_order, default="ZXY",
                    help="rotation order of the written BVH (default ZXY)")
+    g.add_argument("--render", action="store_true",
+                   help="also write video.mp4 and poster.png beside the motion (512x512, captioned with the "
+                        "prompt; the job keys' defaults, see docs/JOBS.md) and print how to view them")
 
 
 def seed_value(value: str) -> int:
@@ -189,8 +192,9 @@ def default_out(command: str, name: str) -> str:
     return str(Path("out") / f"{command}-{safe}")
 
 
-def write_outputs(motions: list, out: str, order: str) -> list[dict]:
-    """Save each motion as .npz + .bvh in `out` and a manifest.json listing them."""
+def write_outputs(motions: list, out: str, order: str, render: bool = False) -> list[dict]:
+    """Save each motion as .npz + .bvh in `out` and a manifest.json listing them; with `render`,
+    also a video and poster of each (see render_outputs)."""
     from flowcore.atomic import atomic_write_json
     from flowcore.motion import save_motion
 
@@ -202,7 +206,40 @@ def write_outputs(motions: list, out: str, order: str) -> list[dict]:
         save_motion(m, d / f"{stem}.npz")
         save_motion(m, d / f"{stem}.bvh", order=order)
         rows.append({"npz": f"{stem}.npz", "bvh": f"{stem}.bvh", "frames": m.n_frames, "fps": m.fps, "meta": m.meta})
+    if render:
+        render_outputs(d, rows, motions)
     atomic_write_json(d / "manifest.json", {"outputs": rows})
     for r in rows:
         print(d / r["npz"])
+    if render:
+        for r in rows:
+            print(d / r["video"])
+        first = (d / rows[0]["video"]).absolute()
+        print(f"view: xdg-open {first}   (or open file://{first} in a browser; poster: {rows[0]['poster']})")
     return rows
+
+
+def render_outputs(d: Path, rows: list[dict], motions: list) -> None:
+    """Render each saved motion (rows from write_outputs) to <stem>.mp4 + poster beside it: video.mp4
+    and poster.png for a single motion. The settings are a job's `defaults.render` (the prompt as
+    caption, no label); adds "video"/"poster" to each row. Render failures (no off-screen OpenGL, no
+    encoder) are an OutputError naming the saved motion."""
+    from flowcore.errors import OutputError
+    from flowcore.jobs import OKABE_ITO, RenderSpec
+    from flowcore.runner import render_task
+
+    spec = RenderSpec().model_dump()
+    spec.pop("colors", None)
+    spec["color"] = OKABE_ITO[0]
+    for r, m in zip(rows, motions):
+        stem = r["npz"][: -len(".npz")]
+        video = d / ("video.mp4" if stem == "motion" else f"{stem}.mp4")
+        poster = d / ("poster.png" if stem == "motion" else f"{stem}.poster.png")
+        prompt = (m.meta or {}).get("prompt") if isinstance(getattr(m, "meta", None), dict) else None
+        req = {"motion": str(d / r["npz"]), "video": str(video), "poster": str(poster), "filmstrip": None,
+               "filmstrip_frames": 0, "render": spec, "label": "", "caption": prompt or None}
+        try:
+            render_task(req)
+        except Exception as exc:  # noqa: BLE001 - the motion is saved; say why there is no video
+            raise OutputError(f"the motion is saved ({d / r['npz']}) but rendering it failed: {exc}", video) from exc
+        r["video"], r["poster"] = video.name, poster.name

@@ -80,5 +80,5 @@ def run(args: argparse.Namespace) -> int:
     m.meta["source"] = str(args.source)
     if "crop" in src.meta:  # --start/--seconds, in seconds and frames
         m.meta["crop"] = src.meta["crop"]
-    write_outputs([m], args.out or default_out("edit", args.source), args.order)
+    write_outputs([m], args.out or default_out("edit", args.source), args.order, render=args.render)
     return 0

@@ -55,5 +55,5 @@ def run(args: argparse.Namespace) -> int:
                                seconds=D.GENERATE.seconds if args.frames is None and args.seconds is None else args.seconds,
                                samples=args.samples, seed=args.seed, solver=args.solver, steps=args.steps,
                                w_text=args.w_text, w_skel=args.w_skel, postprocess=args.postprocess, progress=prog)
-    write_outputs(motions, args.out or default_out("generate", args.prompt), args.order)
+    write_outputs(motions, args.out or default_out("generate", args.prompt), args.order, render=args.render)
     return 0

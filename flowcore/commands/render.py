@@ -5,7 +5,10 @@
     flowreel render gen.npz ref.npz --layout overlay --ghost --out overlay.mp4
     flowreel render walk.bvh --style mannequin --camera orbit --size 1024 --out walk.webm
     flowreel render walk.bvh --filmstrip --poster --thumbnail --out figs/   # + PNG/PDF filmstrip, poster, GIF
+    flowreel render out/generate-a-person-walks/motion.npz --out walk.mp4  # captioned with the stored prompt
 
+The caption is --caption, else the prompt stored in a .npz motion (meta "prompt"; --no-caption: none);
+labels are --labels, else the file stems (the folder's name for a generic motion.npz).
 --out is a file (.mp4, .webm, .gif, .webp, .png = poster/grid still) or a folder (one video per
 motion, or one for --layout side-by-side|overlay|grid). A JSON manifest (render.json in the folder,
 or OUT.json beside a file) lists what was written, the settings and timings.
@@ -129,13 +132,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.add_argument("--labels", default=None, metavar="A,B,..", help="labels (default: file names)")
     m.add_argument("--columns", type=int, default=None, help="grid columns")
     o = p.add_argument_group("outputs")
-    o.add_argument("--caption", default=None, help="caption text (e.g. the prompt)")
+    o.add_argument("--caption", default=None,
+                   help="caption text (default: the prompt stored in a .npz motion, if any)")
+    o.add_argument("--no-caption", action="store_true", help="no caption (not even the stored prompt)")
     o.add_argument("--no-counter", action="store_true", help="no frame counter")
     o.add_argument("--codec", choices=("h264", "vp9"), default=None, help="video codec for folder outputs (default h264)")
     o.add_argument("--crf", type=int, default=None, help="encoder quality (default 20 H.264 / 34 VP9)")
     o.add_argument("--preset", default="veryfast", help="x264 preset (default veryfast)")
     o.add_argument("--poster", action="store_true", help="also write a PNG poster frame")
-    o.add_argument("--thumbnail", choices=("gif", "webp"), default=None, help="also write an animated thumbnail")
+    o.add_argument("--poster-frame", default="middle", metavar="first|middle|N",
+                   help="the poster's frame: first, middle (default) or an output frame index")
+    o.add_argument("--thumbnail", nargs="?", const="gif", choices=("gif", "webp"), default=None,
+                   help="also write an animated thumbnail: gif (default when no value is given) or webp")
     o.add_argument("--filmstrip", action="store_true", help="also write filmstrip stills (PNG + PDF)")
     o.add_argument("--poses", type=int, default=7, help="poses per filmstrip (default 7)")
     o.add_argument("--png-frames", action="store_true", help="write a PNG frame sequence instead of a video")
@@ -195,6 +203,25 @@ def motion_to_character(motion: Any, label: str = "", color: Any = None, style: 
                      sides=sides, contacts=contacts, contact_joints=cj, label=label, color=color,
                      rotations=G if (style == "mesh" or mesh is not None) else None,
                      rest_positions=sk.rest_positions(), style=style, mesh=mesh, opacity=opacity)
+
+
+def stored_prompt(motion: Any) -> str | None:
+    """The prompt a flowreel .npz motion was made from (meta "prompt"), else None."""
+    meta = getattr(motion, "meta", None) or {}
+    p = meta.get("prompt") if isinstance(meta, dict) else None
+    return p.strip() if isinstance(p, str) and p.strip() else None
+
+
+def default_label(path: str) -> str:
+    """A motion's label: its file stem, with the folder's name for the generic names the model
+    commands write (motion.npz -> 'generate-a-person-walks', motion_001.npz -> '... motion_001')."""
+    stem = _stem(path)
+    parent = Path(path).absolute().parent.name
+    if parent and stem == "motion":
+        return parent
+    if parent and stem.startswith("motion_") and stem[7:].isdigit():
+        return f"{parent} {stem}"
+    return stem
 
 
 def _stem(path: str) -> str:
@@ -260,13 +287,16 @@ def _run(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     settings, notes = settings_from_args(args)
-    settings = settings.replace(fps=args.fps, speed=args.speed, frame_range=args.frames, caption=args.caption,
+    settings = settings.replace(fps=args.fps, speed=args.speed, frame_range=args.frames, caption=None,
                                 show_frame_counter=not args.no_counter, crf=args.crf, preset=args.preset)
     settings, more = settings.checked()
     notes += more
     for n in notes:
         print(f"flowreel render: note: {n}", file=sys.stderr)
 
+    from renderer.api import poster_index
+
+    poster_index(args.poster_frame, 1)  # a bad --poster-frame fails before any rendering
     out = Path(args.out)
     suffix = out.suffix.lower()
     single_file = suffix in VIDEO_SUFFIXES + STILL_SUFFIXES
@@ -278,7 +308,7 @@ def _run(args: argparse.Namespace) -> int:
                          "or give a folder as --out", out)
     if args.ghost and args.layout != "overlay":
         raise InputError("--ghost needs --layout overlay")
-    labels = [_stem(m) for m in args.motions]
+    labels = [default_label(m) for m in args.motions]
     if args.labels is not None:
         labels = [x.strip() for x in args.labels.split(",")]
         if len(labels) != len(args.motions):
@@ -294,6 +324,9 @@ def _run(args: argparse.Namespace) -> int:
             raise InputError(str(exc)) from exc
 
     motions = [load_motion_checked(m, args.topology, args.topology_map, args.up, args.scale) for m in args.motions]
+    # Captions: --caption, else each motion's stored prompt (one scene of several: their common prompt).
+    prompts = [None if args.no_caption else (args.caption or stored_prompt(m)) for m in motions]
+    common = prompts[0] if len(set(prompts)) == 1 else None
     chars = []
     for i, (m, path) in enumerate(zip(motions, args.motions)):
         mesh = None
@@ -308,13 +341,13 @@ def _run(args: argparse.Namespace) -> int:
 
     outputs: list[dict] = []
     if args.layout == "separate":
-        jobs = [(Scene([c], caption=args.caption, time_shift="auto" if args.time_shift else False), _stem(p))
-                for c, p in zip(chars, args.motions)]
+        jobs = [(Scene([c], caption=cap, time_shift="auto" if args.time_shift else False), _stem(p))
+                for c, p, cap in zip(chars, args.motions, prompts)]
     elif args.layout == "grid":
         jobs = []
     else:
         lay = "side_by_side" if args.layout == "side-by-side" else "overlay"
-        jobs = [(Scene(chars, layout=lay, caption=args.caption, time_shift="auto" if args.time_shift else False),
+        jobs = [(Scene(chars, layout=lay, caption=common, time_shift="auto" if args.time_shift else False),
                  args.layout)]
     codec_suffix = ".webm" if args.codec == "vp9" else ".mp4"
     out_dir = out.parent if single_file else out
@@ -330,7 +363,7 @@ def _run(args: argparse.Namespace) -> int:
         path = target("grid")
         n_est = max(c.n_frames for c in chars)
         with _progress(n_est, "grid", args.quiet) as bar:
-            res = render_grid(scenes, settings, path, labels=labels, columns=args.columns, title=args.caption,
+            res = render_grid(scenes, settings, path, labels=labels, columns=args.columns, title=common,
                               progress=bar.update)
         outputs.append({"kind": "grid", **res.to_dict()})
         print(res.path)
@@ -352,14 +385,14 @@ def _run(args: argparse.Namespace) -> int:
             print(f"{res.path}  ({res.frames} frames {res.width}x{res.height} @ {res.fps:g} fps, "
                   f"{res.seconds:.1f} s = {fps_r:.0f} frames/s, {res.platform})")
         elif kind == ".png":
-            outputs.append({"kind": "poster", "path": str(render_poster(scene, settings, path))})
+            outputs.append({"kind": "poster", "path": str(render_poster(scene, settings, path, args.poster_frame))})
             print(path)
         elif kind in (".gif", ".webp"):
             outputs.append({"kind": "thumbnail", "path": str(render_thumbnail(scene, settings, path))})
             print(path)
         base = out_dir / stem if not single_file else out.with_suffix("")
         if args.poster and kind != ".png":
-            pp = render_poster(scene, settings, base.with_name(base.name + ".poster.png"))
+            pp = render_poster(scene, settings, base.with_name(base.name + ".poster.png"), args.poster_frame)
             outputs.append({"kind": "poster", "path": str(pp)})
             print(pp)
         if args.thumbnail and kind not in (".gif", ".webp"):

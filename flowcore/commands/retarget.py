@@ -15,7 +15,10 @@ from flowcore.commands.edit import add_transport_options
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("retarget", help="retarget a motion to another skeleton of the topology (FlowEdit)",
                        description="c_s = (null, S) -> c_t = (null, S'). The output is the predicted rotations "
-                       "applied to the fixed target skeleton by FK (paper).")
+                       "applied to the fixed target skeleton by FK (paper), in the source's world (it starts "
+                       "where the source starts, faces where it faces, and travels its path scaled by the "
+                       "hip-height ratio, as Copy does), with the source's frame count and fps, for a source "
+                       "of any length (overlapping 4-s windows).")
     p.add_argument("--source", required=True, help="source motion: BVH of the topology or flowreel .npz")
     p.add_argument("--target-skeleton", required=True, help="preset name, T-pose BVH file or Mixamo character folder")
     p.add_argument("--method", choices=list(D.RETARGET_METHODS), default=D.RETARGET.method,
@@ -62,5 +65,5 @@ def run(args: argparse.Namespace) -> int:
     m.meta["method"] = args.method
     if "crop" in src.meta:  # --start/--seconds, in seconds and frames
         m.meta["crop"] = src.meta["crop"]
-    write_outputs([m], args.out or default_out("retarget", args.source), args.order)
+    write_outputs([m], args.out or default_out("retarget", args.source), args.order, render=args.render)
     return 0

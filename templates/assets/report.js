@@ -5,6 +5,8 @@
  * than half a frame is seeked to the leader's time. Step buttons move exactly one frame (1/fps);
  * seeks land in the middle of a frame ((n + 0.5) / fps) so rounding of timestamps cannot show the
  * neighbouring frame. Errors are shown in the row's status line, never thrown.
+ * A row starts at its posters' frame (data "start", the job's `poster_frame`): the videos are seeked
+ * there once loaded and the counter reads it, numbered from 1 like the counter drawn in the videos.
  */
 (function () {
   'use strict';
@@ -22,6 +24,8 @@
     this.fps = parseFloat(info.fps || root.dataset.fps) || 30;
     this.frames = parseInt(info.frames || root.dataset.frames, 10) || 0;
     this.leader = this.videos[0] || null;
+    this.start = parseInt(info.start || root.dataset.start, 10) || 0;
+    this.touched = false;  // no play, seek or step yet: the row shows its start frame
     this.playing = false;
     this.raf = 0;
     this.playBtn = root.querySelector('[data-act="play"]');
@@ -72,6 +76,7 @@
     var self = this;
     this.videos.forEach(function (v) {
       v.addEventListener('loadedmetadata', function () {
+        if (!self.touched && self.start > 0) { v.currentTime = self.clampFor(v, self.timeOf(self.start)); }
         self.chooseLeader();
         if (self.scrub) { self.scrub.max = String(self.frameCount() - 1); }
         self.render();
@@ -118,6 +123,7 @@
   SyncRow.prototype.play = function () {
     var self = this;
     if (!this.leader) { return; }
+    this.touched = true;
     if (this.leader.ended || this.frameOf(this.leader.currentTime) >= this.frameCount() - 1) {
       this.seekAll(0);
     }
@@ -152,6 +158,7 @@
   };
 
   SyncRow.prototype.seekFrame = function (frame) {
+    this.touched = true;
     var f = Math.max(0, Math.min(this.frameCount() - 1, frame));
     this.seekAll(this.timeOf(f));
     this.render(f);
@@ -199,11 +206,12 @@
 
   SyncRow.prototype.render = function (frame) {
     if (!this.leader) { return; }
-    var f = (frame === undefined) ? this.frameOf(this.leader.currentTime) : frame;
+    var f = (frame !== undefined) ? frame : (this.touched ? this.frameOf(this.leader.currentTime)
+                                                           : Math.min(this.start, this.frameCount() - 1));
     var n = this.frameCount();
     if (this.scrub && document.activeElement !== this.scrub) { this.scrub.value = String(f); }
     if (this.timeEl) {
-      this.timeEl.textContent = 'frame ' + f + ' / ' + (n - 1) + ' \u00b7 ' + (f / this.fps).toFixed(2) + ' s';
+      this.timeEl.textContent = 'frame ' + (f + 1) + ' / ' + n + ' \u00b7 ' + (f / this.fps).toFixed(2) + ' s';
     }
     if (this.playBtn) { this.playBtn.textContent = this.playing ? '\u275a\u275a Pause' : '\u25b6 Play'; }
   };
