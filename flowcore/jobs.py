@@ -317,7 +317,8 @@ def _even(v: int | None) -> int | None:
 #: Okabe & Ito's colour-blind-safe palette, in the order methods get it (`ours` is always the first
 #: colour, other methods take the rest in order of first appearance in the job).
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#000000", "#F0E442")
-RENDER_STYLES = ("stick", "mannequin")
+RENDER_STYLES = ("stick", "mannequin", "mesh")
+MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
 _HEX_RE = re.compile(r"^#(?:[0-9a-fA-F]{3}|[0-9a-fA-F]{6})$")
 
 
@@ -353,7 +354,8 @@ class RenderSpec(_Model):
     camera: Literal["follow", "fixed", "orbit"] = "follow"
     shadows: bool = True
     floor: bool = True
-    style: Literal["stick", "mannequin"] = "stick"
+    style: Literal["stick", "mannequin", "mesh"] = "stick"
+    mesh: StrictStr | None = None  # style mesh: a mesh file in the skeleton's T-pose (skinned, fitted to it)
     colors: dict[StrictStr, Color] = {}  # method -> colour; methods not named get the Okabe-Ito palette
     azimuth: Azimuth = 30.0  # degrees around +Y; 0 = in front of a +Z-facing character
     elevation: Elevation = 15.0  # degrees above the horizon
@@ -377,7 +379,8 @@ class RenderOverride(_Model):
     camera: Literal["follow", "fixed", "orbit"] | None = None
     shadows: bool | None = None
     floor: bool | None = None
-    style: Literal["stick", "mannequin"] | None = None
+    style: Literal["stick", "mannequin", "mesh"] | None = None
+    mesh: StrictStr | None = None
     colors: dict[StrictStr, Color] | None = None
     color: Color | None = None  # this task's colour (wins over `colors`)
     azimuth: Azimuth | None = None
@@ -395,7 +398,9 @@ class ComparisonRender(RenderOverride):
 
     @model_validator(mode="after")
     def _page_keys(self):
-        for k in ("video", "filmstrip", "color"):
+        if self.style == "mesh":
+            raise ValueError("style mesh is a task (or defaults) key: it needs the task's `mesh` file")
+        for k in ("video", "filmstrip", "color", "mesh"):
             if getattr(self, k) is not None:
                 raise ValueError(f"'{k}' is a task key; a comparison's render takes the styling keys "
                                  "(style, colors, camera, azimuth, elevation, distance, labels, caption, counter, "
@@ -1463,6 +1468,15 @@ class _Resolver:
             return swept.get(key, base + (key,))
 
         render = merge_render(d.render.model_dump(), t.render.model_dump() if t.render is not None else None)
+        if render.get("mesh") is not None or render.get("style") == "mesh":
+            tr = t.render
+            if render.get("style") != "mesh" or render.get("mesh") is None:
+                own = tr is not None and (tr.mesh is not None or tr.style is not None)
+                raise self.err("render: `style: mesh` and `mesh: <file>` go together (a mesh file in the "
+                               "skeleton's T-pose; other styles take no mesh)",
+                               base + ("render",) if own else ("defaults", "render"))
+            mpath = base + ("render", "mesh") if tr is not None and tr.mesh is not None else ("defaults", "render", "mesh")
+            render["mesh"] = str(self.file_path(render["mesh"], mpath, "render.mesh", suffixes=MESH_SUFFIXES))
         method = _display_method(t)
         label = t.label or tid
         where = self.smap.value(base)

@@ -8,7 +8,9 @@ How it runs:
   state) while later model tasks continue, or inline with jobs == 1.
 - Cache: each task's motion is keyed by sha256(resolved spec, its input's key or file hash,
   skeleton file hashes, checkpoint id, model-code version); its renders by sha256(motion key,
-  render settings, label, render-code version). A task is skipped when `tasks/<id>/task.json`
+  every render setting (style, resolved colour, camera, text, poster frame, ...), the label and
+  caption drawn, render-code version); comparison cells restyled by a comparison's `render:` or
+  shared camera likewise, under compare/<id>/. A task is skipped when `tasks/<id>/task.json`
   holds the same key and every file it lists still has the recorded sha256, so a file from an
   interrupted run (all writes are temp + rename, task.json last) is never trusted.
 - A lock file (`fcntl.flock`, released by the kernel even after kill -9) stops two runs writing one
@@ -362,11 +364,22 @@ def render_task(req: dict) -> dict:
     spec = dict(req["render"])
     settings = render_settings(spec, req.get("camera_distance"), req.get("camera_target_y"))
     contacts = a.get("contacts") if a.get("contact_joints") is not None else None
-    char = renderer.Character(positions=a["positions"], parents=a["parents"], fps=float(a["fps"]),
-                              joint_names=[str(n) for n in a.get("joint_names", [])] or None,
-                              label=req.get("label") or "", contacts=contacts,
-                              contact_joints=a.get("contact_joints") if contacts is not None else None,
-                              color=hex_rgb(spec.get("color")), style=spec.get("style", "stick"))
+    if spec.get("style") == "mesh":  # skinned to the motion's rotations: needs the skeleton (flowcore)
+        from flowcore.commands.render import motion_to_character
+        from flowcore.motion import load_motion
+        from renderer.skinning import MeshBinding
+
+        m = load_motion(req["motion"])
+        binding = MeshBinding.from_mesh(spec["mesh"], m.skeleton.rest_positions(), list(m.skeleton.parents),
+                                        mode="lbs", fit="bbox", up="auto")
+        char = motion_to_character(m, label=req.get("label") or "", color=hex_rgb(spec.get("color")),
+                                   style="mesh", mesh=binding)
+    else:
+        char = renderer.Character(positions=a["positions"], parents=a["parents"], fps=float(a["fps"]),
+                                  joint_names=[str(n) for n in a.get("joint_names", [])] or None,
+                                  label=req.get("label") or "", contacts=contacts,
+                                  contact_joints=a.get("contact_joints") if contacts is not None else None,
+                                  color=hex_rgb(spec.get("color")), style=spec.get("style", "stick"))
     scene = renderer.Scene([char], caption=req.get("caption") or None)
     files: list[str] = []
     notes: list[str] = []
@@ -646,6 +659,9 @@ class Runner:
         """Every input of a render: the motion, all render settings (style, colour, camera, text,
         poster frame, ...), the label and caption drawn, the render code and the page floor."""
         spec = t.render if spec is None else spec
+        mesh = spec.get("mesh")
+        if mesh:  # the mesh file's content, not only its path
+            spec = {**spec, "mesh_sha256": sha256_file(mesh) if Path(mesh).is_file() else None}
         return sha256_bytes(_canonical({"v": KEY_VERSION, "motion": mkey, "render": spec,
                                         "label": _drawn_label(t, spec), "caption": _caption(t, spec),
                                         "code": self.codes["render_code"], "floor": [0.0, PAGE_CHECKER_CM]}))

@@ -254,3 +254,45 @@ def test_page_reports_a_missing_video_without_script_errors(tmp_path):
         assert "missing.mp4" in msg
         # the failed load is a browser log entry, but no script error is thrown
         assert page.errors and all(e.startswith("log ") for e in page.errors), page.errors
+
+
+@pytest.mark.browser
+@needs_chromium
+def test_row_starts_at_its_poster_frame_and_counts_like_the_video(tmp_path):
+    """A row with start = 45 (the job's poster_frame) opens on frame 45: the scrubber, the counter
+    ("frame 46 / 90", numbered from 1 like the counter drawn in the videos) and every video's time;
+    the first step goes on from there. Start 0 (poster_frame: first) opens on frame 0."""
+    write_h264(tmp_path / "a.mp4", 90, (200, 40, 40))
+    write_h264(tmp_path / "b.mp4", 60, (40, 200, 40))
+    write_h264(tmp_path / "c.mp4", 30, (40, 40, 200))  # shorter than the start: holds its last frame
+    report.copy_assets(tmp_path / "assets")
+    rows = [report.Row(label="mid", start=45, clips=[report.Clip(label="a", video="a.mp4", fps=FPS, frames=90),
+                                                     report.Clip(label="b", video="b.mp4", fps=FPS, frames=60),
+                                                     report.Clip(label="c", video="c.mp4", fps=FPS, frames=30)]),
+            report.Row(label="first", clips=[report.Clip(label="a", video="a.mp4", fps=FPS, frames=90)])]
+    path = report.write_comparison_page(tmp_path / "compare.html",
+                                        report.ComparisonPage(title="t", columns=["A", "B", "C"], rows=rows))
+    text = path.read_text()
+    assert 'value="45"' in text and "frame 46 / 90</span>" in text and "frame 1 / 90</span>" in text
+    frame = 1.0 / FPS
+    with Chromium() as browser:
+        page = browser.open(path)
+        page.wait_for("Array.from(document.querySelectorAll('video')).every(v => v.readyState >= 2 && !v.seeking)")
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and abs(_times(page)[0]["t"] - 45.5 / FPS) > 0.5 * frame:
+            time.sleep(0.05)
+        a, b, c = _times(page)
+        assert abs(a["t"] - 45.5 / FPS) < 0.5 * frame, a
+        assert abs(c["t"] - (1.0 - 0.5 * frame)) < frame, c
+        assert abs(b["t"] - 45.5 / FPS) < 0.5 * frame, b  # the shorter clip (60 frames) is there too
+        assert page.evaluate("document.querySelector('#row-0 .scrub').value") == "45"
+        assert page.evaluate("document.querySelector('#row-0 .time').textContent").startswith("frame 46 / 90")
+        assert _times(page, 1)[0]["t"] == 0.0
+        assert page.evaluate("document.querySelector('#row-1 .time').textContent").startswith("frame 1 / 90")
+        _click(page, "#row-0 [data-act='next']")
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and abs(_times(page)[0]["t"] - 46.5 / FPS) > 0.5 * frame:
+            time.sleep(0.05)
+        assert abs(_times(page)[0]["t"] - 46.5 / FPS) < 0.5 * frame
+        assert page.evaluate("document.querySelector('#row-0 .scrub').value") == "46"
+        assert page.errors == [], page.errors
