@@ -75,12 +75,14 @@
   SyncRow.prototype.bind = function () {
     var self = this;
     this.videos.forEach(function (v) {
-      v.addEventListener('loadedmetadata', function () {
+      var onMeta = function () {
         if (!self.touched && self.start > 0) { v.currentTime = self.clampFor(v, self.timeOf(self.start)); }
         self.chooseLeader();
         if (self.scrub) { self.scrub.max = String(self.frameCount() - 1); }
         self.render();
-      });
+      };
+      v.addEventListener('loadedmetadata', onMeta);
+      if (v.readyState >= 1) { onMeta(); }  // metadata arrived before this script ran: no event will come
       var failed = function () { self.report('could not load video ' + (v.getAttribute('src') || '') + '.'); };
       v.addEventListener('error', failed);
       if (v.error || v.networkState === 3) { failed(); }  // failed before this script ran
