@@ -18,7 +18,8 @@ What a user gets back from edit / retarget / edit+retarget (`transport`):
   where it faces; a retarget travels the source's path scaled by the hip-height ratio about that
   start (decoded on the target's scale), as Copy does;
 - the source's frames: T frames in at the source's fps, T frames out at the same fps (the model
-  runs at its own fps in between; one extrapolated frame closes the forward differences);
+  runs at its own fps in between; frames extrapolated at the end close the forward differences,
+  and the detail the round trip through the model's fps removes is given back);
 - any length: a source longer than the model window is cut into overlapping windows, each
   canonicalised and transported on its own (all windows in one batch), decoded into the world and
   blended over the overlap (root x/z through blended velocities, so an edit that changes speed has
@@ -177,8 +178,9 @@ class Engine:
 
     # -- motion <-> features ---------------------------------------------------------------------
     def at_model_rate(self, motion: Motion, what: str = "source") -> Motion:
-        """A source on the model's topology, checked, at the model's fps, with one frame extrapolated
-        at the end (so that its T frames give T feature frames: features use forward differences)."""
+        """A source on the model's topology, checked, at the model's fps, with frames extrapolated at
+        the end so that the feature frames (forward differences: one fewer than the frames) cover the
+        whole source."""
         self.check_topology(motion.skeleton, what)
         if motion.n_frames < 2:
             raise InputError(f"{what} is too short ({motion.n_frames} frame(s)); need at least 2")
@@ -276,11 +278,6 @@ def extend_frames(m: Motion, k: int) -> Motion:
     return Motion(m.skeleton, local, root, m.fps, dict(m.meta), contacts)
 
 
-def _slice(m: Motion, a: int, b: int) -> Motion:
-    return Motion(m.skeleton, m.local_rot[a:b], m.root_pos[a:b], m.fps, dict(m.meta),
-                  None if m.contacts is None else m.contacts[a:b])
-
-
 def _blend_windows(parts: Sequence[Motion], starts: Sequence[int], n: int, overlap: int) -> Motion:
     """World-frame window motions (frames starts[i] .. starts[i] + len - 1 of an n-frame clip) ->
     one n-frame motion. Weights ramp over the overlap (flow.window_weights). Rotations: weighted
@@ -298,14 +295,12 @@ def _blend_windows(parts: Sequence[Motion], starts: Sequence[int], n: int, overl
     wsum = np.zeros(n)
     vsum = np.zeros(n)
     cont = np.zeros((n, 4))
-    ref = None
     for m, s in zip(parts, starts):
         L = m.n_frames
         w = window_weights(L, overlap).double().numpy()  # [L]
         qi = _to_quat(np.asarray(m.local_rot, np.float64))  # [L, J, 4]
-        if ref is None:
-            ref = qi[0]
-        sign = np.sign(np.sum(qi * q[s:s + L] if wsum[s] > 0 else qi * ref, axis=-1, keepdims=True))
+        # the hemisphere of what earlier windows put there (nothing yet: either sign, q is normalised)
+        sign = np.sign(np.sum(qi * q[s:s + L], axis=-1, keepdims=True))  # [L, J, 1]
         q[s:s + L] += w[:, None, None] * qi * np.where(sign == 0, 1, sign)
         y[s:s + L] += w * m.root_pos[:, 1]
         vel[s:s + L - 1] += w[:-1, None] * np.diff(m.root_pos[:, [0, 2]], axis=0)
@@ -327,11 +322,7 @@ def _at_source_frames(m: Motion, fps: float, T: int) -> Motion:
     """`m` resampled to the source's `fps` and cut to its T frames (`at_model_rate` makes `m` cover
     the whole source; the last frame is held should rounding still fall short)."""
     out = m.resampled(fps) if abs(m.fps - fps) > 1e-6 else m
-    if out.n_frames < T:
-        idx = np.minimum(np.arange(T), out.n_frames - 1)
-        out = Motion(out.skeleton, out.local_rot[idx], out.root_pos[idx], out.fps, out.meta,
-                     None if out.contacts is None else out.contacts[idx])
-    return _slice(out, 0, T)
+    return out.take(np.minimum(np.arange(T), out.n_frames - 1))
 
 
 def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, target_skeleton: Skeleton | None,
@@ -357,7 +348,7 @@ def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, t
     overlap = window_overlap(engine)
     starts = window_starts(n, W, overlap) if n > W else [0]
     L = min(n, W)
-    encoded = [engine.encode(_slice(base, s, s + L + 1)) for s in starts]  # [(x [1, L, D], frame)]
+    encoded = [engine.encode(base.take(slice(s, s + L + 1))) for s in starts]  # [(x [1, L, D], frame)]
     x_all = torch.cat([x for x, _ in encoded])  # [n_windows, L, D]
     parts: list[Motion] = []
     done = [0]

@@ -28,7 +28,7 @@ RETARGET_METHODS = ("flow", "copy", "copy_ik")  # the model, then the model-free
 # the zero-transport decode. The x1 rule de/dtau = dx1 integrates to at most (1 - tau_min) max|dx1|
 # and fades out continuously (0.015-0.023 cm at 0.99, 0.17-0.23 cm at 0.9), and it scored better
 # against Mixamo's ground truth at every tau_min tried (tests/test_retarget_world.py, docs/RESULTS.md).
-FLOWEDIT_VARIANT_WHY = "x1: fades out as tau_min -> 1; the velocity rule does not (see comment)"
+FLOWEDIT_VARIANT = "x1"
 
 SEED = 0
 #: Largest seed (job files and --seed): torch generators take signed 64-bit seeds, and samples /
@@ -54,24 +54,30 @@ class GenerateDefaults:
 
 
 @dataclass(frozen=True)
-class EditDefaults:
-    """FlowEdit text edit (paper Sec. Motion Editing: text guidance 1.5 source / 3.5 target,
-    skeleton 1.0, tau_min about 0.1)."""
+class TransportDefaults:
+    """What every FlowEdit transport (edit, retarget, both) shares."""
 
-    tau_min: float = 0.1
     steps: int = STEPS
-    w_src: float = 1.5
-    w_tgt: float = 3.5
-    w_skel: float = 1.0
     n_avg: int = 1
     tail_steps: int = 0
-    variant: str = "x1"  # see FLOWEDIT_VARIANT_WHY
+    variant: str = FLOWEDIT_VARIANT
     seed: int = SEED
     postprocess: bool = POSTPROCESS
 
 
 @dataclass(frozen=True)
-class RetargetDefaults:
+class EditDefaults(TransportDefaults):
+    """FlowEdit text edit (paper Sec. Motion Editing: text guidance 1.5 source / 3.5 target,
+    skeleton 1.0, tau_min about 0.1)."""
+
+    tau_min: float = 0.1
+    w_src: float = 1.5
+    w_tgt: float = 3.5
+    w_skel: float = 1.0
+
+
+@dataclass(frozen=True)
+class RetargetDefaults(TransportDefaults):
     """FlowEdit retargeting (paper Sec. Motion Retargeting: empty text, skeleton guidance 0.8,
     start step 5..40 of 100, i.e. tau_min 0.05..0.4). `method`: `flow` (the model) or a baseline.
     Text + skeleton at once (`edit_retarget`, `flowreel edit --target-skeleton`) takes its
@@ -81,14 +87,8 @@ class RetargetDefaults:
     # `flowreel eval retarget`, docs/RESULTS.md): the paper's 0.05-0.4 moved this model further from
     # Mixamo's ground truth than Copy is
     tau_min: float = 0.9
-    steps: int = STEPS
     w_skel: float = 0.8
     w_text: float = 0.0
-    n_avg: int = 1
-    tail_steps: int = 0
-    variant: str = "x1"  # see FLOWEDIT_VARIANT_WHY
-    seed: int = SEED
-    postprocess: bool = POSTPROCESS
     method: str = "flow"
 
 

@@ -551,11 +551,6 @@ class RetargetSettings:
     seed: int = 0
 
 
-def hip_height(skeleton) -> float:
-    """T-pose root height above the lowest foot joint (cm), `Skeleton.hip_height`."""
-    return skeleton.hip_height()
-
-
 def floor_aligned(positions: np.ndarray, skeleton) -> np.ndarray:
     """Positions [T, J, 3] on their own floor (lowest-10% foot-joint height = 0) with the first-frame
     root at x = z = 0 (the alignment of the retargeting error)."""

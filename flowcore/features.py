@@ -396,13 +396,8 @@ def _scaled_parts(motion: "Motion") -> tuple[np.ndarray, np.ndarray, "Canonical"
     """(x_gen, x_ret) in hip heights (float64) and the canonicalisation they were taken in."""
     canon = canonicalize(motion)
     g, r = _encode_parts(canon)
-    J = motion.skeleton.num_joints
-    mask = length_mask(J)
     h = motion.skeleton.hip_height()
-    lay = FeatureLayout(J)
-    g[:, mask[lay.gen]] /= h
-    r[:, mask[lay.ret]] /= h
-    return g, r, canon
+    return _scale_lengths(g, 1.0 / h, "gen"), _scale_lengths(r, 1.0 / h, "ret"), canon
 
 
 def encode_with_frame(motion: "Motion") -> tuple[np.ndarray, WorldFrame]:
@@ -436,19 +431,13 @@ def _as_np(x: Any) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
 
-def _gen_cm(x_gen: Any, scale: float) -> np.ndarray:
-    """x_gen [..., 8+12J] in hip heights -> lengths in cm (times `scale`, the hip height in cm)."""
-    x = _as_np(x_gen).copy()
-    J = (x.shape[-1] - 8) // 12
-    x[..., length_mask(J)[FeatureLayout(J).gen]] *= float(scale)
-    return x
-
-
-def _ret_cm(x_ret: Any, scale: float) -> np.ndarray:
-    """x_ret [..., 12J] in hip heights -> lengths in cm."""
-    x = _as_np(x_ret).copy()
-    J = x.shape[-1] // 12
-    x[..., length_mask(J)[FeatureLayout(J).ret]] *= float(scale)
+def _scale_lengths(x: Any, factor: float, block: str) -> np.ndarray:
+    """A float64 copy of x_gen [..., 8+12J] (`block` "gen") or x_ret [..., 12J] ("ret") with its
+    length channels times `factor`: 1 / hip height to encode (cm -> hip heights), the hip height
+    of the skeleton decoded onto to decode."""
+    x = _as_np(x).copy()
+    J = (x.shape[-1] - 8) // 12 if block == "gen" else x.shape[-1] // 12
+    x[..., length_mask(J)[getattr(FeatureLayout(J), block)]] *= float(factor)
     return x
 
 
@@ -481,7 +470,7 @@ def decode_gen_root(x_gen: Any, scale: float) -> tuple[np.ndarray, np.ndarray]:
     integrating the yaw velocity and the heading-frame planar velocity from the canonical start
     (origin, facing +Z); `scale` = hip height (cm) of the skeleton decoded onto. This is the slice
     that drifts when its inputs are imperfect (paper Sec. 3.1)."""
-    x = _gen_cm(x_gen, scale)
+    x = _scale_lengths(x_gen, scale, "gen")
     yaw_vel = x[..., 0]
     theta = np.zeros(yaw_vel.shape)
     theta[..., 1:] = np.cumsum(yaw_vel[..., :-1], axis=-1)
@@ -493,7 +482,7 @@ def decode_gen_root(x_gen: Any, scale: float) -> tuple[np.ndarray, np.ndarray]:
 def decode_gen_positions(x_gen: Any, scale: float) -> np.ndarray:
     """Joint positions [..., T, J, 3] (cm) from x_gen's ric slice placed on the integrated root
     (SnapMoGen's `recover_from_ric`); `scale` = hip height (cm)."""
-    x = _gen_cm(x_gen, scale)
+    x = _scale_lengths(x_gen, scale, "gen")
     lay = FeatureLayout((x.shape[-1] - 8) // 12)
     root, phi = decode_gen_root(x, 1.0)
     ric = x[..., lay.gen_ric].reshape(*x.shape[:-1], lay.J, 3)
@@ -508,7 +497,7 @@ def decode_ret_root(x_ret: Any, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """x_ret [..., T, 12J] (hip heights) -> (root_pos [..., T, 3] cm, heading phi [..., T]): heading
     read directly from the root row's 6D, x/z integrated from the root row's heading-frame
     velocity, y = p_y; `scale` = hip height (cm) of the skeleton decoded onto."""
-    x = _ret_cm(x_ret, scale)
+    x = _scale_lengths(x_ret, scale, "ret")
     J = x.shape[-1] // 12
     rows = x.reshape(*x.shape[:-1], J, 12)
     phi = heading_from_ret(x)
@@ -523,7 +512,7 @@ def decode_ret_positions(x_ret: Any, scale: float, root_xz_from: str | np.ndarra
     The p rows are rotated back with the root row's heading and placed on the root trajectory;
     `root_xz_from` = "velocity" integrates the root row's velocity, or give root x,z yourself (cm)
     as an array [..., T, 2] (e.g. from `decode_gen_root`) or [..., T, 3] (y is ignored)."""
-    x = _ret_cm(x_ret, scale)
+    x = _scale_lengths(x_ret, scale, "ret")
     J = x.shape[-1] // 12
     rows = x.reshape(*x.shape[:-1], J, 12)
     root, phi = decode_ret_root(x, 1.0)

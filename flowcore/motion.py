@@ -185,11 +185,16 @@ class Motion:
         if b - a < 3:
             raise InputError(f"start={start_s:g} s, seconds={seconds if seconds is None else f'{seconds:g}'} leaves "
                              f"{b - a} frame(s), need at least 3; {length}", where)
-        meta = dict(self.meta)
-        meta["crop"] = {"start_s": start_s, "seconds": None if seconds is None else float(seconds),
-                        "start_frame": a, "frames": b - a, "source_frames": self.n_frames}
-        return Motion(self.skeleton, self.local_rot[a:b].copy(), self.root_pos[a:b].copy(), self.fps, meta,
-                      None if self.contacts is None else self.contacts[a:b].copy())
+        out = self.take(slice(a, b))
+        out.meta["crop"] = {"start_s": start_s, "seconds": None if seconds is None else float(seconds),
+                            "start_frame": a, "frames": b - a, "source_frames": self.n_frames}
+        return out
+
+    def take(self, frames: "slice | np.ndarray") -> "Motion":
+        """The frames `frames` (a slice or an index array; repeats allowed), as a copy: rotations,
+        root, contacts and meta; fps and skeleton kept."""
+        return Motion(self.skeleton, self.local_rot[frames].copy(), self.root_pos[frames].copy(), self.fps,
+                      dict(self.meta), None if self.contacts is None else self.contacts[frames].copy())
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> None:

@@ -53,7 +53,7 @@ def test_copy_between_characters_has_error_and_scales_the_root(view):
     a, t = pairs[0]
     src, gt = E.clip_motion(view, a, frames=60), E.clip_motion(view, t, frames=60)
     cp = E.copy_retarget(src, gt.skeleton)
-    ratio = E.hip_height(gt.skeleton) / E.hip_height(src.skeleton)
+    ratio = gt.skeleton.hip_height() / src.skeleton.hip_height()
     assert abs(ratio - 1.0) > 0.02  # Aj and Kaya differ in size
     start = src.root_pos[0] * [1, 0, 1]  # the path is scaled about the start; heights about the floor
     assert np.allclose(cp.root_pos, (src.root_pos - start) * ratio + start)
