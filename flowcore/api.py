@@ -91,7 +91,7 @@ class Engine:
 
     model: Any  # flowcore.model.FlowTransformer
     sidecar: Any  # flowcore.checkpoint.Sidecar
-    text: Any  # flowcore.textenc.TextEncoder
+    text: Any  # flowcore.textenc.TextEncoder (user_text_encoder: per-user prompt cache, loaded lazily)
     skeleton: Skeleton  # the checkpoint's default skeleton
     checkpoint: Path
     checkpoint_hash: str
@@ -100,7 +100,7 @@ class Engine:
     def load(cls, checkpoint: str | Path | None = None, device: str = "cpu") -> "Engine":
         """Load a checkpoint directory (default: the shipped default model)."""
         from flowcore.checkpoint import MODEL_SIDECAR, MODEL_WEIGHTS, load_model, resolve_checkpoint_dir
-        from flowcore.textenc import get_text_encoder
+        from flowcore.textenc import user_text_encoder
         from flowcore.topology import default_skeleton
 
         path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
@@ -116,7 +116,7 @@ class Engine:
                              "(lengths in hip heights, world floor); retrain it on a cache built by this version "
                              "(`flowreel data build`), or convert a cm-v1 model with scripts/convert_model_v2.py", d)
         enc_info = sidecar.text_encoder
-        text = get_text_encoder(enc_info["id"], max_tokens=int(enc_info.get("max_tokens", 128)))
+        text = user_text_encoder(enc_info["id"], int(enc_info["dim"]), int(enc_info.get("max_tokens", 128)))
         skel = (Skeleton.from_dict(sidecar.default_skeleton) if sidecar.default_skeleton
                 else default_skeleton(sidecar.topology or "flowreel22"))
         digest = file_digest([d / MODEL_WEIGHTS, d / MODEL_SIDECAR])
@@ -259,14 +259,42 @@ def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, fram
     overlap = window_overlap(engine) if n > engine.max_frames else None
     x = sample(engine.model, cond, n, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, seed=seed,
                progress=progress, window_overlap=overlap)  # [samples, T, D]
-    out = []
-    for i in range(samples):
-        meta = engine.base_meta() | {
-            "task": "generate", "prompt": prompt, "skeleton": skel.name, "frames": n, "sample": i, "seed": seed,
-            "solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}
-        m = engine.decode(x[i], skel, meta)
-        out.append(_post(m) if postprocess else m)
-    return out
+    meta = {"task": "generate", "prompt": prompt, "skeleton": skel.name, "frames": n, "seed": seed, "solver": solver,
+            "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}
+    return [_generated(engine, x[i], skel, meta | {"sample": i}, postprocess) for i in range(samples)]
+
+
+def generate_batch(engine: Engine, prompts: Sequence[str], skeletons: Sequence[Skeleton], seeds: Sequence[int],
+                   frames: int | None = None, seconds: float | None = None, solver: str = GENERATE.solver,
+                   steps: int = GENERATE.steps, w_text: float = GENERATE.w_text, w_skel: float = GENERATE.w_skel,
+                   postprocess: bool = GENERATE.postprocess, progress: Progress = None) -> list[Motion]:
+    """Many one-sample generations of one length and one sampler setting in one solver run (the job
+    runner's batches). Row i starts from the noise of seeds[i] that `generate(..., samples=1,
+    seed=seeds[i])` starts from, so each motion is the one its own run makes (up to the float
+    rounding of a batched matmul, ~1e-6 of a feature)."""
+    import torch
+
+    from flowcore.flow import noise, sample
+
+    if not len(prompts) == len(skeletons) == len(seeds):
+        raise ValueError("generate_batch needs as many prompts, skeletons and seeds")
+    n = _frames_for(engine, frames, seconds)
+    cond = engine.condition(list(prompts), list(skeletons))
+    D = engine.model.cfg.d_feature
+    x0 = torch.cat([noise((1, n, D), int(s)) for s in seeds])  # [B, n, D]
+    overlap = window_overlap(engine) if n > engine.max_frames else None
+    x = sample(engine.model, cond, n, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, x0=x0,
+               progress=progress, window_overlap=overlap)  # [B, n, D]
+    return [_generated(engine, x[i], sk, {"task": "generate", "prompt": p, "skeleton": sk.name, "frames": n,
+                                          "sample": 0, "seed": int(sd), "solver": solver, "steps": steps,
+                                          "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}, postprocess)
+            for i, (p, sk, sd) in enumerate(zip(prompts, skeletons, seeds))]
+
+
+def _generated(engine: Engine, x, skeleton: Skeleton, meta: dict[str, Any], postprocess: bool) -> Motion:
+    """One sampled feature sequence [T, D] -> its Motion (post-processed when asked)."""
+    m = engine.decode(x, skeleton, engine.base_meta() | meta)
+    return _post(m) if postprocess else m
 
 
 def extend_frames(m: Motion, k: int) -> Motion:

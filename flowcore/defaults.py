@@ -37,6 +37,15 @@ MAX_SEED = 2**62
 STEPS = 100  # paper: 100 integration steps
 SOLVER = "rk4"
 POSTPROCESS = True  # foot locking + leg IK + smoothing (paper Sec. Motion Post-Processing)
+#: torch intra-op threads of a process that runs the model (generate / edit / retarget commands and
+#: the model phase of `flowreel run`). One thread, not torch's default of one per core: on the
+#: shared 2-core machine a second thread gained little when idle and cost 2-3x per step as soon as
+#: another process wanted a core (`python benchmarks/threads.py`, docs/RESULTS.md "Speed").
+THREADS = 1
+#: most generate tasks of a job that share one sampler run (`flowreel run`; same checkpoint, length
+#: and sampler settings). On a CPU a batch costs about what its rows cost alone; it saves the
+#: per-task overheads and feeds the render workers sooner (benchmarks/runner_batch.py).
+BATCH_TASKS = 8
 
 
 @dataclass(frozen=True)

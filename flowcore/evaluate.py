@@ -179,7 +179,8 @@ def share_text_encoder(evaluator: Evaluator, engine: Any) -> None:
     te = evaluator.sidecar.get("text_encoder", {})
     if evaluator._encoder is None and getattr(engine.text, "id", None) == te.get("id") and \
             int(getattr(engine.text, "max_tokens", -1)) == int(te.get("max_tokens", 128)):
-        evaluator._encoder = engine.text
+        base = getattr(engine.text, "encoder", engine.text)  # behind the prompt cache: the encoder itself
+        evaluator._encoder = getattr(base, "loaded", base)
 
 
 def clip_motion(view: CacheView, c: int, feat: np.ndarray | None = None, frames: int | None = None):

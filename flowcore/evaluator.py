@@ -31,7 +31,6 @@ both the evaluator and flowcore.evaluate need it.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import math
@@ -184,19 +183,12 @@ class TextTable:
         return torch.stack([self._rows[p] for p in prompts]) if len(prompts) else torch.zeros(0, self.encoder.dim)
 
 
-@functools.lru_cache(maxsize=2)
-def _base_encoder(encoder_id: str, max_tokens: int) -> Any:
-    from flowcore.textenc import get_text_encoder
-
-    return get_text_encoder(encoder_id, max_tokens=max_tokens)
-
-
 def open_text_encoder(encoder_id: str = "minilm-l6-v2", max_tokens: int = 128, cache_file: str | Path | None = None):
     """The frozen text encoder (loaded once per process; optionally behind a CachedTextEncoder file,
     e.g. the data cache's)."""
-    from flowcore.textenc import CachedTextEncoder
+    from flowcore.textenc import CachedTextEncoder, load_text_encoder
 
-    enc = _base_encoder(encoder_id, int(max_tokens))
+    enc = load_text_encoder(encoder_id, int(max_tokens))
     if cache_file is not None:
         return CachedTextEncoder(enc, cache_file)
     return enc

@@ -213,6 +213,10 @@ class Executor:
     model: Mapping[str, Callable[[TaskRequest], Any]]
     checkpoint_id: Callable[[str], str]
     render: Callable[[dict], dict] | None = None
+    #: task kind -> callable(list of TaskRequest) -> list of Motion, one forward pass for tasks that
+    #: share `batch_key` (same checkpoint, length and sampler settings); kinds without one run alone
+    batch: Mapping[str, Callable[[Sequence[TaskRequest]], list[Any]]] = field(default_factory=dict)
+    batch_key: Callable[[PlannedTask], Any] | None = None
 
 
 def default_executor() -> Executor:
@@ -288,8 +292,25 @@ def api_executor() -> Executor:
                              p["steps"], (p["w_skel"], p["w_src"]), (p["w_skel"], p["w_tgt"]), n_avg=p["n_avg"],
                              task="edit_retarget", progress=req.progress, **common(p))
 
+    def generate_many(reqs: Sequence[TaskRequest]):
+        e, p = engine(reqs[0].model), reqs[0].task.params
+        ps = [r.task.params for r in reqs]
+        return api.generate_batch(e, [q["prompt"] for q in ps], [skeleton(r, e) for r in reqs], [q["seed"] for q in ps],
+                                  frames=p.get("frames"), seconds=p.get("seconds"), solver=p["solver"], steps=p["steps"],
+                                  w_text=p["w_text"], w_skel=p["w_skel"], postprocess=p["postprocess"],
+                                  progress=reqs[0].progress)
+
+    def batch_key(t: PlannedTask):
+        """Tasks with equal keys share one sampler run: all but prompt, skeleton and seed equal."""
+        if t.kind != "generate":
+            return None
+        p = t.params
+        return (t.kind, t.model or "default", p.get("frames"), p.get("seconds"), p["solver"], p["steps"],
+                p["w_text"], p["w_skel"], p["postprocess"])
+
     tasks = {"generate": generate, "edit": edit, "retarget": retarget, "edit_retarget": edit_retarget}
-    return Executor(model=getattr(api, "TASKS", None) or tasks, checkpoint_id=checkpoint_id, render=render_task)
+    return Executor(model=tasks, checkpoint_id=checkpoint_id, render=render_task,
+                    batch={"generate": generate_many}, batch_key=batch_key)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -578,8 +599,12 @@ class Runner:
 
     def __init__(self, job: Job, out_root: str | Path, executor: Executor | None = None, jobs: int = 1,
                  force: Sequence[str] | None = None, shard: tuple[int, int] | None = None, merge: bool = False,
-                 only: Sequence[str] | None = None, progress: bool | None = None, pages: bool = True):
+                 only: Sequence[str] | None = None, progress: bool | None = None, pages: bool = True,
+                 batch_tasks: int | None = None):
+        from flowcore.defaults import BATCH_TASKS
+
         self.job = job
+        self.batch_tasks = max(1, int(BATCH_TASKS if batch_tasks is None else batch_tasks))
         self.layout = Layout(job.output_dir(out_root))
         self.executor = executor
         self.jobs = max(1, int(jobs))
@@ -590,6 +615,9 @@ class Runner:
         self.codes = code_versions()
         self._ckpt: dict[str, str] = {}
         self._motions: dict[str, Any] = {}
+        self._batched: dict[str, tuple[Any, float]] = {}  # task id -> (Motion made in a batch, seconds), until its turn
+        self._batch_share: dict[str, float] = {}
+        self._unbatchable: set[str] = set()  # tasks of a batch that failed: they run alone
         self._floors: dict[str, dict | None] = {}  # floor checks (flowcore.grounding), per task
         self.records: dict[str, TaskRecord] = {t: TaskRecord(t) for t in job.tasks}
         for ids, what in ((force or [], "--force"), (only or [], "--only")):
@@ -733,6 +761,10 @@ class Runner:
     def _make_motion(self, t: PlannedTask, bar) -> Any:
         from flowcore.motion import Motion, load_motion, require_frames
 
+        if t.id in self._batched:  # made in a batch with an earlier task (_prefetch)
+            m, self._batch_share[t.id] = self._batched.pop(t.id)
+            return m
+
         if t.kind == "import":
             topo = t.params.get("topology")
             kwargs: dict[str, Any] = {}
@@ -814,7 +846,7 @@ class Runner:
             foot = None
         write_json_atomic(self.layout.metrics(t.id), motion_metrics(pos, m.contacts, m.fps, foot))
         self._motions[t.id] = m
-        rec.model_s = time.perf_counter() - t0
+        rec.model_s = time.perf_counter() - t0 + self._batch_share.pop(t.id, 0.0)
         rec.frames, rec.fps = m.n_frames, m.fps
         rec.files = {n: sha256_file(self.layout.task_dir(t.id) / n) for n in self._motion_files(t)}
 
@@ -858,6 +890,7 @@ class Runner:
                         bar.update(2)
                         continue
                     try:
+                        self._prefetch(t, bar)
                         self._model_step(t, rec, bar)
                     except KeyboardInterrupt:
                         raise
@@ -905,14 +938,61 @@ class Runner:
                 raise _output_error(exc, lay.root, "writing pages, studies and run.json") from None
         return RunResult(out_dir=lay.root, index=index, records=self.records, manifest=manifest)
 
-    def _model_step(self, t: PlannedTask, rec: TaskRecord, bar) -> None:
-        rec.motion_key = self.motion_key(t)
+    def _cache_hit(self, t: PlannedTask, motion_key: str) -> dict | None:
+        """The task's stored manifest when its motion is cached under `motion_key` and its files
+        are intact (and the task is not forced), else None."""
         old = self._read_task_json(t.id)
-        forced = self.force_all or t.id in self.force
         names = self._motion_files(t)
-        if (not forced and old and old.get("motion_key") == rec.motion_key
+        if (not (self.force_all or t.id in self.force) and old and old.get("motion_key") == motion_key
                 and all(n in old.get("files", {}) for n in names)
                 and self._verified(t.id, {n: old["files"][n] for n in names})):
+            return old
+        return None
+
+    def _prefetch(self, t: PlannedTask, bar) -> None:
+        """Run `t` together with the later selected tasks that can share its forward pass
+        (Executor.batch_key: same checkpoint, length and sampler settings; at most
+        `batch_tasks`, default flowcore.defaults.BATCH_TASKS), keeping their motions for their own
+        turn in the task loop. A batch that fails leaves nothing behind: its tasks then run one by
+        one and report their own errors."""
+        ex = self.executor
+        if ex is None or ex.batch_key is None or t.id in self._batched or t.id in self._unbatchable or not t.uses_model:
+            return
+        key = ex.batch_key(t)
+        if key is None or t.kind not in ex.batch:
+            return
+        group: list[PlannedTask] = []
+        for tid in self.selected[self.selected.index(t.id):]:
+            u = self.job.tasks[tid]
+            if len(group) >= self.batch_tasks:
+                break
+            if (tid in self._batched or tid in self._unbatchable or not u.uses_model or ex.batch_key(u) != key
+                    or any(self.records[d].status not in ("done", "cached") for d in u.deps)):
+                continue
+            if self._cache_hit(u, self.motion_key(u)) is None:
+                group.append(u)
+        if len(group) < 2:
+            return
+
+        def progress(step: int, total: int) -> None:
+            if bar is not None:
+                bar.set_postfix_str(f"{len(group)} tasks from {t.id}: step {step}/{total}")
+
+        reqs = [TaskRequest(task=u, source=None, model=u.model or "default", progress=progress) for u in group]
+        t0 = time.perf_counter()
+        try:
+            motions = ex.batch[t.kind](reqs)
+        except Exception:  # noqa: BLE001 - each task reruns alone and records its own error
+            self._unbatchable.update(u.id for u in group)
+            return
+        share = (time.perf_counter() - t0) / len(group)  # each task's model_s: its share of the batch
+        self._batched.update({u.id: (m, share) for u, m in zip(group, motions)})
+
+    def _model_step(self, t: PlannedTask, rec: TaskRecord, bar) -> None:
+        rec.motion_key = self.motion_key(t)
+        old = self._cache_hit(t, rec.motion_key)
+        if old is not None:
+            names = self._motion_files(t)
             rec.status = "cached"
             rec.files = {n: old["files"][n] for n in names}
             rec.frames, rec.fps, rec.model_s = old.get("frames"), old.get("fps"), old.get("model_s")
@@ -1065,13 +1145,20 @@ class Runner:
         poster = self.layout.poster(tid) if has("poster.png") else None
         if shared is not None:  # the comparison row's render (shared camera, page styling or poster frame)
             video, poster = shared[0] or video, shared[1]
+        motion3d = None  # joints for the page's 3D viewer (renderer/report.py writes them beside the page)
+        if has("motion.npz"):
+            with contextlib.suppress(OSError, ValueError, KeyError):
+                a = _npz_arrays(self.layout.motion_npz(tid))
+                motion3d = report.Motion3D(positions=a["positions"], parents=a["parents"], fps=float(a["fps"]),
+                                           joint_names=[str(n) for n in a.get("joint_names", [])] or None,
+                                           color=hex_rgb((spec or t.render).get("color")))
         return report.Clip(
             label=t.label, kind=t.kind, fps=vfps, frames=int(vframes),
             video=rel(video) if video else None, poster=rel(poster) if poster else None,
             filmstrip=rel(self.layout.filmstrip(tid)) if has("filmstrip.png") else None,
             prompt=t.params.get("prompt") or None, source_prompt=t.params.get("source_prompt"),
             params=params, metrics=metrics, links=links,
-            warnings=[floor["warning"]] if floor and floor["warning"] else [])
+            warnings=[floor["warning"]] if floor and floor["warning"] else [], motion3d=motion3d)
 
     def _floor(self, tid: str) -> dict | None:
         """The floor check of a finished task's motion (flowcore.grounding), computed once per run."""

@@ -12,6 +12,7 @@ Offline: models load with `local_files_only=True` and HF_HUB_OFFLINE=1; nothing 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -160,6 +161,12 @@ class T5Encoder(HFEncoder):
         self.dim = int(model.config.d_model)
 
 
+@functools.lru_cache(maxsize=2)
+def load_text_encoder(encoder_id: str, max_tokens: int = 128) -> TextEncoder:
+    """`get_text_encoder`, once per process and id (the model and the evaluator share it)."""
+    return get_text_encoder(encoder_id, max_tokens=max_tokens)
+
+
 def get_text_encoder(encoder_id: str, max_tokens: int = 128) -> TextEncoder:
     """Rebuild an encoder from its id: "minilm-l6-v2" (alias "minilm") or "t5:/path/to/local/t5"."""
     if encoder_id in (MINILM_ID, "minilm"):
@@ -177,12 +184,20 @@ class CachedTextEncoder:
     `encode` that added entries unless autosave=False. Prompts that were truncated are remembered in
     the file's metadata, so cache hits warn as well."""
 
-    def __init__(self, encoder: TextEncoder, cache_file: str | Path, autosave: bool = True):
+    def __init__(self, encoder: TextEncoder, cache_file: str | Path, autosave: bool = True,
+                 max_prompts: int | None = None, best_effort: bool = False, read: bool = True):
+        """max_prompts: once the file holds this many, new prompts stay in memory only.
+        best_effort: a failed save warns once instead of raising (a cache that only saves time).
+        read=False: ignore an existing file (it was unreadable)."""
         self.encoder = encoder
         self.id, self.dim, self.max_tokens = encoder.id, encoder.dim, encoder.max_tokens
         self.path = Path(cache_file)
         self.autosave = autosave
+        self.max_prompts = max_prompts
+        self.best_effort = best_effort
+        self._read = read
         self._new: dict[str, torch.Tensor] = {}
+        self._memory: dict[str, torch.Tensor] = {}  # not persisted (over max_prompts, or saving failed)
         self._truncated: set[str] = set()
         self._file_keys: set[str] = set()
         self._open()
@@ -190,7 +205,7 @@ class CachedTextEncoder:
     def _open(self) -> None:
         self._file = None
         self._file_keys = set()
-        if not self.path.exists():
+        if not self._read or not self.path.exists():
             return
         from safetensors import SafetensorError, safe_open
 
@@ -206,15 +221,17 @@ class CachedTextEncoder:
         return hashlib.sha256(f"{self.id}\x00{self.max_tokens}\x00{prompt}".encode()).hexdigest()
 
     def __len__(self) -> int:
-        return len(self._file_keys | set(self._new))
+        return len(self._file_keys | set(self._new) | set(self._memory))
 
     def __contains__(self, prompt: str) -> bool:
         k = self.key(prompt)
-        return k in self._new or k in self._file_keys
+        return k in self._new or k in self._file_keys or k in self._memory
 
     def _get(self, k: str) -> torch.Tensor | None:
         if k in self._new:
             return self._new[k]
+        if k in self._memory:
+            return self._memory[k]
         if k in self._file_keys:
             return self._file.get_tensor(k)
         return None
@@ -260,6 +277,22 @@ class CachedTextEncoder:
         """Write all entries (old and new) atomically."""
         if not self._new:
             return
+        if self.max_prompts is not None and len(self._file_keys) + len(self._new) > self.max_prompts:
+            self._memory.update(self._new)
+            self._new.clear()
+            return
+        try:
+            self._save_file()
+        except OSError as exc:
+            if not self.best_effort:
+                raise
+            warnings.warn(f"prompt cache not written ({exc}): {self.path}", stacklevel=3)
+            self.best_effort = False  # warn once; afterwards keep everything in memory
+            self.max_prompts = 0
+            self._memory.update(self._new)
+            self._new.clear()
+
+    def _save_file(self) -> None:
         from safetensors.torch import save_file
 
         tensors = {k: self._file.get_tensor(k) for k in self._file_keys} if self._file is not None else {}
@@ -277,3 +310,60 @@ class CachedTextEncoder:
             raise
         self._new.clear()
         self._open()
+
+
+# ----------------------------------------------------------------------------- per-user prompt cache
+CACHE_DIR_ENV = "FLOWREEL_CACHE_DIR"  # overrides $XDG_CACHE_HOME/flowreel (default ~/.cache/flowreel)
+USER_CACHE_MAX_PROMPTS = 4096  # beyond this, new prompts are kept in memory only (the file stays small)
+
+
+def user_cache_dir() -> Path:
+    """Where flowreel keeps per-user caches (prompt embeddings): $FLOWREEL_CACHE_DIR, else
+    $XDG_CACHE_HOME/flowreel, else ~/.cache/flowreel."""
+    if os.environ.get(CACHE_DIR_ENV):
+        return Path(os.environ[CACHE_DIR_ENV]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "flowreel"
+
+
+class LazyEncoder:
+    """The encoder a checkpoint names, loaded only when a prompt is not in the cache in front of it.
+
+    Why: importing transformers and loading MiniLM is ~1.5 s of the ~2.5 s start-up of
+    `flowreel generate`; with the prompt's states on disk (`user_text_encoder`) nothing of it is
+    needed. Prompts are encoded one at a time, so a prompt's states never depend on which other
+    prompts shared its batch (padding), and a cached prompt gives exactly what a fresh one gives."""
+
+    def __init__(self, encoder_id: str, dim: int, max_tokens: int = 128):
+        self.id, self.dim, self.max_tokens = encoder_id, int(dim), int(max_tokens)
+
+    @property
+    def loaded(self) -> TextEncoder:
+        enc = load_text_encoder(self.id, self.max_tokens)
+        if int(enc.dim) != self.dim:
+            raise InputError(f"text encoder {self.id!r} has width {enc.dim}, the checkpoint expects {self.dim}")
+        return enc
+
+    def n_tokens(self, prompts: list[str]) -> list[int]:
+        return self.loaded.n_tokens(prompts)
+
+    def encode_rows(self, prompts: list[str]) -> list[torch.Tensor]:
+        enc = self.loaded
+        return [enc.encode_rows([p])[0] for p in prompts]
+
+    def encode(self, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        return pad_states(self.encode_rows(list(prompts)), self.dim)
+
+
+def user_text_encoder(encoder_id: str, dim: int, max_tokens: int = 128) -> CachedTextEncoder:
+    """A checkpoint's text encoder behind the per-user prompt cache
+    (`user_cache_dir()/text-<id>-<max_tokens>.safetensors`; safetensors, no pickle). A cache that
+    cannot be read or written (read-only home) is skipped with one warning: it only saves time."""
+    tag = hashlib.sha256(encoder_id.encode()).hexdigest()[:12] if encoder_id.startswith("t5:") else encoder_id
+    path = user_cache_dir() / f"text-{tag}-{int(max_tokens)}.safetensors"
+    lazy = LazyEncoder(encoder_id, dim, max_tokens)
+    try:
+        return CachedTextEncoder(lazy, path, max_prompts=USER_CACHE_MAX_PROMPTS, best_effort=True)
+    except InputError as exc:
+        warnings.warn(f"prompt cache skipped: {exc}", stacklevel=2)
+        return CachedTextEncoder(lazy, path, max_prompts=0, best_effort=True, read=False)

@@ -9,11 +9,20 @@ videos of a row in sync (templates/assets/report.js).
 The renderer never imports flowcore: callers hand over plain data (dataclasses below, strings,
 numbers) and plain arrays (positions [T, J, 3] in cm, Y up; contacts [T, 4] bool in the order
 L heel, L toe, R heel, R toe; fps in frames per second).
+
+3D viewer: a Clip with `motion3d` (positions, parents, fps) gets a "3D" button on its cell that
+opens an orbit/scrub WebGL2 view of its joints (templates/assets/viewer.js), synced with the row's
+videos. The joints are written as a small script file per clip, `<page stem>.motion/<hash>.js`
+beside the page, assigning `window.FLOWREEL_MOTIONS[hash]` (a <script>, because Chromium blocks
+fetch/XHR from file:// pages); the file holds numbers only, no user text.
 """
 
 from __future__ import annotations
 
+import contextlib
 import difflib
+import hashlib
+import json
 import os
 import re
 import tempfile
@@ -43,6 +52,20 @@ PLOT_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf",
 # --------------------------------------------------------------------------------------------------
 
 @dataclass
+class Motion3D:
+    """A clip's joints for the page's 3D viewer: positions [T, J, 3] in cm in the world frame (Y up,
+    the floor at y = 0, never moved), parents [J] (-1 for roots), the motion's fps. Optional joint
+    names give left/right colours and the mannequin's proportions (renderer.mannequin.body_part);
+    `color` is an sRGB triple (0-1) or '#rrggbb' (default: the renderer's first palette colour)."""
+
+    positions: Any
+    parents: Sequence[int]
+    fps: float
+    joint_names: Sequence[str] | None = None
+    color: tuple[float, float, float] | str | None = None
+
+
+@dataclass
 class Clip:
     """One cell of a comparison grid: a video with its context."""
 
@@ -60,6 +83,7 @@ class Clip:
     links: Mapping[str, str] = field(default_factory=dict)  # e.g. {"BVH": "../tasks/x/motion.bvh"}
     note: str | None = None  # e.g. "failed: ..." shown in place of the video
     warnings: list[str] = field(default_factory=list)  # shown prominently on the cell (e.g. feet off the floor)
+    motion3d: Motion3D | None = None  # joints for the cell's 3D viewer (None: no viewer button)
 
 
 @dataclass
@@ -180,7 +204,7 @@ def render_template(name: str, context: Mapping[str, Any], path: str | Path,
     return Path(path)
 
 
-def copy_assets(dest_dir: str | Path, names: Iterable[str] = ("report.css", "report.js")) -> list[Path]:
+def copy_assets(dest_dir: str | Path, names: Iterable[str] = ("report.css", "report.js", "viewer.js")) -> list[Path]:
     """Copy page assets from templates/assets/ into `dest_dir` (atomic per file); returns the copies."""
     dest = Path(dest_dir)
     out = []
@@ -426,12 +450,150 @@ def _table(rows: Sequence[Row], attr: str) -> list[tuple[str, list[list[str]]]]:
     return out
 
 
-def write_comparison_page(path: str | Path, page: ComparisonPage, assets: str = "assets") -> Path:
+# --------------------------------------------------------------------------------------------------
+# 3D viewer data (templates/assets/viewer.js)
+# --------------------------------------------------------------------------------------------------
+
+#: Bone radius per body part (renderer.mannequin.body_part of the bone's parent joint), as a share of
+#: the figure height: a simple mannequin of tapered capsules. 0: not drawn (hair, sleeves, ...).
+_PART_RADIUS = {"pelvis": 0.062, "spine": 0.056, "neck": 0.028, "head": 0.0, "clavicle": 0.026,
+                "upper_arm": 0.026, "forearm": 0.021, "hand": 0.017, "finger": 0.0055, "thigh": 0.036,
+                "shin": 0.028, "foot": 0.022, "toe": 0.017, "accessory": 0.0, "generic": 0.016}
+_HEAD_RADIUS = 0.062  # x figure height
+_MOTION_KEY_RE = re.compile(r"^[0-9a-f]{16}\.js$")
+
+
+def _hex(rgb: Sequence[float]) -> str:
+    return "#" + "".join(f"{int(round(float(np.clip(v, 0.0, 1.0)) * 255)):02x}" for v in rgb)
+
+
+def motion_script(m: Motion3D) -> tuple[str, bytes, dict]:
+    """The viewer's data file of one clip: (key, bytes of `window.FLOWREEL_MOTIONS[key] = {...}`,
+    stats for the row's shared camera: y_lo, y_hi, reach, pad in cm).
+
+    Positions are stored as integers in 0.1 cm (flat, frame-major); `centre` is the follow camera's
+    target per frame (x, z in 0.1 cm: the joints' bounding-box centre smoothed over time like the
+    renderer's follow camera). `radius[j]` is the bone parent(j) -> j, `joint_radius[j]` the sphere at
+    j (cm; 0 = not drawn); `head` = [joint, radius, lift] (cm) for the mannequin's head. The key is the
+    hash of the content, so the same motion on two rows is written once. Numbers only: no user text."""
+    from renderer.camera import _gaussian_smooth
+    from renderer.mannequin import body_part
+    from renderer.scene import PALETTE, derive_side_colors, figure_height, side_from_name
+    from renderer.settings import RenderSettings, parse_color
+
+    p = _check_positions("motion3d", m.positions)
+    T, J = p.shape[:2]
+    parents = [int(x) for x in np.asarray(m.parents).reshape(-1)]
+    if len(parents) != J or any(not -1 <= x < J or x == j for j, x in enumerate(parents)):
+        raise RenderInputError(f"motion3d: parents must be {J} indices in -1 .. {J - 1} (not the joint itself)")
+    fps = float(m.fps)
+    if not (fps > 0 and np.isfinite(fps)):
+        raise RenderInputError(f"motion3d: fps={m.fps}: expected a positive number")
+    names = [str(n) for n in m.joint_names] if m.joint_names is not None else None
+    if names is not None and len(names) != J:
+        raise RenderInputError(f"motion3d: {len(names)} joint names for {J} joints")
+    h = figure_height(p)
+    sides = [side_from_name(n) for n in names] if names else ["C"] * J
+    parts = [body_part(n) for n in names] if names else ["generic"] * J
+    stick = names is None
+    # bone parent(j) -> j: sized by the part that owns it (the parent's), except that the torso's
+    # branches (hips -> thigh, chest -> clavicle / neck) take the child's size
+    bone_r = np.zeros(J)
+    torso = ("pelvis", "spine")
+    for j, pa in enumerate(parents):
+        if pa >= 0:
+            part = parts[j] if parts[pa] in torso and parts[j] not in torso else parts[pa]
+            bone_r[j] = (0.011 if stick else _PART_RADIUS[part]) * h
+    lengths = np.array([np.linalg.norm(p[0, j] - p[0, pa]) if pa >= 0 else 0.0 for j, pa in enumerate(parents)])
+    bone_r = np.where(lengths > 1e-3, bone_r, 0.0)
+    joint_r = np.zeros(J)
+    for j, pa in enumerate(parents):
+        if pa >= 0 and bone_r[j] > 0:
+            joint_r[j] = max(joint_r[j], bone_r[j])
+            joint_r[pa] = max(joint_r[pa], bone_r[j])
+    if stick:
+        joint_r = np.where(joint_r > 0, 0.018 * h, 0.0)
+    head = None
+    for j, part in enumerate(parts):
+        pa = parents[j]
+        if part == "head" and pa >= 0 and parts[pa] == "neck":
+            head = [j, round(_HEAD_RADIUS * h, 1), round(0.045 * h, 1)]
+            joint_r[j] = 0.0
+            break
+    base = m.color if m.color is not None else PALETTE[0]
+    if isinstance(base, str):
+        base = parse_color(base)
+    left, right = derive_side_colors(tuple(float(v) for v in base))  # type: ignore[arg-type]
+    centre = 0.5 * (p.min(axis=1) + p.max(axis=1))[:, [0, 2]]
+    centre = _gaussian_smooth(centre, RenderSettings().follow_smoothing_s * fps)
+    reach = float(np.linalg.norm(p[..., [0, 2]] - centre[:, None, :], axis=-1).max())
+    obj = {
+        "version": 1, "fps": fps, "frames": T, "joints": J, "parents": parents, "unit": 0.1,
+        "positions": np.rint(p * 10.0).astype(np.int64).reshape(-1).tolist(),
+        "centre": np.rint(centre * 10.0).astype(np.int64).reshape(-1).tolist(),
+        "height": round(h, 1), "sides": "".join(sides),
+        "radius": np.round(bone_r, 2).tolist(), "joint_radius": np.round(joint_r, 2).tolist(), "head": head,
+        "colors": {"C": _hex(base), "L": _hex(left), "R": _hex(right)},
+    }
+    body = json.dumps(obj, separators=(",", ":"), allow_nan=False).replace("<", "\\u003c")
+    key = hashlib.sha256(body.encode("utf-8")).hexdigest()[:16]
+    text = ("window.FLOWREEL_MOTIONS = window.FLOWREEL_MOTIONS || {};\n"
+            f'window.FLOWREEL_MOTIONS["{key}"] = {body};\n')
+    stats = {"y_lo": min(0.0, float(p[..., 1].min())), "y_hi": float(p[..., 1].max()),
+             "reach": reach, "pad": 0.16 * max(float(np.ptp(p[..., 1], axis=1).max()), 1.0)}
+    return key, text.encode("utf-8"), stats
+
+
+def _write_motions(page_path: Path, page: ComparisonPage, motion_dir: str) -> tuple[dict[int, dict], list[dict | None]]:
+    """Write the viewer data files of a page's clips into `<page dir>/<motion_dir>/` (atomic, skipped
+    when a file of that content exists) and drop files there that no clip uses any more.
+    Returns ({id(clip): {"src", "key"} or {"error"}}, per row the shared view {y_lo, y_hi, reach,
+    pad} or None)."""
+    folder = page_path.parent / motion_dir
+    out: dict[int, dict] = {}
+    views: list[dict | None] = []
+    keep: set[str] = set()
+    for r in page.rows:
+        stats = []
+        for c in r.clips:
+            if c is None or c.motion3d is None:
+                continue
+            try:
+                key, data, st = motion_script(c.motion3d)
+            except RenderInputError as exc:  # the cell says so; the page and the other viewers still work
+                out[id(c)] = {"error": str(exc)}
+                continue
+            name = f"{key}.js"
+            target = folder / name
+            if name not in keep and not (target.is_file() and target.stat().st_size == len(data)):
+                _atomic_write_bytes(target, data)
+            keep.add(name)
+            out[id(c)] = {"src": f"{Path(motion_dir).as_posix()}/{name}", "key": key}
+            stats.append(st)
+        views.append({"y_lo": round(min(s["y_lo"] for s in stats), 1),
+                      "y_hi": round(max(s["y_hi"] for s in stats), 1),
+                      "reach": round(max(s["reach"] for s in stats), 1),
+                      "pad": round(max(s["pad"] for s in stats), 1)} if stats else None)
+    if folder.is_dir():
+        for f in folder.iterdir():
+            if _MOTION_KEY_RE.match(f.name) and f.name not in keep:
+                f.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            folder.rmdir()  # only when empty
+    return out, views
+
+
+def write_comparison_page(path: str | Path, page: ComparisonPage, assets: str = "assets",
+                          motion_dir: str | None = None) -> Path:
     """Write a comparison page: one synchronised-playback block per row (see report.js).
 
-    `assets` is the relative URL of the folder holding report.css / report.js (see copy_assets).
+    `assets` is the relative URL of the folder holding report.css / report.js / viewer.js (see
+    copy_assets). Clips with `motion3d` get a 3D viewer; their data files go to `motion_dir`
+    (relative to the page's folder; default `<page stem>.motion`).
     """
     path = Path(path)
+    motions, views = _write_motions(path, page, motion_dir or f"{path.stem}.motion")
+    viewer = any("key" in m for m in motions.values())
     rows = []
     for i, r in enumerate(page.rows):
         fps = next((c.fps for c in r.clips if c is not None and c.video), 30.0)
@@ -439,12 +601,16 @@ def write_comparison_page(path: str | Path, page: ComparisonPage, assets: str = 
         frames = max([int(round(c.frames * fps / c.fps)) for c in r.clips if c is not None and c.video and c.fps]
                      or [0])
         start = min(max(int(r.start), 0), max(frames - 1, 0))
-        rows.append({"r": r, "i": i, "fps": fps, "frames": frames, "start": start,
-                     "clips": [_clip_context(c) for c in r.clips]})
-    data = {"rows": [{"label": x["r"].label, "fps": x["fps"], "frames": x["frames"], "start": x["start"]}
-                     for x in rows]}
+        clips = [_clip_context(c) for c in r.clips]
+        for c, cc in zip(r.clips, clips):
+            if cc is not None:
+                cc["motion"] = motions.get(id(c))
+        rows.append({"r": r, "i": i, "fps": fps, "frames": frames, "start": start, "clips": clips,
+                     "view": views[i]})
+    data = {"rows": [{"label": x["r"].label, "fps": x["fps"], "frames": x["frames"], "start": x["start"],
+                      "view": x["view"]} for x in rows]}
     ncols = max([len(page.columns)] + [len(r.clips) for r in page.rows])
-    ctx = {"page": page, "rows": rows, "data": data, "assets": assets, "ncols": ncols,
+    ctx = {"page": page, "rows": rows, "data": data, "assets": assets, "ncols": ncols, "viewer": viewer,
            "params": _table(page.rows, "params"), "metrics": _table(page.rows, "metrics")}
     return render_template("comparison.html", ctx, path)
 

@@ -166,3 +166,52 @@ def test_condition_from_prompts_uses_null_text_for_the_empty_prompt(minilm):
     null = cond.null_text()
     assert not null.text_mask.any() and torch.equal(null.skel, cond.skel)
     assert torch.count_nonzero(cond.null_skel().skel) == 0
+
+
+# ---------------------------------------------------------------------------- per-user prompt cache
+def test_user_prompt_cache_skips_the_encoder_and_gives_the_same_states(tmp_path):
+    """A second process with the prompt on disk never imports transformers, and gets exactly the
+    states the first computed (prompts are encoded one at a time, so batching cannot change them)."""
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import sys, torch
+from flowcore.textenc import user_text_encoder
+enc = user_text_encoder("minilm-l6-v2", 384)
+s, m = enc.encode(["a person walks forward", "", "a person jumps"])
+torch.save({"s": s, "m": m}, sys.argv[1])
+print("transformers" in sys.modules)
+"""
+    env = dict(os.environ, FLOWREEL_CACHE_DIR=str(tmp_path / "cache"))
+    first = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a.pt")], env=env, capture_output=True,
+                           text=True, check=True)
+    second = subprocess.run([sys.executable, "-c", code, str(tmp_path / "b.pt")], env=env, capture_output=True,
+                            text=True, check=True)
+    assert first.stdout.strip() == "True" and second.stdout.strip() == "False"
+    a, b = torch.load(tmp_path / "a.pt"), torch.load(tmp_path / "b.pt")
+    assert torch.equal(a["s"], b["s"]) and torch.equal(a["m"], b["m"])
+    assert list((tmp_path / "cache").glob("text-minilm-l6-v2-128.safetensors"))
+    # the same prompts through the encoder itself, in one padded batch: equal up to float rounding
+    from flowcore.textenc import load_text_encoder
+
+    s, m = load_text_encoder("minilm-l6-v2").encode(["a person walks forward", "", "a person jumps"])
+    assert torch.equal(m, a["m"]) and torch.allclose(s, a["s"], atol=1e-5)
+
+
+def test_unwritable_prompt_cache_warns_once_and_still_encodes(tmp_path, monkeypatch):
+    from flowcore.textenc import user_text_encoder
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    if os.access(ro, os.W_OK):  # root ignores the mode bits: use a path under a file instead
+        ro = tmp_path / "file"
+        ro.write_text("not a directory")
+    monkeypatch.setenv("FLOWREEL_CACHE_DIR", str(ro / "cache"))
+    enc = user_text_encoder("minilm-l6-v2", 384)
+    with pytest.warns(UserWarning, match="prompt cache not written"):
+        s1, _ = enc.encode(["a person walks forward"])
+    s2, _ = enc.encode(["a person walks forward", "a person runs"])  # no second warning: kept in memory
+    assert torch.equal(s1[0], s2[0, : s1.shape[1]])

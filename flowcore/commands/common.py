@@ -26,9 +26,20 @@ def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
                    "out/<command>-<source or prompt>")
     g.add_argument("--order", type=rotation_order, default="ZXY",
                    help="rotation order of the written BVH (default ZXY)")
+    g.add_argument("--threads", type=int, default=D.THREADS,
+                   help=f"torch threads (default {D.THREADS}: faster than one per core on a shared machine)")
     g.add_argument("--render", action="store_true",
                    help="also write video.mp4 and poster.png beside the motion (512x512, captioned with the "
                         "prompt; the job keys' defaults, see docs/JOBS.md) and print how to view them")
+
+
+def set_threads(n: int | None) -> None:
+    """torch's intra-op thread count for this process (flowcore.defaults.THREADS unless given)."""
+    import torch
+
+    from flowcore.defaults import THREADS
+
+    torch.set_num_threads(int(n or THREADS))
 
 
 def seed_value(value: str) -> int:
@@ -143,6 +154,7 @@ def check_model_options(args: argparse.Namespace) -> None:
     """Ranges of the options every model command has (and edit/retarget's transport options when
     present; the job schema enforces the same ranges) and that --checkpoint names a checkpoint."""
     check_number("--steps", args.steps, lo=1, hi=10_000)
+    check_number("--threads", getattr(args, "threads", 1), lo=1, hi=256)
     check_out(getattr(args, "out", None))
     if getattr(args, "checkpoint", None) is not None:
         from flowcore.checkpoint import resolve_checkpoint_dir

@@ -7,7 +7,7 @@ import argparse
 from typing import Any
 
 from flowcore import defaults as D
-from flowcore.commands.common import (add_crop_options, add_model_options, check_model_options, check_number,
+from flowcore.commands.common import (add_crop_options, set_threads, add_model_options, check_model_options, check_number,
                                       load_source, progress_bar, write_outputs, default_out, add_source_options)
 
 
@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from flowcore import api
 
     src, src_prompt, tgt = check_inputs(args)
+    set_threads(args.threads)
     engine = api.Engine.load(args.checkpoint)
     with progress_bar("edit") as prog:
         m = api.transport(engine, src, src_prompt, args.prompt, tgt, args.tau_min, args.steps,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 
 from flowcore import defaults as D
-from flowcore.commands.common import add_model_options, check_model_options, check_number, progress_bar, write_outputs, default_out
+from flowcore.commands.common import (add_model_options, check_model_options, check_number, default_out, progress_bar,
+                                     set_threads, write_outputs)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from flowcore import api
 
     check_inputs(args)
+    set_threads(args.threads)
     engine = api.Engine.load(args.checkpoint)
     skel = api.resolve_skeleton(args.skeleton, engine.skeleton)
     with progress_bar("generate") as prog:

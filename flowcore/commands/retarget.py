@@ -7,7 +7,7 @@ import argparse
 from typing import Any
 
 from flowcore import defaults as D
-from flowcore.commands.common import (add_crop_options, add_model_options, check_model_options, check_number,
+from flowcore.commands.common import (add_crop_options, set_threads, add_model_options, check_model_options, check_number,
                                       load_source, progress_bar, write_outputs, default_out, add_source_options)
 from flowcore.commands.edit import add_transport_options
 
@@ -56,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
         m = baseline_retarget(args.method, src, tgt)
     else:
+        set_threads(args.threads)
         engine = api.Engine.load(args.checkpoint)
         with progress_bar("retarget") as prog:
             m = api.retarget(engine, src, tgt, tau_min=args.tau_min, steps=args.steps, w_skel=args.w_skel,

@@ -7,6 +7,9 @@ import json
 import sys
 from pathlib import Path
 
+from flowcore import defaults as D
+from flowcore.commands.common import check_number, set_threads
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -19,6 +22,10 @@ def register(subparsers) -> None:
     p.add_argument("--data-root", type=Path, default=None,
                    help="folder for ${data_root} in the job (default: $FLOWREEL_DATA_ROOT or ../shared/data)")
     p.add_argument("--jobs", "-j", type=int, default=1, metavar="N", help="render worker processes (default: 1)")
+    p.add_argument("--batch", type=int, default=D.BATCH_TASKS, metavar="N",
+                   help=f"most generate tasks sampled together (default {D.BATCH_TASKS}; 1 = one at a time)")
+    p.add_argument("--threads", type=int, default=D.THREADS, metavar="N",
+                   help=f"torch threads of the model phase (default {D.THREADS}, see flowcore.defaults.THREADS)")
     p.add_argument("--force", nargs="*", default=None, metavar="ID",
                    help="redo these tasks (ids or expanded ids) even if cached; no ids: redo everything")
     p.add_argument("--only", nargs="+", default=None, metavar="ID", help="run only these tasks (and what they need)")
@@ -34,11 +41,16 @@ def run(args: argparse.Namespace) -> int:
     from flowcore.jobs import load_job
     from flowcore.runner import Runner, default_executor, parse_shard
 
+    check_number("--threads", args.threads, lo=1, hi=256)
+    check_number("--batch", args.batch, lo=1, hi=1024)
     job = load_job(args.job, data_root=args.data_root)
     shard = parse_shard(args.shard) if args.shard else None
+    if not args.merge:
+        set_threads(args.threads)
     executor = None if args.merge else default_executor()
     runner = Runner(job, args.out_root, executor, jobs=args.jobs, force=args.force, shard=shard,
-                    merge=args.merge, only=args.only, pages=not args.no_pages)
+                    merge=args.merge, only=args.only, pages=not args.no_pages,
+                    batch_tasks=args.batch)
     result = runner.run()
     counts: dict[str, int] = {}
     for r in result.records.values():
