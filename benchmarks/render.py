@@ -6,21 +6,37 @@ count, one process run (pyrender runs in a throwaway virtual environment, see --
     python benchmarks/render.py                       # 512 and 1024, 120 frames, Bandai walk clip
     python benchmarks/render.py --sizes 512 --frames 60 --json out/bench_render.json
 
-Variants
-  flowreel         renderer.FrameStream (instanced moderngl on EGL; shadows, analytic edge AA) and
-                   renderer.render_video into ffmpeg/libx264 (veryfast, CRF 20, yuv420p, +faststart);
-                   variants: 4x MSAA, no shadows, no AA, x264 ultrafast, OSMesa instead of EGL
-  mpl_mdm          matplotlib mplot3d written the way MDM/SnapMoGen's plot_3d_motion works: every
-                   frame clears the axes and redraws floor plane and kinematic chains (fixed for
-                   matplotlib 3.x: `ax.lines = []` became line.remove(); computed_zorder=False)
+Variants (--repeat runs of every measurement, the fastest kept)
+  flowreel         renderer.render_video with all its defaults: FrameStream (instanced moderngl on
+                   EGL; shadows, analytic edge AA) into renderer.encode.VideoWriter, pipelined (a
+                   writer thread feeds ffmpeg while the next frame renders), x264 settings from
+                   renderer.settings (H264_PRESET ultrafast, H264_TUNE animation, CRF 20, yuv420p,
+                   +faststart)
+  flowreel_*       one lever changed: unpipelined (blocking writes), veryfast[_unpipelined] (the
+                   previous default: x264 veryfast, no tune, blocking), superfast, ultrafast without
+                   tune, x264 on 1 thread, 256² shadow map, no shadows, no floor, 4x MSAA, no AA,
+                   llvmpipe with 1 / 2 rasteriser threads (LP_NUM_THREADS, own process; the default
+                   rasterises in the calling thread, renderer.backend.LLVMPIPE_THREADS), OSMesa
+  mpl_mdm          MDM's plot_3d_motion ported line by line (see _mdm_plot): every frame removes all
+                   lines and collections of the mplot3d axes, resets view and limits, builds a new
+                   floor polygon under the root, draws trajectory and kinematic chains; render+encode
+                   is MDM's own FuncAnimation(...).save() through matplotlib's FFMpegWriter (which
+                   draws each frame twice: draw_idle, then savefig into ffmpeg's stdin)
+  mpl_mdm_canvas_draw  the same per-frame update, frames taken with canvas.draw() (the previous
+                   "mpl_mdm"); mpl_mdm_x264_default: MDM with matplotlib's own x264 defaults
+                   (medium, CRF 23), only to compare with the 16 fps of the reference notes
   mpl_best         matplotlib with artists created once and updated per frame (set_data_3d)
+  mpl_best_flowreel_x264  mpl_best encoded with flowreel's x264 settings (not used for ratios)
   pyrender         pyrender 0.1.45 with its stock settings (OffscreenRenderer on EGL, MSAA 4x by
                    default), one node per sphere/cylinder, directional light with shadows
 
-For every variant: render-only fps (frames to RGB arrays) and render+encode fps (the same frames
-piped into the same ffmpeg command). `encode_only` feeds pre-rendered frames to ffmpeg alone.
-Results print as a table with ratios; --json writes them. Times are wall clock; the CPU load of
-other processes is printed too because the machine may be shared.
+All matplotlib variants encode with x264 -preset veryfast -crf 20 (MPL_X264), as before. For every
+variant: render-only fps (frames to RGB arrays), render+encode fps (frames into ffmpeg), CPU ms per
+frame of render only, of encode only (`encode_only` feeds pre-rendered frames to ffmpeg alone) and
+of the whole render+encode run (this process incl. llvmpipe's threads + ffmpeg). The quality check
+compares the default encode with the previous one (veryfast) and with the rendered frames (SSIM).
+Results print as a table with ratios; --json writes them. The CPU load of other processes is
+printed too because the machine may be shared.
 """
 
 from __future__ import annotations
@@ -40,10 +56,16 @@ DEFAULT_CLIP = REPO.parent / "shared" / "data" / "bandai2" / "data" / "dataset-2
 
 # --------------------------------------------------------------------------------------------------
 # shared helpers (numpy only, so the pyrender worker can run in a venv without the project)
-def _ffmpeg_cmd(ffmpeg: str, w: int, h: int, fps: float, out: str, preset: str = "veryfast") -> list[str]:
-    """The same encoder settings as renderer.encode.VideoWriter (H.264, CRF 20, yuv420p, +faststart)."""
+MPL_X264 = ["-preset", "veryfast", "-crf", "20"]   # the matplotlib variants' encoder settings (unchanged)
+
+
+def _ffmpeg_cmd(ffmpeg: str, w: int, h: int, fps: float, out: str, preset: str = "veryfast",
+                tune: str | None = None) -> list[str]:
+    """H.264 CRF 20, yuv420p, +faststart, like renderer.encode.VideoWriter; the matplotlib variants
+    always use preset veryfast without tune (as before), flowreel variants their own settings."""
     return [ffmpeg, "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
             "-s", f"{w}x{h}", "-framerate", f"{fps:g}", "-i", "-", "-an", "-c:v", "libx264", "-preset", preset,
+            *(["-tune", tune] if tune else []),
             "-crf", "20", "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4", out]
 
 
@@ -58,14 +80,15 @@ def cpu_clock() -> tuple[float, float]:
     return time.process_time(), ch.ru_utime + ch.ru_stime
 
 
-def _timed_encode(frames_iter, ffmpeg: str, w: int, h: int, fps: float, preset: str = "veryfast"):
-    """Pipe frames into ffmpeg; returns (wall seconds, frames, CPU seconds of this process while
-    producing the frames, CPU seconds of ffmpeg)."""
+def _timed_encode(frames_iter, ffmpeg: str, w: int, h: int, fps: float, preset: str = "veryfast",
+                  tune: str | None = None):
+    """Pipe frames into ffmpeg (blocking writes, no writer thread); returns (wall seconds, frames,
+    CPU seconds of this process while producing the frames, CPU seconds of ffmpeg)."""
     fd, out = tempfile.mkstemp(suffix=".mp4")
     os.close(fd)
     c0, k0 = cpu_clock()
     t0 = time.perf_counter()
-    proc = subprocess.Popen(_ffmpeg_cmd(ffmpeg, w, h, fps, out, preset), stdin=subprocess.PIPE)
+    proc = subprocess.Popen(_ffmpeg_cmd(ffmpeg, w, h, fps, out, preset, tune), stdin=subprocess.PIPE)
     n = 0
     for f in frames_iter:
         proc.stdin.write(f.tobytes())
@@ -184,49 +207,134 @@ def _canvas_rgb(fig):
     return np.ascontiguousarray(buf[..., :3])
 
 
-def mpl_mdm_frames(P, parents, size):
-    """MDM/SnapMoGen plot_3d_motion: per frame, clear everything and redraw plane + chains."""
+def _mdm_plot(P, parents, size):
+    """MDM's `plot_3d_motion` (motion-diffusion-model, data_loaders/humanml/utils/plot_script.py),
+    ported line by line to matplotlib 3.x. Returns (fig, update, n_frames); `update(index)` is MDM's
+    per-frame function. What it does, per frame:
+      * removes every line and collection of the 3D axes (MDM: `ax.lines = []; ax.collections = []`,
+        read-only properties since matplotlib 3.5, so each artist is removed), i.e. the axes content
+        is rebuilt from nothing every frame;
+      * resets the view (elev 120, azim -90) and the axis limits;
+      * builds a new floor polygon (Poly3DCollection, grey, alpha 0.5) spanning the clip's x/z
+        extent, moved under the root of this frame (the skeleton stays centred, the floor slides);
+      * draws the root trajectory so far (as in the HumanML3D / T2M version of the function);
+      * draws each kinematic chain as one thick `plot3D` line in per-chain colours (first 5 chains
+        4 px, others 2 px); axis off, no tick labels; a suptitle (the prompt, wrapped at 20 chars).
+    MDM then saves through `FuncAnimation(...).save(path, fps=fps)` (matplotlib's FFMpegWriter:
+    `savefig(format='rgba')` of the whole figure per frame into ffmpeg's stdin). Differences, none of
+    which makes it faster than the original: `computed_zorder=False` (matplotlib >= 3.5 would draw the
+    floor over the skeleton otherwise), figure size = the benchmark size (MDM: 3 x 3 inches), x264
+    `-preset veryfast -crf 20` (MDM: matplotlib's default, x264's slower `medium` preset), and
+    `ax.dist = 7.5` is left out (deprecated since matplotlib 3.6; it only zooms)."""
+    from textwrap import wrap
+
     import numpy as np
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     plt, fig, ax = _mpl_figure(size)
-    data = P.copy() / 100.0 * 1.3  # MDM scales positions to the plot radius
+    title = "\n".join(wrap("a person walks forward at a normal pace", 20))
+    radius = 3.0
+    # init()
+    ax.set_xlim3d([-radius / 2, radius / 2])
+    ax.set_ylim3d([0, radius])
+    ax.set_zlim3d([-radius / 3.0, radius * 2 / 3.0])
+    fig.suptitle(title, fontsize=10)
+    ax.grid(False)
+    data = P.copy() / 100.0 * 1.3  # MDM scales HumanML3D positions (metres) by 1.3
     mins, maxs = data.min(axis=(0, 1)), data.max(axis=(0, 1))
     height_offset = mins[1]
     data[:, :, 1] -= height_offset
     traj = data[:, 0, [0, 2]]
     data[..., 0] -= data[:, 0:1, 0]
     data[..., 2] -= data[:, 0:1, 2]
-    radius = 3.0
     chains = _chains(parents)
     colors = ["#DD5A37", "#D69E00", "#B75A39", "#FF6D00", "#DDB50E"]
+
+    def plot_xz_plane(minx, maxx, miny, minz, maxz):
+        verts = [[minx, miny, minz], [minx, miny, maxz], [maxx, miny, maxz], [maxx, miny, minz]]
+        xz_plane = Poly3DCollection([verts])
+        xz_plane.set_facecolor((0.5, 0.5, 0.5, 0.5))
+        ax.add_collection3d(xz_plane)
+
+    def update(index):
+        for artist in list(ax.lines) + list(ax.collections):   # MDM: ax.lines = []; ax.collections = []
+            artist.remove()
+        ax.view_init(elev=120, azim=-90)
+        ax.set_xlim3d([-radius / 2, radius / 2])
+        ax.set_ylim3d([0, radius])
+        ax.set_zlim3d([-radius / 3.0, radius * 2 / 3.0])
+        plot_xz_plane(mins[0] - traj[index, 0], maxs[0] - traj[index, 0], 0, mins[2] - traj[index, 1],
+                      maxs[2] - traj[index, 1])
+        if index > 1:
+            ax.plot3D(traj[:index, 0] - traj[index, 0], np.zeros_like(traj[:index, 0]),
+                      traj[:index, 1] - traj[index, 1], linewidth=1.0, color="blue")
+        for i, (chain, color) in enumerate(zip(chains, colors * 4)):
+            linewidth = 4.0 if i < 5 else 2.0
+            ax.plot3D(data[index, chain, 0], data[index, chain, 1], data[index, chain, 2], linewidth=linewidth,
+                      color=color)
+        plt.axis("off")
+        ax.set_xticklabels([])
+        ax.set_yticklabels([])
+        ax.set_zticklabels([])
+
+    return plt, fig, update, P.shape[0]
+
+
+def mpl_mdm_frames(P, parents, size):
+    """MDM's per-frame work and frame grab: update(index), then what FFMpegWriter.grab_frame does
+    (`fig.savefig(sink, format='rgba', dpi=fig.dpi)`), here into memory; yields RGB arrays."""
+    import io
+
+    import numpy as np
+
+    plt, fig, update, n = _mdm_plot(P, parents, size)
+    w, h = (int(round(v)) for v in fig.get_size_inches() * fig.dpi)
+    buf = io.BytesIO()
     try:
-        for index in range(P.shape[0]):
-            # MDM: `ax.lines = []; ax.collections = []` (a read-only property in matplotlib >= 3.5)
-            for artist in list(ax.lines) + list(ax.collections):
-                artist.remove()
-            ax.view_init(elev=120, azim=-90)
-            ax.set_xlim3d([-radius / 2, radius / 2])
-            ax.set_ylim3d([0, radius])
-            ax.set_zlim3d([-radius / 3.0, radius * 2 / 3.0])
-            ax.grid(False)
-            minx, maxx = mins[0] - traj[index, 0], maxs[0] - traj[index, 0]
-            minz, maxz = mins[2] - traj[index, 1], maxs[2] - traj[index, 1]
-            verts = [[minx, 0, minz], [minx, 0, maxz], [maxx, 0, maxz], [maxx, 0, minz]]
-            plane = Poly3DCollection([verts])
-            plane.set_facecolor((0.5, 0.5, 0.5, 0.5))
-            ax.add_collection3d(plane)
-            if index > 1:
-                ax.plot3D(traj[:index, 0] - traj[index, 0], np.zeros_like(traj[:index, 0]),
-                          traj[:index, 1] - traj[index, 1], linewidth=1.0, color="blue")
-            for i, (chain, color) in enumerate(zip(chains, colors * 4)):
-                lw = 4.0 if i < 5 else 2.0
-                ax.plot3D(data[index, chain, 0], data[index, chain, 1], data[index, chain, 2], linewidth=lw,
-                          color=color)
-            plt.axis("off")
-            ax.set_xticklabels([])
-            ax.set_yticklabels([])
-            ax.set_zticklabels([])
+        for index in range(n):
+            update(index)
+            buf.seek(0)
+            buf.truncate()
+            fig.savefig(buf, format="rgba", dpi=fig.dpi)
+            yield np.frombuffer(buf.getbuffer(), dtype=np.uint8).reshape(h, w, 4)[..., :3].copy()
+    finally:
+        plt.close(fig)
+
+
+def mpl_mdm_save(P, parents, size, ffmpeg: str, fps: float, x264: list[str] | None = None) -> tuple[float, int, float, float]:
+    """MDM's own render+encode: FuncAnimation(fig, update, ...).save() through matplotlib's
+    FFMpegWriter with the benchmark's ffmpeg and the matplotlib variants' x264 settings (x264=[]:
+    matplotlib's defaults, i.e. x264's `medium` preset at CRF 23, as MDM itself runs). Note that
+    FuncAnimation draws each frame twice: canvas.draw_idle() after update(), then savefig() in
+    grab_frame. Returns (wall seconds, frames, CPU seconds of this process, CPU seconds of ffmpeg)."""
+    import matplotlib as mpl
+    from matplotlib.animation import FFMpegWriter, FuncAnimation
+
+    mpl.rcParams["animation.ffmpeg_path"] = ffmpeg
+    fd, out = tempfile.mkstemp(suffix=".mp4")
+    os.close(fd)
+    c0, k0 = cpu_clock()
+    t0 = time.perf_counter()
+    plt, fig, update, n = _mdm_plot(P, parents, size)
+    try:
+        ani = FuncAnimation(fig, update, frames=n, interval=1000 / fps, repeat=False)
+        args = (MPL_X264 if x264 is None else x264) + ["-movflags", "+faststart"]
+        ani.save(out, writer=FFMpegWriter(fps=fps, codec="libx264", extra_args=args))
+    finally:
+        plt.close(fig)
+    dt = time.perf_counter() - t0
+    c1, k1 = cpu_clock()
+    os.unlink(out)
+    return dt, n, c1 - c0, k1 - k0
+
+
+def mpl_mdm_draw_frames(P, parents, size):
+    """The previous MDM-style variant: MDM's update(index), then `fig.canvas.draw()` and the Agg
+    buffer instead of savefig (the cheapest way to get the same pixels out of matplotlib)."""
+    plt, fig, update, n = _mdm_plot(P, parents, size)
+    try:
+        for index in range(n):
+            update(index)
             yield _canvas_rgb(fig)
     finally:
         plt.close(fig)
@@ -321,48 +429,172 @@ def load_clip(path: Path, frames: int):
     return ch, src
 
 
-def flowreel_variant(ch, size: int, ffmpeg: str, **settings) -> dict:
-    """render only: FrameStream frames to arrays; render+encode: renderer.render_video (the real
-    API: scene preparation, streaming into ffmpeg, atomic MP4); encode only: the pre-rendered
-    frames piped into the same ffmpeg command."""
-    from renderer import FrameStream, RenderSettings, Scene, render_video
+def _best(fn, repeat: int):
+    """Run fn() `repeat` times; keep the run with the shortest wall time (the one least disturbed by
+    other processes on a shared machine). fn returns a tuple starting with wall seconds."""
+    runs = [fn() for _ in range(max(1, repeat))]
+    return min(runs, key=lambda r: r[0])
 
+
+def flowreel_variant(ch, size: int, ffmpeg: str, *, repeat: int = 3, pipelined: bool = True,
+                     tune: str | None | bool = True, api: bool = False, **settings) -> dict:
+    """render only: FrameStream frames to arrays; encode only: the pre-rendered frames piped into
+    the same ffmpeg command (blocking writes); render+encode: FrameStream into
+    renderer.encode.VideoWriter (pipelined: writer thread + bounded queue, else blocking writes),
+    or with api=True renderer.render_video itself (the real API with all its defaults).
+    tune=True: the renderer's default x264 tune (renderer.settings.H264_TUNE)."""
+    from renderer import FrameStream, RenderSettings, Scene, render_video
+    from renderer.encode import VideoWriter
+    from renderer.settings import H264_TUNE
+
+    tune = H264_TUNE if tune is True else (tune or None)
     s = RenderSettings(width=size, height=size, **settings)
     fs = FrameStream(Scene([ch]), s)
     fs.frame(0)
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    frames = [fs.frame(k) for k in range(fs.n_frames)]
-    render_s = time.perf_counter() - t0
-    render_cpu = time.process_time() - c0
+    frames: list = []
+
+    def render_only():
+        frames.clear()
+        t0, c0 = time.perf_counter(), time.process_time()
+        frames.extend(fs.frame(k) for k in range(fs.n_frames))
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    render_s, render_cpu = _best(render_only, repeat)
     n = len(frames)
-    enc_only, _, _, enc_cpu = _timed_encode(iter(frames), ffmpeg, size, size, fs.fps, s.preset)
-    del frames
+    enc_only, _, _, enc_cpu = _best(lambda: _timed_encode(iter(frames), ffmpeg, size, size, fs.fps, s.preset, tune),
+                                    repeat)
+    frames.clear()
     fs.close()
-    with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
-        res = render_video(Scene([ch]), s, Path(d) / "bench.mp4")
-        enc_s = time.perf_counter() - t0
+
+    def render_encode():
+        with tempfile.TemporaryDirectory() as d:
+            c0, k0 = cpu_clock()
+            t0 = time.perf_counter()
+            if api:
+                render_video(Scene([ch]), s, Path(d) / "bench.mp4")
+            else:
+                with FrameStream(Scene([ch]), s) as f2, VideoWriter(Path(d) / "bench.mp4", f2.width, f2.height, f2.fps,
+                                                                   crf=s.crf, preset=s.preset, tune=tune,
+                                                                   pipelined=pipelined) as vw:
+                    for img in f2:
+                        vw.write(img)
+            dt = time.perf_counter() - t0
+            c1, k1 = cpu_clock()
+        return dt, (c1 - c0) + (k1 - k0)
+
+    enc_s, total_cpu = _best(render_encode, repeat)
     return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "encode_only_fps": n / enc_only,
             "render_cpu_ms": 1e3 * render_cpu / n, "encode_cpu_ms": 1e3 * enc_cpu / n,
+            "total_cpu_ms": 1e3 * total_cpu / n,
             "render_ms_per_frame": 1e3 * render_s / n, "encode_ms_per_frame": 1e3 * enc_only / n, "frames": n,
-            "encode_wait_s": res.encode_wait_s, "settings": {k: v for k, v in settings.items()}}
+            "pipelined": bool(pipelined or api), "x264": f"{s.preset}" + (f" tune {tune}" if tune else ""),
+            "settings": {k: v for k, v in settings.items()}}
 
 
-def mpl_variant(gen, P, parents, size: int, ffmpeg: str, fps: float) -> dict:
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    frames = list(gen(P, parents, size))
-    render_s = time.perf_counter() - t0
-    render_cpu = time.process_time() - c0
+def flowreel_subprocess(ch, size: int, env: dict, **kw) -> dict:
+    """flowreel_variant in a fresh process with extra environment variables (e.g. LP_NUM_THREADS,
+    which llvmpipe reads once per process)."""
+    import numpy as np
+
+    fd, npz = tempfile.mkstemp(suffix=".npz")
+    os.close(fd)
+    np.savez(npz, positions=ch.positions, parents=np.asarray(ch.parents), fps=ch.fps)
+    try:
+        out = subprocess.run([sys.executable, __file__, "--flowreel-worker", npz, str(size), json.dumps(kw)],
+                             capture_output=True, text=True, timeout=900, env={**os.environ, **env})
+    finally:
+        os.unlink(npz)
+    if out.returncode != 0:
+        return {"error": out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"exit {out.returncode}"}
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r["env"] = env
+    return r
+
+
+def flowreel_worker(npz: str, size: int, kw: dict) -> dict:
+    import numpy as np
+
+    sys.path.insert(0, str(REPO))
+    from renderer import Character
+    from renderer.encode import ffmpeg_exe
+
+    d = np.load(npz)
+    ch = Character(d["positions"], d["parents"], fps=float(d["fps"]))
+    return flowreel_variant(ch, size, ffmpeg_exe(), **kw)
+
+
+def mpl_variant(gen, P, parents, size: int, ffmpeg: str, fps: float, repeat: int = 3, save=None,
+                preset: str = "veryfast", tune: str | None = None) -> dict:
+    """render only: the generator's frames to arrays; encode only: those frames piped into ffmpeg
+    (x264 veryfast CRF 20, as before); render+encode: the generator piped into the same command
+    (blocking writes: matplotlib draws while ffmpeg encodes the previous frame, as in
+    FuncAnimation.save), or `save(...)` (the variant's own saving code) when given."""
+    frames: list = []
+
+    def render_only():
+        frames.clear()
+        t0, c0 = time.perf_counter(), time.process_time()
+        frames.extend(gen(P, parents, size))
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    render_s, render_cpu = _best(render_only, repeat)
     h, w = frames[0].shape[:2]
     n = len(frames)
-    enc_only, _, _, enc_cpu = _timed_encode(iter(frames), ffmpeg, w, h, fps)
-    del frames
-    enc_s, n, _, _ = _timed_encode(gen(P, parents, size), ffmpeg, w, h, fps)
+    enc_only, _, _, enc_cpu = _best(lambda: _timed_encode(iter(frames), ffmpeg, w, h, fps, preset, tune), repeat)
+    frames.clear()
+    if save is not None:
+        enc_s, n, c, k = _best(lambda: save(P, parents, size, ffmpeg, fps), repeat)
+    else:
+        enc_s, n, c, k = _best(lambda: _timed_encode(gen(P, parents, size), ffmpeg, w, h, fps, preset, tune), repeat)
     return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "encode_only_fps": n / enc_only,
             "render_cpu_ms": 1e3 * render_cpu / n, "encode_cpu_ms": 1e3 * enc_cpu / n,
-            "render_ms_per_frame": 1e3 * render_s / n, "frames": n, "size": [w, h]}
+            "total_cpu_ms": 1e3 * (c + k) / n, "render_ms_per_frame": 1e3 * render_s / n, "frames": n,
+            "size": [w, h], "pipelined": False, "x264": preset + (f" tune {tune}" if tune else "")}
+
+
+def quality_check(ch, size: int, ffmpeg: str, out_dir: Path | None) -> dict:
+    """SSIM (ffmpeg's ssim filter, all planes) of the default encode against the previous default
+    (x264 veryfast, no tune) and of both against the rendered frames; file sizes; with out_dir,
+    frame 60 of each decoded video as PNG (to look at)."""
+    import re
+
+    from renderer import FrameStream, RenderSettings, Scene
+    from renderer.encode import VideoWriter
+    from renderer.settings import H264_PRESET, H264_TUNE
+
+    res: dict = {}
+    with tempfile.TemporaryDirectory() as d:
+        src = Path(d) / "src.rgb"
+        with FrameStream(Scene([ch]), RenderSettings(width=size, height=size)) as fs, open(src, "wb") as f:
+            frames = [fs.frame(k) for k in range(fs.n_frames)]
+            for img in frames:
+                f.write(img.tobytes())
+            fps = fs.fps
+        paths = {}
+        for name, preset, tune in (("default", H264_PRESET, H264_TUNE), ("veryfast", "veryfast", None)):
+            paths[name] = Path(d) / f"{name}.mp4"
+            with VideoWriter(paths[name], size, size, fps, preset=preset, tune=tune) as vw:
+                for img in frames:
+                    vw.write(img)
+            res[f"{name}_kB"] = round(paths[name].stat().st_size / 1024)
+        raw = ["-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{size}x{size}", "-framerate", f"{fps:g}", "-i", str(src)]
+
+        def ssim(a: Path, b: list[str]) -> float:
+            r = subprocess.run([ffmpeg, "-hide_banner", "-i", str(a), *b, "-lavfi", "[0:v][1:v]ssim", "-f", "null", "-"],
+                               capture_output=True, text=True)
+            m = re.search(r"All:([\d.]+)", r.stderr)
+            return float(m.group(1)) if m else float("nan")
+
+        res["ssim_default_vs_veryfast"] = ssim(paths["default"], ["-i", str(paths["veryfast"])])
+        res["ssim_default_vs_frames"] = ssim(paths["default"], raw)
+        res["ssim_veryfast_vs_frames"] = ssim(paths["veryfast"], raw)
+        res["default_x264"] = f"{H264_PRESET}" + (f" tune {H264_TUNE}" if H264_TUNE else "") + " crf 20"
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            for name, pth in paths.items():
+                subprocess.run([ffmpeg, "-y", "-hide_banner", "-loglevel", "error", "-i", str(pth), "-vf",
+                                "select=eq(n\\,60)", "-frames:v", "1", str(out_dir / f"{name}_f060.png")], check=True)
+    return res
 
 
 def pyrender_variant(python: str, ch, size: int, shadows: bool, ffmpeg: str) -> dict:
@@ -381,6 +613,77 @@ def pyrender_variant(python: str, ch, size: int, shadows: bool, ffmpeg: str) -> 
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _merge_best(old: dict | None, new: dict) -> dict:
+    """Best of two measurements of one variant: highest fps, lowest CPU ms (errors never win)."""
+    if old is None or "error" in old:
+        return dict(new)
+    if "error" in new:
+        return old
+    out = dict(old)
+    for k, v in new.items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and k in old:
+            out[k] = max(old[k], v) if k.endswith("_fps") else min(old[k], v) if k.endswith("_ms") or k.endswith("_cpu_ms") else v
+    out["rounds"] = old.get("rounds", 1) + 1
+    return out
+
+
+def _one_round(ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
+    """Every variant once (repeat=1)."""
+    from renderer.backend import get_backend
+
+    res: dict = {}
+    fr = dict(repeat=1)
+    # the default path: renderer.render_video with every default (pipelined writer, x264 settings
+    # from renderer.settings: ultrafast + tune animation, shadows, edge AA)
+    res["flowreel"] = flowreel_variant(ch, size, ffmpeg, api=True, **fr)
+    res["flowreel_unpipelined"] = flowreel_variant(ch, size, ffmpeg, pipelined=False, **fr)
+    res["flowreel_veryfast"] = flowreel_variant(ch, size, ffmpeg, preset="veryfast", tune=None, **fr)
+    res["flowreel_veryfast_unpipelined"] = flowreel_variant(ch, size, ffmpeg, preset="veryfast", tune=None,
+                                                            pipelined=False, **fr)   # = the previous default
+    res["flowreel_superfast"] = flowreel_variant(ch, size, ffmpeg, preset="superfast", **fr)
+    res["flowreel_ultrafast_no_tune"] = flowreel_variant(ch, size, ffmpeg, tune=None, **fr)
+    res["flowreel_x264_1_thread"] = flowreel_variant(ch, size, ffmpeg, encoder_threads=1, **fr)
+    res["flowreel_shadow_map_256"] = flowreel_variant(ch, size, ffmpeg, shadow_map_size=256, **fr)
+    res["flowreel_no_shadows"] = flowreel_variant(ch, size, ffmpeg, shadows=False, **fr)
+    res["flowreel_no_floor"] = flowreel_variant(ch, size, ffmpeg, floor=False, **fr)
+    res["flowreel_msaa"] = flowreel_variant(ch, size, ffmpeg, aa="msaa", **fr)
+    res["flowreel_no_aa"] = flowreel_variant(ch, size, ffmpeg, aa="none", **fr)
+    if "lp" not in skip:
+        # the default rasterises in the calling thread (renderer.backend.LLVMPIPE_THREADS = "0")
+        res["flowreel_llvmpipe_1_thread"] = flowreel_subprocess(ch, size, {"LP_NUM_THREADS": "1"}, **fr)
+        res["flowreel_llvmpipe_2_threads"] = flowreel_subprocess(ch, size, {"LP_NUM_THREADS": "2"}, **fr)
+    if "osmesa" not in skip:
+        try:
+            osm = get_backend("osmesa")
+            res["flowreel_osmesa"] = flowreel_variant(ch, size, ffmpeg, platform="osmesa", **fr)
+            del osm
+        except Exception as exc:  # OSMesa missing: report, keep going
+            res["flowreel_osmesa"] = {"error": str(exc)}
+    if "mpl_mdm" not in skip:
+        res["mpl_mdm"] = mpl_variant(mpl_mdm_frames, P, parents, size, ffmpeg, ch.fps, 1, save=mpl_mdm_save)
+        res["mpl_mdm_canvas_draw"] = mpl_variant(mpl_mdm_draw_frames, P, parents, size, ffmpeg, ch.fps, 1)
+        # MDM exactly as shipped encodes with matplotlib's defaults (x264 medium, CRF 23): for the
+        # comparison with the 16 fps of the reference notes only, not for the ratios
+        mdm_default = mpl_variant(mpl_mdm_frames, P, parents, size, ffmpeg, ch.fps, 1,
+                                  save=lambda *a: mpl_mdm_save(*a, x264=[]))
+        mdm_default["x264"] = "medium crf 23 (mpl default)"
+        res["mpl_mdm_x264_default"] = mdm_default
+    if "mpl_best" not in skip:
+        res["mpl_best"] = mpl_variant(mpl_best_frames, P, parents, size, ffmpeg, ch.fps, 1)
+        # not for the ratios (matplotlib keeps its encoder settings): mpl_best with flowreel's x264
+        from renderer.settings import H264_PRESET, H264_TUNE
+        res["mpl_best_flowreel_x264"] = mpl_variant(mpl_best_frames, P, parents, size, ffmpeg, ch.fps, 1,
+                                                    preset=H264_PRESET, tune=H264_TUNE)
+    if "pyrender" not in skip:
+        if Path(args.pyrender_python).exists():
+            res["pyrender"] = pyrender_variant(args.pyrender_python, ch, size, True, ffmpeg)
+            res["pyrender_no_shadows"] = pyrender_variant(args.pyrender_python, ch, size, False, ffmpeg)
+        else:
+            res["pyrender"] = {"error": f"skipped: {args.pyrender_python} not found (python -m venv "
+                                        f"/tmp/pyrender-venv && /tmp/pyrender-venv/bin/pip install pyrender 'numpy<2')"}
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clip", type=Path, default=DEFAULT_CLIP)
@@ -388,7 +691,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="512,1024")
     ap.add_argument("--pyrender-python", default=str(Path(tempfile.gettempdir()) / "pyrender-venv" / "bin" / "python"),
                     help="python of a throwaway venv with `pip install pyrender 'numpy<2'` (skipped if missing)")
-    ap.add_argument("--skip", default="", help="comma-separated variants to skip (mpl_mdm, mpl_best, pyrender)")
+    ap.add_argument("--skip", default="", help="comma-separated variants to skip (mpl_mdm, mpl_best, pyrender, lp, "
+                                               "osmesa, quality)")
+    ap.add_argument("--repeat", type=int, default=3, help="rounds over all variants; per variant the best fps "
+                                                          "and the lowest CPU ms of the rounds are kept")
+    ap.add_argument("--frames-dir", type=Path, default=None, help="write frame 60 of the default and the veryfast "
+                                                                  "encode as PNG here (quality check)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--profile", action="store_true",
                     help="only print flowreel's CPU ms per frame per GL stage (Engine.profile) and exit")
@@ -424,32 +732,21 @@ def main(argv: list[str] | None = None) -> int:
                 stages = "  ".join(f"{k} {1e3 * v / fs.n_frames:.2f}" for k, v in prof.items())
                 print(f"{size}x{size} aa={aa}: {total:.2f} ms/frame CPU | {stages}")
         return 0
+    rep = args.repeat
     for size in [int(s) for s in args.sizes.split(",")]:
+        # Rounds: every variant once per round, --repeat rounds, the best of each number kept. Load
+        # from other processes then hits all variants alike instead of whichever ran during a burst.
         res: dict = {}
-        res["flowreel"] = flowreel_variant(ch, size, ffmpeg)                      # shadows, edge AA
-        res["flowreel_msaa"] = flowreel_variant(ch, size, ffmpeg, aa="msaa")
-        res["flowreel_no_shadows"] = flowreel_variant(ch, size, ffmpeg, shadows=False)
-        res["flowreel_no_aa"] = flowreel_variant(ch, size, ffmpeg, aa="none")
-        res["flowreel_ultrafast"] = flowreel_variant(ch, size, ffmpeg, preset="ultrafast")
-        try:
-            osm = get_backend("osmesa")
-            res["flowreel_osmesa"] = flowreel_variant(ch, size, ffmpeg, platform="osmesa")
-            del osm
-        except Exception as exc:  # OSMesa missing: report, keep going
-            res["flowreel_osmesa"] = {"error": str(exc)}
-        if "mpl_mdm" not in skip:
-            res["mpl_mdm"] = mpl_variant(mpl_mdm_frames, P, parents, size, ffmpeg, ch.fps)
-        if "mpl_best" not in skip:
-            res["mpl_best"] = mpl_variant(mpl_best_frames, P, parents, size, ffmpeg, ch.fps)
-        if "pyrender" not in skip:
-            if Path(args.pyrender_python).exists():
-                res["pyrender"] = pyrender_variant(args.pyrender_python, ch, size, True, ffmpeg)
-                res["pyrender_no_shadows"] = pyrender_variant(args.pyrender_python, ch, size, False, ffmpeg)
-            else:
-                res["pyrender"] = {"error": f"skipped: {args.pyrender_python} not found (python -m venv "
-                                            f"/tmp/pyrender-venv && /tmp/pyrender-venv/bin/pip install pyrender 'numpy<2')"}
+        for rnd in range(max(1, rep)):
+            one = _one_round(ch, P, parents, size, ffmpeg, skip, args)
+            for name, r in one.items():
+                res[name] = _merge_best(res.get(name), r)
+            print(f"  round {rnd + 1}/{rep} done, load average {os.getloadavg()[0]:.2f}", flush=True)
+        if "quality" not in skip:
+            results.setdefault("quality", {})[size] = quality_check(
+                ch, size, ffmpeg, args.frames_dir / str(size) if args.frames_dir else None)
         results["sizes"][size] = res
-        _print_table(size, res)
+        _print_table(size, res, results.get("quality", {}).get(size))
     results["load_after"] = os.getloadavg()
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -458,25 +755,33 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _print_table(size: int, res: dict) -> None:
-    best = res.get("mpl_best", {})
-    print(f"\n{size}x{size}: wall fps (render only | render+encode); CPU ms per frame (render + encode);"
-          f" speed-up over mpl_best in wall fps (render+encode) and in CPU per frame")
+def _print_table(size: int, res: dict, quality: dict | None = None) -> None:
+    best, mdm = res.get("mpl_best", {}), res.get("mpl_mdm", {})
+    print(f"\n{size}x{size}: wall fps (render only | render+encode); CPU ms per frame (render alone + encode alone;"
+          f" whole render+encode run incl. ffmpeg); render+encode wall fps over mpl_best and mpl_mdm; CPU ratio"
+          f" over mpl_best (total of the render+encode runs)")
     for name, r in res.items():
         if "error" in r:
-            print(f"  {name:20s} {r['error']}")
+            print(f"  {name:30s} {r['error']}")
             continue
-        wall = cpu = ""
-        if best.get("render_encode_fps"):
-            wall = f"x{r['render_encode_fps'] / best['render_encode_fps']:.1f}"
-            cpu = f"x{(best['render_cpu_ms'] + best['encode_cpu_ms']) / (r['render_cpu_ms'] + r['encode_cpu_ms']):.1f}"
-        print(f"  {name:20s} {r['render_fps']:7.1f} | {r['render_encode_fps']:7.1f}   cpu {r['render_cpu_ms']:6.1f}"
-              f" + {r['encode_cpu_ms']:5.1f} ms   {wall:>6s} {cpu:>6s}")
+        ratios = ""
+        for ref in (best, mdm):
+            ratios += f" {'x%.2f' % (r['render_encode_fps'] / ref['render_encode_fps']) if ref.get('render_encode_fps') else '':>6s}"
+        cpu = f"x{best['total_cpu_ms'] / r['total_cpu_ms']:.2f}" if best.get("total_cpu_ms") and r.get("total_cpu_ms") else ""
+        tot = f"{r['total_cpu_ms']:5.1f}" if "total_cpu_ms" in r else "    -"
+        pipe = "pipe" if r.get("pipelined") else "    "
+        print(f"  {name:30s} {r['render_fps']:7.1f} | {r['render_encode_fps']:6.1f}   cpu {r['render_cpu_ms']:5.1f}"
+              f" + {r['encode_cpu_ms']:4.1f}; {tot} ms  {pipe} {r.get('x264', ''):24s}{ratios} {cpu:>6s}")
+    if quality:
+        print(f"  quality: {quality}")
 
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--pyrender-worker":
         npz, size, shadows, ff = sys.argv[2], int(sys.argv[3]), bool(int(sys.argv[4])), sys.argv[5]
         print(json.dumps(pyrender_worker(npz, size, shadows, ff)))
+        sys.exit(0)
+    if len(sys.argv) > 1 and sys.argv[1] == "--flowreel-worker":
+        print(json.dumps(flowreel_worker(sys.argv[2], int(sys.argv[3]), json.loads(sys.argv[4]))))
         sys.exit(0)
     sys.exit(main())

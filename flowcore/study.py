@@ -153,10 +153,13 @@ def _badge_strip(letters: Sequence[str], widths: Sequence[int], height: int) -> 
 def _writer(path: Path, size: tuple[int, int], fps: float, crf: int = 20):
     import imageio_ffmpeg
 
+    from renderer.settings import H264_PRESET, H264_TUNE
+
+    tune = ["-tune", H264_TUNE] if H264_TUNE else []
     w = imageio_ffmpeg.write_frames(
         str(path), size, fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=2,
         ffmpeg_log_level="error",
-        output_params=["-crf", str(crf), "-preset", "veryfast", "-movflags", "+faststart",
+        output_params=["-crf", str(crf), "-preset", H264_PRESET, *tune, "-movflags", "+faststart",
                        "-map_metadata", "-1", "-map_chapters", "-1", "-fflags", "+bitexact",
                        "-flags:v", "+bitexact", "-metadata", "encoder=", "-metadata:s:v", "encoder=",
                        "-metadata:s:v", "handler_name="])

@@ -183,6 +183,15 @@ def _create_osmesa() -> GLBackend:
     return _wrap("osmesa", ctx, [loader])
 
 
+#: Mesa llvmpipe rasterises in the calling thread (LP_NUM_THREADS=0) unless $LP_NUM_THREADS is set:
+#: videos encode in ffmpeg on the other core meanwhile (pipelined writer); on the shared 2-core
+#: machine this was faster than llvmpipe's own 2 rasteriser threads in an interleaved test and in
+#: most benchmark runs, with ~0.6 ms less CPU per 512² frame (no thread hand-offs; docs/RENDERING.md,
+#: Speed). Set only while a context is created (llvmpipe reads it then), so child processes do not
+#: inherit it; GPU drivers ignore it.
+LLVMPIPE_THREADS = "0"
+
+
 def get_backend(platform: str = "auto") -> GLBackend:
     """Return the process-wide context for `platform` ("auto" = EGL, else OSMesa), creating it once.
 
@@ -202,11 +211,18 @@ def get_backend(platform: str = "auto") -> GLBackend:
                 return _cache[name]
         errors: list[str] = []
         for name in wanted:
+            # only while the context is created (llvmpipe reads it then); not passed on to children
+            own = "LP_NUM_THREADS" not in os.environ
+            if own:
+                os.environ["LP_NUM_THREADS"] = LLVMPIPE_THREADS
             try:
                 backend = _create_egl() if name == "egl" else _create_osmesa()
             except GLUnavailableError as exc:
                 errors.append(f"{name}: {exc}")
                 continue
+            finally:
+                if own:
+                    os.environ.pop("LP_NUM_THREADS", None)
             _cache[name] = backend
             backend.make_current()
             return backend

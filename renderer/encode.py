@@ -10,10 +10,12 @@ thumbnails, PNG sequences, and `probe_video` to decode files back for tests.
 from __future__ import annotations
 
 import os
+import queue
 import re
 import struct
 import subprocess
 import tempfile
+import threading
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -21,6 +23,7 @@ import numpy as np
 from PIL import Image
 
 from renderer.errors import EncoderError, RenderInputError
+from renderer.settings import H264_CRF, H264_PRESET, H264_TUNE
 
 
 def ffmpeg_exe() -> str:
@@ -55,9 +58,13 @@ def finalize(tmp: Path, path: Path) -> Path:
 
 
 
-def encoder_args(codec: str, crf: int | None, preset: str, threads: int) -> list[str]:
+def encoder_args(codec: str, crf: int | None, preset: str = H264_PRESET, threads: int = 0,
+                 tune: str | None = H264_TUNE) -> list[str]:
+    """ffmpeg output options. H.264 defaults come from renderer.settings (H264_PRESET, H264_TUNE,
+    H264_CRF); `tune` None or "" = no x264 tune."""
     if codec == "h264":
-        args = ["-c:v", "libx264", "-preset", preset, "-crf", str(20 if crf is None else crf),
+        args = ["-c:v", "libx264", "-preset", preset, *(["-tune", tune] if tune else []),
+                "-crf", str(H264_CRF if crf is None else crf),
                 "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4"]
     elif codec == "vp9":
         args = ["-c:v", "libvpx-vp9", "-b:v", "0", "-crf", str(34 if crf is None else crf),
@@ -73,10 +80,16 @@ class VideoWriter:
     """Context manager: `with VideoWriter(path, w, h, fps) as vw: vw.write(frame)`.
 
     frame: [H, W, 3] uint8 RGB, top row first. The output appears at `path` only on success.
+
+    pipelined (default): `write` copies the frame into a bounded queue (`queue_frames` deep) and a
+    writer thread feeds ffmpeg's stdin, so the caller renders frame N+1 while ffmpeg takes frame N
+    (the pipe write releases the GIL); memory stays flat (at most queue_frames + 1 frames held).
+    The encoded video is the same as without pipelining (tested by decoding both back).
     """
 
     def __init__(self, path: str | Path, width: int, height: int, fps: float, codec: str = "h264",
-                 crf: int | None = None, preset: str = "veryfast", threads: int = 0):
+                 crf: int | None = None, preset: str = H264_PRESET, threads: int = 0,
+                 tune: str | None = H264_TUNE, pipelined: bool = True, queue_frames: int = 2):
         if width % 2 or height % 2:
             raise RenderInputError(f"video size {width}x{height} must be even for yuv420p")
         self.path = Path(path)
@@ -87,26 +100,66 @@ class VideoWriter:
         self._log = tempfile.TemporaryFile()
         cmd = [ffmpeg_exe(), "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo",
                "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-framerate", f"{fps:.6g}", "-i", "-", "-an",
-               *encoder_args(codec, crf, preset, threads), str(self._tmp)]
+               *encoder_args(codec, crf, preset, threads, tune), str(self._tmp)]
         self.cmd = cmd
+        self.pipelined = bool(pipelined)
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
         try:
             self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                           stderr=self._log)
         except OSError as exc:
             self._cleanup()
             raise EncoderError(f"cannot start ffmpeg: {exc}") from exc
+        if self.pipelined:
+            self._queue = queue.Queue(maxsize=max(1, int(queue_frames)))
+            self._thread = threading.Thread(target=self._pump, name="flowreel-ffmpeg-writer", daemon=True)
+            self._thread.start()
+
+    def _pump(self) -> None:
+        """Writer thread: frames from the queue into ffmpeg's stdin until None. After a failed write
+        it keeps draining the queue (discarding) so that the producer never blocks on a dead encoder."""
+        assert self._queue is not None and self._proc.stdin is not None
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            if self._error is None:
+                try:
+                    self._proc.stdin.write(item)
+                except Exception as exc:   # BrokenPipe/OSError when ffmpeg died; never let the thread die
+                    self._error = exc
+
+    def _stop_thread(self) -> None:
+        if self._thread is not None:
+            assert self._queue is not None
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def _fail(self, exc: BaseException) -> None:
+        self._stop_thread()
+        self._proc.wait()
+        msg = self._stderr_tail()
+        self._cleanup()
+        raise EncoderError(f"ffmpeg stopped while encoding {self.path}: {msg or exc}") from exc
 
     def write(self, frame: np.ndarray) -> None:
         if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
             raise RenderInputError(f"frame must be uint8 [{self.height}, {self.width}, 3], got {frame.dtype} {frame.shape}")
+        if self._queue is not None:
+            if self._error is not None:
+                self._fail(self._error)
+            # a copy: the caller may reuse or change its array once write() has returned
+            self._queue.put(memoryview(np.array(frame, order="C", copy=True)).cast("B"))
+            self.frames += 1
+            return
         try:
             assert self._proc.stdin is not None
             self._proc.stdin.write(memoryview(np.ascontiguousarray(frame)).cast("B"))
         except (BrokenPipeError, OSError) as exc:
-            self._proc.wait()
-            msg = self._stderr_tail()
-            self._cleanup()
-            raise EncoderError(f"ffmpeg stopped while encoding {self.path}: {msg or exc}") from exc
+            self._fail(exc)
         self.frames += 1
 
     def _stderr_tail(self) -> str:
@@ -115,11 +168,14 @@ class VideoWriter:
 
     def close(self) -> Path:
         assert self._proc.stdin is not None
+        self._stop_thread()
         try:
             self._proc.stdin.close()
         except OSError:
             pass
         rc = self._proc.wait()
+        if self._error is not None and rc == 0:
+            rc = -1
         if rc != 0 or self.frames == 0:
             msg = self._stderr_tail() or ("no frames written" if self.frames == 0 else f"exit code {rc}")
             self._cleanup()
@@ -132,6 +188,7 @@ class VideoWriter:
         try:
             self._proc.kill()
             self._proc.wait()
+            self._stop_thread()   # its pending write fails on the dead pipe; the rest is drained
         finally:
             self._cleanup()
 

@@ -24,6 +24,9 @@ from renderer.settings import RenderSettings
 
 SHADOW_LOD = 8
 _SIZES = {"f": 4, "i": 4, "u": 4}
+FLOOR_FADE = (1.6, 3.6)   # the floor fades into the background between these distances from the view
+                          # centre, in camera distances
+FLOOR_HALF = 3.7          # half size of the floor quad (camera distances): just past the fade
 
 
 def _content(prog: Any, buf: Any, parts: list[tuple[str, str]], per_instance: bool = False) -> tuple:
@@ -113,6 +116,8 @@ class _Programs:
     floor_shadow: Any
     floor_vao: Any = None
     floor_shadow_vao: Any = None
+    floor_inner: Any = None
+    floor_inner_vao: Any = None
 
 
 class Engine:
@@ -187,6 +192,7 @@ class Engine:
         self.settings = RenderSettings()
         self.figure_height = 170.0
         self.light_dir = np.array([0.0, 1.0, 0.0])
+        self._light_rot = look_at(np.zeros(3), -self.light_dir)[:3, :3]
         self._config: tuple | None = None
         self.profile: dict[str, float] | None = None   # set to {} to accumulate CPU seconds per stage
         self._t = 0.0
@@ -236,6 +242,10 @@ class Engine:
                                          fragment_shader=shaders.variant(shaders.FLOOR_SHADOW_FS, shadows=True,
                                                                          soft_shadows=True, fog=fog)))
             p.floor_vao = ctx.vertex_array(p.floor, [(self.quad_vbo, "2f", "in_pos")])
+            if not flat:   # the same floor without the fade computation, for rows inside the fade radius
+                p.floor_inner = ctx.program(vertex_shader=shaders.FLOOR_VS,
+                                            fragment_shader=shaders.variant(shaders.FLOOR_FS, inner=True, fog=fog))
+                p.floor_inner_vao = ctx.vertex_array(p.floor_inner, [(self.quad_vbo, "2f", "in_pos")])
             p.floor_shadow_vao = ctx.vertex_array(p.floor_shadow, [(self.footprint_vbo, "3f", "in_pos")])
             self._programs[v] = p
         return p
@@ -259,9 +269,11 @@ class Engine:
         self.figure_height = float(figure_height)
         la, le = math.radians(s.light_azimuth_deg), math.radians(s.light_elevation_deg)
         self.light_dir = np.array([math.sin(la) * math.cos(le), math.sin(le), math.cos(la) * math.cos(le)])
+        self._light_rot = look_at(np.zeros(3), -self.light_dir)[:3, :3]   # light orientation (per config)
         self.variant = self._variant_of(s)
         p = self._progs()
-        for prog in (p.lit, p.skin, p.trail, p.floor, p.floor_shadow):
+        floors = (p.floor,) if p.floor_inner is None else (p.floor, p.floor_inner)
+        for prog in (p.lit, p.skin, p.trail, p.floor_shadow) + floors:
             self._set(prog, "u_shadow_map", 0)
             self._set(prog, "u_shadow_strength", float(s.shadow_strength))
             self._set(prog, "u_shadow_texel", 1.0 / self.shadow_size)
@@ -270,9 +282,10 @@ class Engine:
             self._set(prog, "u_normal_bias", 0.004 * self.figure_height)
         self._set(p.skin, "u_bones", 1)
         self._set(self.p_skin_depth, "u_bones", 1)
-        self._set(p.floor, "u_c0", tuple(float(v) for v in s.floor_colors[0]))
-        self._set(p.floor, "u_c1", tuple(float(v) for v in s.floor_colors[1]))
-        self._set(p.floor, "u_tile", float(s.checker_size or max(10.0, 0.3 * self.figure_height)))
+        for fp in floors:
+            self._set(fp, "u_c0", tuple(float(v) for v in s.floor_colors[0]))
+            self._set(fp, "u_c1", tuple(float(v) for v in s.floor_colors[1]))
+            self._set(fp, "u_tile", float(s.checker_size or max(10.0, 0.3 * self.figure_height)))
 
     # -- buffers -------------------------------------------------------------------------------------
     def _lod(self, segments: int) -> tuple[Any, Any]:
@@ -375,7 +388,7 @@ class Engine:
         do not shimmer as the figure moves) and the frustum's footprint on the floor [4, 3]."""
         L = self.light_dir
         reach = radius + 3.0 * self.figure_height
-        rot = look_at(np.zeros(3), -L)[:3, :3]                 # light orientation
+        rot = self._light_rot                                  # light orientation
         c = rot @ focus
         texel = 2.0 * radius / self.shadow_size
         c[:2] = np.floor(c[:2] / texel) * texel
@@ -384,13 +397,40 @@ class Engine:
         p = orthographic(2.0 * radius, 1.0, max(1.0, reach - radius - 10.0), reach + radius + 4.0 * self.figure_height)
         return p @ v, centre
 
+    def _inner_rows(self, vp: np.ndarray, floor_y: float, centre: tuple[float, float], radius: float) -> int:
+        """How many pixel rows from the bottom of the render target see only floor within `radius`
+        of `centre` (xz) at their pixel centres. Along a row the floor points lie on a line, so
+        their distance from the centre is largest at one of the row's ends: checking both ends of
+        every row is exact. 0 when the bottom row is outside (or the floor is not below)."""
+        h, w = self.rh, self.rw
+        try:
+            inv = np.linalg.inv(vp)
+        except np.linalg.LinAlgError:
+            return 0
+        y = (np.arange(h) + 0.5) / h * 2.0 - 1.0
+        ends = []
+        for x in (-1.0 + 1.0 / w, 1.0 - 1.0 / w):
+            pts = []
+            for z in (-1.0, 1.0):
+                v = np.stack([np.full(h, x), y, np.full(h, z), np.ones(h)], axis=1) @ inv.T
+                pts.append(v[:, :3] / v[:, 3:4])
+            a, b = pts
+            dy = b[:, 1] - a[:, 1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (floor_y - a[:, 1]) / dy
+            p = a + t[:, None] * (b - a)
+            r = np.hypot(p[:, 0] - centre[0], p[:, 2] - centre[1])
+            ends.append((t > 0.0) & (t < 1.0) & (r < radius * 0.995))
+        inside = ends[0] & ends[1]
+        return int(h if inside.all() else np.argmin(inside))
+
     def _footprint(self, centre: np.ndarray, radius: float, floor_y: float,
                    casters: np.ndarray | None) -> np.ndarray:
         """Floor quad [4, 3] covering where shadows can fall: the light-space bounding rectangle of
         this frame's casters (instance start/end points, padded by their radius and the PCF kernel),
         clipped to the shadow frustum and projected onto the floor along the light."""
         L = self.light_dir
-        rot = look_at(np.zeros(3), -L)[:3, :3]
+        rot = self._light_rot
         s_ax, u_ax = rot[0], rot[1]
         lo, hi = np.array([-radius, -radius]), np.array([radius, radius])
         if casters is not None and len(casters):
@@ -488,8 +528,9 @@ class Engine:
         fog_k = s.fog_density / (2.2 * dist)
         vpb, lvb = _m(vp), _m(light_vp)
         focus_xz = (float(cam.target[0]), float(cam.target[2]))   # the floor fades around the view centre
-        fade = (1.6 * dist, 3.6 * dist)
-        for prog in (P.lit, P.floor, P.floor_shadow, P.trail, P.skin):
+        fade = (FLOOR_FADE[0] * dist, FLOOR_FADE[1] * dist)
+        floors = (P.floor,) if P.floor_inner is None else (P.floor, P.floor_inner)
+        for prog in (P.lit, P.floor_shadow, P.trail, P.skin) + floors:
             self._set(prog, "u_view_proj", vpb)
             self._set(prog, "u_light_vp", lvb)
             self._set(prog, "u_eye", eye)
@@ -501,10 +542,22 @@ class Engine:
         # (figures are then never hidden by the floor, in either anti-aliasing path).
         ctx.disable(mgl.DEPTH_TEST | mgl.CULL_FACE | mgl.BLEND)
         if s.floor:
-            self._set(P.floor, "u_center", focus_xz)
-            self._set(P.floor, "u_half", 3.7 * dist)   # just past the fade into the background
-            self._set(P.floor, "u_floor_y", float(dl.floor_y))
-            P.floor_vao.render(mgl.TRIANGLE_STRIP)
+            for fp in floors:
+                self._set(fp, "u_center", focus_xz)
+                self._set(fp, "u_half", FLOOR_HALF * dist)   # just past the fade into the background
+                self._set(fp, "u_floor_y", float(dl.floor_y))
+            # Rows of the frame whose floor lies entirely inside the fade radius (fade = 0) are drawn
+            # with the variant that skips the fade: same quad, so the pixels are bit-identical.
+            split = 0 if P.floor_inner is None else self._inner_rows(vp, dl.floor_y, focus_xz, FLOOR_FADE[0] * dist)
+            if split:
+                ctx.scissor = (0, 0, self.rw, split)
+                P.floor_inner_vao.render(mgl.TRIANGLE_STRIP)
+                if split < self.rh:
+                    ctx.scissor = (0, split, self.rw, self.rh - split)
+                    P.floor_vao.render(mgl.TRIANGLE_STRIP)
+                ctx.scissor = None
+            else:
+                P.floor_vao.render(mgl.TRIANGLE_STRIP)
             self._mark("floor")
             if shadows:
                 # Shadows on the floor: multiply the casters' footprint only (few pixels pay for PCF).

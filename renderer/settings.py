@@ -25,6 +25,14 @@ CODECS = ("h264", "vp9")
 SHADINGS = ("lit", "flat")
 STYLES = ("stick", "mannequin", "mesh")
 
+# The H.264 encoder settings of every renderer video (the one place to change them; encode.VideoWriter
+# and RenderSettings take their defaults from here). ultrafast + tune animation: ~2.4 ms of ffmpeg CPU
+# per 512² frame instead of ~5.5 (veryfast), SSIM against the rendered frames 0.992 (veryfast: 0.991),
+# files ~2.7x larger (docs/RENDERING.md, Speed).
+H264_PRESET = "ultrafast"
+H264_TUNE: str | None = "animation"
+H264_CRF = 20
+
 
 @dataclass
 class RenderSettings:
@@ -76,8 +84,8 @@ class RenderSettings:
     aa: str = "edge"                       # edge (analytic silhouettes, ~free) | msaa (4x) | ssaa (2x2) | none
     msaa_samples: int = 4
     codec: str = "h264"                    # h264 (MP4) | vp9 (WebM)
-    crf: int | None = None                 # None = 20 for H.264, 34 for VP9
-    preset: str = "veryfast"               # x264 preset
+    crf: int | None = None                 # None = H264_CRF (20) for H.264, 34 for VP9
+    preset: str = H264_PRESET              # x264 preset (tune: H264_TUNE)
     encoder_threads: int = 0               # 0 = ffmpeg's choice
     platform: str = "auto"                 # auto | egl | osmesa
 

@@ -178,8 +178,11 @@ void main() {
     vec2 i = 2.0 * (abs(fract((p - 0.5 * w) * 0.5) - 0.5) - abs(fract((p + 0.5 * w) * 0.5) - 0.5)) / w;
     float chk = 0.5 - 0.5 * i.x * i.y;
     vec3 col = mix(u_c0, u_c1, chk);
-#ifndef FLAT
+#if !defined(FLAT) && !defined(INNER)
+    // INNER: the variant for the disc inside the fade radius (fade = 0 there; saves its cost)
     col = mix(col, u_bg, smoothstep(u_fade.x, u_fade.y, length(v_world.xz - u_focus)));
+#endif
+#ifndef FLAT
 #ifdef FOG
     float d = length(v_world - u_eye) * u_fog_k;
     col = mix(col, u_bg, 1.0 - exp(-d * d));

@@ -138,7 +138,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--no-counter", action="store_true", help="no frame counter")
     o.add_argument("--codec", choices=("h264", "vp9"), default=None, help="video codec for folder outputs (default h264)")
     o.add_argument("--crf", type=int, default=None, help="encoder quality (default 20 H.264 / 34 VP9)")
-    o.add_argument("--preset", default="veryfast", help="x264 preset (default veryfast)")
+    o.add_argument("--preset", default=None,
+                   help="x264 preset (default: the renderer's, renderer.settings.H264_PRESET; docs/RENDERING.md 'Speed')")
     o.add_argument("--poster", action="store_true", help="also write a PNG poster frame")
     o.add_argument("--poster-frame", default="middle", metavar="first|middle|N",
                    help="the poster's frame: first, middle (default) or an output frame index")
@@ -288,7 +289,8 @@ def _run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     settings, notes = settings_from_args(args)
     settings = settings.replace(fps=args.fps, speed=args.speed, frame_range=args.frames, caption=None,
-                                show_frame_counter=not args.no_counter, crf=args.crf, preset=args.preset)
+                                show_frame_counter=not args.no_counter, crf=args.crf,
+                                **({"preset": args.preset} if args.preset else {}))
     settings, more = settings.checked()
     notes += more
     for n in notes:
