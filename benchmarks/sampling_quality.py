@@ -73,8 +73,8 @@ def part_generation(args) -> dict:
         rows.append({"part": "generation", "solver": solver, "steps": int(steps),
                      "clip_s": round(clip_seconds(solver, int(steps), args.repeats), 3),
                      "eval_wall_s": round(time.time() - t0, 1), "clips": res["clips"],
-                     "metrics": {k: ours[k] for k in ("r_precision", "fid", "clip_score") if k in ours},
-                     "real": {k: real[k] for k in ("r_precision", "fid", "clip_score") if k in real},
+                     "metrics": {k: ours[k] for k in ("R@1", "R@2", "R@3", "FID", "diversity", "multimodality", "clip_score") if k in ours},
+                     "real": {k: real[k] for k in ("R@1", "R@2", "R@3", "FID", "diversity", "multimodality", "clip_score") if k in real},
                      "load": _load()})
         print(json.dumps(rows[-1])[:400], flush=True)
     return {"part": "generation", "rows": rows}
@@ -111,9 +111,11 @@ def part_edit(args) -> dict:
         s = EditSettings(taus=(EDIT.tau_min,), steps=grid, limit=args.limit)
         t0 = time.time()
         res = evaluate_edit(args.evaluator, args.data, settings=s, progress=not args.quiet)
-        flow = [r for r in res["rows"] if r.get("method", "").startswith("flowedit") or r.get("kind") == "flowedit"]
-        rows.append({"part": "edit", "solver": "euler", "steps": steps, "tau_min": EDIT.tau_min,
-                     "rows": flow or res["rows"], "eval_wall_s": round(time.time() - t0, 1), "load": _load()})
+        flow = {fam: {m: a for m, a in d["methods"].items() if m.startswith("FlowEdit")}
+                for fam, d in res["families"].items()}  # family -> "FlowEdit tau_min=.." -> metric -> summary
+        rows.append({"part": "edit", "solver": "euler", "steps": steps, "grid_steps": grid, "tau_min": EDIT.tau_min,
+                     "edits": res["edits"], "families": flow, "eval_wall_s": round(time.time() - t0, 1),
+                     "load": _load()})
         print(json.dumps(rows[-1])[:600], flush=True)
     return {"part": "edit", "rows": rows}
 
@@ -137,12 +139,12 @@ def report(args) -> None:
         real = gen[0]["real"]
         lines += [f"## Generation ({gen[0]['clips']} test clips, learned evaluator, mean ± 95% CI)", "",
                   "| solver x steps | s per 4-s clip | R@1 ↑ | FID ↓ | CLIP-score ↑ |", "|---|---|---|---|---|",
-                  f"| real motions | - | {_est(real.get('r_precision', {}).get('top1'))} | {_est(real.get('fid'), 4)} | "
+                  f"| real motions | - | {_est(real.get('R@1'))} | {_est(real.get('FID'), 4)} | "
                   f"{_est(real.get('clip_score'))} |"]
         for r in gen:
             m = r["metrics"]
-            lines.append(f"| {r['solver']} x {r['steps']} | {r['clip_s']:.2f} | {_est(m.get('r_precision', {}).get('top1'))} "
-                         f"| {_est(m.get('fid'), 4)} | {_est(m.get('clip_score'))} |")
+            lines.append(f"| {r['solver']} x {r['steps']} | {r['clip_s']:.2f} | {_est(m.get('R@1'))} "
+                         f"| {_est(m.get('FID'), 4)} | {_est(m.get('clip_score'))} |")
         lines.append("")
     ret = sorted(parts.get("retarget", []), key=lambda r: r["steps"])
     if ret:
@@ -153,19 +155,23 @@ def report(args) -> None:
         nan = float("nan")
         for r in ret:
             op, cp = r["summary"].get("post", {}), r["summary"].get("copy", {})
-            lines.append(f"| {r['steps']} | {op.get('mse', {}).get('mean', nan):.3f} | {op.get('mse', {}).get('median', nan):.3f} "
+            lines.append(f"| {r['steps']} | {op.get('mse', {}).get('mean', nan):.4f} | {op.get('mse', {}).get('median', nan):.4f} "
                          f"| {op.get('win_vs_copy', {}).get('win', nan):.2f} | {cp.get('mse', {}).get('mean', nan):.3f} "
                          f"| {cp.get('mse', {}).get('median', nan):.3f} | {r.get('s_per_source_s') or nan:.2f} |")
         lines.append("")
     ed = sorted(parts.get("edit", []), key=lambda r: r["steps"])
     if ed:
-        lines += ["## Text edits (FlowEdit at the default tau_min; proxies of docs/RESULTS.md)", "",
-                  "| steps over [tau_min, 1] | row | values |", "|---|---|---|"]
+        lines += [f"## Text edits ({ed[0]['edits']} edits, FlowEdit at tau_min {ed[0]['tau_min']:g}; proxies of "
+                  "docs/RESULTS.md: edit accuracy, preservation)", "",
+                  "| steps over [tau_min, 1] | family | edit acc ↑ | kept source label | metrics (mean / median) |",
+                  "|---|---|---|---|---|"]
         for r in ed:
-            for row in r["rows"]:
-                vals = {k: v for k, v in row.items() if isinstance(v, (int, float)) and k not in ("n",)}
-                lines.append(f"| {r['steps']} | {row.get('label', row.get('method', ''))} | "
-                             + ", ".join(f"{k} {v:.3f}" for k, v in vals.items()) + " |")
+            for fam, methods in r["families"].items():
+                for a in methods.values():
+                    rest = ", ".join(f"{k} {v.get('mean', float('nan')):.3f} / {v.get('median', float('nan')):.3f}"
+                                     for k, v in a.items() if k not in ("edit_acc", "kept_source_label"))
+                    lines.append(f"| {r['steps']} | {fam} | {a['edit_acc']['mean']:.3f} | "
+                                 f"{a['kept_source_label']['mean']:.3f} | {rest} |")
         lines.append("")
     text = "\n".join(lines)
     if args.md:
@@ -181,7 +187,7 @@ def report(args) -> None:
         for ax, key, name in ((axes[0], "r1", "R@1 (higher is better)"), (axes[1], "fid", "FID (lower is better)")):
             for r in gen:
                 m = r["metrics"]
-                e = m["r_precision"]["top1"] if key == "r1" else m["fid"]
+                e = m["R@1"] if key == "r1" else m["FID"]
                 ax.errorbar(r["clip_s"], e["mean"], yerr=e.get("ci95", 0), fmt="o", capsize=3)
                 ax.annotate(f"{r['solver']}x{r['steps']}", (r["clip_s"], e["mean"]), textcoords="offset points",
                             xytext=(4, 4), fontsize=7)

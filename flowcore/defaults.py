@@ -34,8 +34,6 @@ SEED = 0
 #: Largest seed (job files and --seed): torch generators take signed 64-bit seeds, and samples /
 #: batch members use seed + k, so 2^62 leaves room for every offset.
 MAX_SEED = 2**62
-STEPS = 100  # paper: 100 integration steps
-SOLVER = "rk4"
 POSTPROCESS = True  # foot locking + leg IK + smoothing (paper Sec. Motion Post-Processing)
 #: torch intra-op threads of a process that runs the model (generate / edit / retarget commands and
 #: the model phase of `flowreel run`). One thread, not torch's default of one per core: on the
@@ -54,8 +52,8 @@ class GenerateDefaults:
     count is given."""
 
     seconds: float = 4.0
-    solver: str = SOLVER
-    steps: int = STEPS
+    solver: str = "rk4"
+    steps: int = 100
     w_text: float = 2.0
     w_skel: float = 1.0
     seed: int = SEED
@@ -64,9 +62,10 @@ class GenerateDefaults:
 
 @dataclass(frozen=True)
 class TransportDefaults:
-    """What every FlowEdit transport (edit, retarget, both) shares."""
+    """What every FlowEdit transport (edit, retarget, both) shares. `steps`: Euler steps over
+    [tau_min, 1] (each one forward of the source and target branches)."""
 
-    steps: int = STEPS
+    steps: int = 100
     n_avg: int = 1
     tail_steps: int = 0
     variant: str = FLOWEDIT_VARIANT
@@ -83,6 +82,10 @@ class EditDefaults(TransportDefaults):
     w_src: float = 1.5
     w_tgt: float = 3.5
     w_skel: float = 1.0
+    # 20 Euler steps over [tau_min, 1] (paper: 100): the same edit accuracy and within 3% of 100
+    # steps' root-path preservation on 16 test edits, at a fifth of the cost
+    # (`python benchmarks/sampling_quality.py edit`, docs/RESULTS.md "Speed")
+    steps: int = 20
 
 
 @dataclass(frozen=True)
@@ -99,6 +102,9 @@ class RetargetDefaults(TransportDefaults):
     w_skel: float = 0.8
     w_text: float = 0.0
     method: str = "flow"
+    # 5 Euler steps over [0.9, 1]: mean MSE 1.0062 against 1.0061 for 100 steps on 24 test pairs,
+    # the same median and win rate, at a twelfth of the model time (benchmarks/sampling_quality.py)
+    steps: int = 5
 
 
 GENERATE = GenerateDefaults()

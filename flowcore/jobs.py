@@ -440,6 +440,8 @@ class GenerateDefaults(_Model):
     seconds: Annotated[float, Field(gt=0, le=3600)] = D.GENERATE.seconds
     w_text: Weight = D.GENERATE.w_text
     w_skel: Weight = D.GENERATE.w_skel
+    steps: Annotated[int, Field(ge=1, le=10_000)] = D.GENERATE.steps
+    solver: Solver = D.GENERATE.solver  # type: ignore[assignment]
 
 
 class EditDefaults(_Model):
@@ -451,6 +453,7 @@ class EditDefaults(_Model):
     w_tgt: Weight = D.EDIT.w_tgt
     w_skel: Weight = D.EDIT.w_skel
     n_avg: Annotated[int, Field(ge=1, le=64)] = D.EDIT.n_avg
+    steps: Annotated[int, Field(ge=1, le=10_000)] = D.EDIT.steps
 
 
 class RetargetDefaults(_Model):
@@ -460,14 +463,16 @@ class RetargetDefaults(_Model):
     tau_min: Annotated[float, Field(ge=0.0, lt=1.0)] = D.RETARGET.tau_min
     w_skel: Weight = D.RETARGET.w_skel
     w_text: Weight = D.RETARGET.w_text
+    steps: Annotated[int, Field(ge=1, le=10_000)] = D.RETARGET.steps
 
 
 class Defaults(_Model):
     model: StrictStr = "default"  # "default" (the shipped model) or a checkpoint path
     skeleton: StrictStr = "default"  # default | preset | T-pose BVH | character folder
     seed: Seed = D.SEED
-    steps: Annotated[int, Field(ge=1, le=10_000)] = D.STEPS
-    solver: Solver = D.SOLVER  # type: ignore[assignment]
+    # steps / solver: every kind's own default (`generate.steps`, `edit.steps`, ...) unless given here
+    steps: Annotated[int, Field(ge=1, le=10_000)] | None = None
+    solver: Solver | None = None
     postprocess: bool = D.POSTPROCESS
     generate: GenerateDefaults = GenerateDefaults()
     edit: EditDefaults = EditDefaults()
@@ -1500,7 +1505,9 @@ class _Resolver:
             return None
 
         seed = pick("seed", d.seed) + sample
-        common = {"seed": seed, "steps": pick("steps", d.steps), "solver": pick("solver", d.solver),
+        kind_steps = {"generate": d.generate.steps, "retarget": d.retarget.steps}.get(t.kind, d.edit.steps)
+        common = {"seed": seed, "steps": pick("steps", d.steps, kind_steps),
+                  "solver": pick("solver", d.solver, d.generate.solver),  # transport: Euler (recorded, unused)
                   "postprocess": pick("postprocess", d.postprocess)}
         model = self._model_path(t.model, at("model")) if t.model else self._model_path(d.model, ("defaults", "model"))
         skel = None

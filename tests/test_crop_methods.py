@@ -221,20 +221,20 @@ def _parse(*argv: str):
 def test_cli_defaults_equal_job_defaults():
     jd = Defaults()
     r = _parse("retarget", "--source", "x", "--target-skeleton", "tall", "--out", "o")
-    assert (r.steps, r.seed, r.postprocess) == (jd.steps, jd.seed, jd.postprocess) == (
+    assert (r.steps, r.seed, r.postprocess) == (jd.retarget.steps, jd.seed, jd.postprocess) == (
         D.RETARGET.steps, D.RETARGET.seed, D.RETARGET.postprocess)
     assert (r.tau_min, r.w_skel) == (jd.retarget.tau_min, jd.retarget.w_skel)
     assert (r.n_avg, r.tail_steps, r.variant, r.method) == (D.RETARGET.n_avg, D.RETARGET.tail_steps,
                                                             D.RETARGET.variant, D.RETARGET.method)
-    assert r.postprocess is True and r.steps == 100
+    assert r.postprocess is True
     assert _parse("retarget", "--source", "x", "--target-skeleton", "t", "--out", "o",
                   "--no-postprocess").postprocess is False
     e = _parse("edit", "--source", "x", "--prompt", "p", "--out", "o")
     assert (e.steps, e.postprocess, e.tau_min, e.w_src_text, e.w_tgt_text, e.n_avg) == (
-        jd.steps, jd.postprocess, jd.edit.tau_min, jd.edit.w_src, jd.edit.w_tgt, jd.edit.n_avg)
+        jd.edit.steps, jd.postprocess, jd.edit.tau_min, jd.edit.w_src, jd.edit.w_tgt, jd.edit.n_avg)
     g = _parse("generate", "--prompt", "p", "--out", "o")
     assert (g.steps, g.solver, g.postprocess, g.w_text, g.w_skel) == (
-        jd.steps, jd.solver, jd.postprocess, jd.generate.w_text, jd.generate.w_skel)
+        jd.generate.steps, jd.generate.solver, jd.postprocess, jd.generate.w_text, jd.generate.w_skel)
 
 
 def test_retarget_help_shows_defaults_and_imports_no_torch():

@@ -34,7 +34,9 @@ def job_err(text: str, tmp: Path, name: str = "j.yaml", **kw) -> JobError:
     t = time.perf_counter()
     with pytest.raises(JobError) as ei:
         load_job(tmp / name, **kw)
-    assert time.perf_counter() - t < 2.0, "refusing took too long"
+    # a guard against expansion blow-ups (minutes, unbounded memory), not a speed claim: the shared
+    # machine can be slow, a refusal that builds the expansion is slower by orders of magnitude
+    assert time.perf_counter() - t < 30.0, "refusing took too long"
     assert str(ei.value).startswith(str(tmp / name)), ei.value
     return ei.value
 

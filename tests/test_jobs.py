@@ -335,3 +335,34 @@ def test_validate_cli_text_and_json(tmp_path, capsys):
     assert main(["validate", str(tmp_path / "bad.yaml"), str(tmp_path / "j.yaml")]) == 2
     captured = capsys.readouterr()
     assert f"{tmp_path / 'bad.yaml'}:2:40: " in captured.err and "did you mean 'steps'" in captured.err
+
+
+def test_sampler_defaults_are_per_kind_and_the_commands_own(tmp_path):
+    """With no `steps` anywhere each kind takes its own default (flowcore.defaults, what
+    `flowreel generate/edit/retarget` use); `defaults.steps` or a task's `steps` override them."""
+    from flowcore import defaults as D
+    from flowcore.commands import edit, generate, retarget
+    import argparse
+
+    text = """
+tasks:
+  - {id: g, kind: generate, prompt: a person walks}
+  - {id: e, kind: edit, source: g, prompt: a person walks sadly}
+  - {id: r, kind: retarget, source: g, target_skeleton: child}
+  - {id: er, kind: edit_retarget, source: g, prompt: a person walks sadly, target_skeleton: child}
+  - {id: g7, kind: generate, prompt: a person walks, steps: 7}
+"""
+    job = parse_job(text, tmp_path / "j.yaml")
+    p = {t: job.tasks[t].params for t in job.tasks}
+    assert (p["g"]["steps"], p["g"]["solver"]) == (D.GENERATE.steps, D.GENERATE.solver)
+    assert p["e"]["steps"] == p["er"]["steps"] == D.EDIT.steps
+    assert p["r"]["steps"] == D.RETARGET.steps
+    assert p["g7"]["steps"] == 7
+    for mod, d, argv in ((generate, D.GENERATE, ["generate", "--prompt", "x"]),
+                         (edit, D.EDIT, ["edit", "--source", "s.bvh", "--prompt", "x"]),
+                         (retarget, D.RETARGET, ["retarget", "--source", "s.bvh", "--target-skeleton", "child"])):
+        ap = argparse.ArgumentParser()
+        mod.register(ap.add_subparsers())
+        assert ap.parse_args(argv).steps == d.steps
+    job = parse_job("defaults: {steps: 3}\n" + text, tmp_path / "j.yaml")
+    assert {job.tasks[t].params["steps"] for t in ("g", "e", "r", "er")} == {3}

@@ -17,7 +17,8 @@ def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
     d = defaults if defaults is not None else D.GENERATE
     g = p.add_argument_group("model and sampling")
     g.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped default model)")
-    g.add_argument("--steps", type=int, default=d.steps, help=f"integration steps, >= 1 (default {d.steps}, as in the paper)")
+    g.add_argument("--steps", type=int, default=d.steps, help=f"integration steps, >= 1 (default {d.steps}: chosen by measurement, "
+                   "docs/RESULTS.md 'Speed'; the paper uses 100)")
     g.add_argument("--seed", type=seed_value, default=d.seed,
                    help=f"random seed (default {d.seed}; same seed = bit-identical output on a machine)")
     g.add_argument("--postprocess", action=argparse.BooleanOptionalAction, default=d.postprocess,
