@@ -6,6 +6,7 @@
     flowreel eval retarget   --checkpoint CK --out runs/eval [--data-root ../shared/data --pairs 200 --val-pairs 30]
     flowreel eval retarget   --protocol cache --checkpoint CK --data cache/data_v1 --out runs/eval [--limit 40]
     flowreel eval edit       --checkpoint CK --evaluator runs/evaluator --data cache/data_v1 --out runs/eval [--limit 32]
+    flowreel eval judge      [--checkpoint CK] --data cache/data_v2 --out runs/eval [--limit N] [--seeds 2]
 
 Each writes <out>/<name>.json (every number and setting) and <out>/<name>.md (the table); `edit`
 also writes <out>/edit_tradeoff.png. Without --checkpoint the shipped default model is used.
@@ -26,7 +27,7 @@ from typing import Any
 
 from flowcore.commands.common import seed_value as _seed
 
-HELP = "evaluation: train the retrieval evaluator; generation, retargeting and editing metrics"
+HELP = "evaluation: train the retrieval evaluator; generation, retargeting and editing metrics; independent judge"
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -95,6 +96,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="embed motions as rendered (fk: FK decode re-encoded, default) or the raw x_gen output")
     g.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour retrieval baseline")
     g.set_defaults(func=run_generation)
+
+    j = sub.add_parser("judge", help="independent judge: interpretable features + classifiers fitted on real takes",
+                       description="A second judge of text-to-motion beside the learned evaluator (issue 12; "
+                       "flowcore/judge.py): 46 hand-made features of world-frame joint positions (speeds, heights, "
+                       "lean, steps, turning, arm use, asymmetry, jerk), kNN and logistic classifiers of Bandai-2 "
+                       "content and style fitted ONLY on the real train-split takes of --data. Scores real held-out "
+                       "takes, our generations (api.generate at `flowreel generate`'s defaults, one clip per "
+                       "content x style label, the label's canonical phrasing) and nearest-neighbour retrieval of "
+                       "training clips: accuracy overall and per content, a turn-angle table for the turn prompts, "
+                       "and plausibility (foot skate, lowest foot joint and frames below the real floor y = 0, "
+                       "joint acceleration). Writes <out>/judge.json + judge.md; generated positions are kept in "
+                       "<out>/judge_generated.npz and reused by a rerun with the same checkpoint and settings. "
+                       "The defaults (70 clips, rk4 x 100) take about 20 minutes on 2 CPU cores.")
+    _common(j, "runs/eval")
+    j.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
+    from flowcore import defaults as D
+
+    j.add_argument("--seconds", type=float, default=D.GENERATE.seconds,
+                   help=f"generated length (default {D.GENERATE.seconds:g}, `flowreel generate`'s)")
+    j.add_argument("--solver", choices=list(D.SOLVERS), default=D.GENERATE.solver,
+                   help=f"ODE solver (default {D.GENERATE.solver})")
+    j.add_argument("--steps", type=int, default=D.GENERATE.steps, help=f"solver steps (default {D.GENERATE.steps})")
+    j.add_argument("--w-text", type=float, default=D.GENERATE.w_text,
+                   help=f"text guidance (default {D.GENERATE.w_text})")
+    j.add_argument("--w-skel", type=float, default=D.GENERATE.w_skel,
+                   help=f"skeleton guidance (default {D.GENERATE.w_skel})")
+    j.add_argument("--no-postprocess", dest="postprocess", action="store_false", default=D.GENERATE.postprocess,
+                   help="score the raw model output (default: post-processed, as `flowreel generate`)")
+    j.add_argument("--seeds", type=int, default=1,
+                   help="generations per label, seeds --seed, --seed + 1, ... (default 1)")
+    j.add_argument("--limit", type=int, default=None, help="at most N labels (deterministic subset; default all 70)")
+    j.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour retrieval row")
+    j.add_argument("--no-loo", action="store_true", help="skip the leave-one-out / cross-validation ceiling")
+    j.set_defaults(func=run_judge)
 
     r = sub.add_parser("retarget", help="paper Table retargeting on Mixamo pairs, scored as a user sees the output",
                        description="--protocol user (default): ground-truth pairs straight from the Mixamo BVH files "
@@ -259,6 +294,18 @@ def run_generation(args: argparse.Namespace) -> int:
     res = evaluate_generation(args.evaluator, args.data, cks, s, split=args.split, sources=args.sources,
                               limit=_limit(args.limit), nn_baseline=not args.no_nn, progress=not args.quiet)
     return _finish(args, "generation", res, generation_markdown(res), t0)
+
+
+def run_judge(args: argparse.Namespace) -> int:
+    _setup(args)
+    from flowcore.judge import JudgeSettings, evaluate_judge, judge_markdown
+
+    t0 = time.time()
+    s = JudgeSettings(seconds=args.seconds, solver=args.solver, steps=args.steps, w_text=args.w_text,
+                      w_skel=args.w_skel, postprocess=args.postprocess, seeds=max(1, args.seeds), seed=args.seed,
+                      limit=_limit(args.limit), nn=not args.no_nn, loo=not args.no_loo)
+    res = evaluate_judge(args.data, args.checkpoint, s, out_dir=args.out, progress=not args.quiet)
+    return _finish(args, "judge", res, judge_markdown(res), t0)
 
 
 def _data_root(arg: str | None) -> Path:
