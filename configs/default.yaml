@@ -1,7 +1,7 @@
 # The shipped default model (issue 6): a CPU-sized FlowTransformer trained on Bandai-Namco 2 + the shared
 # Mixamo characters. This is exactly the configuration of the run that produced
 # flowcore/assets/default_model (see its README.md for the step count and wall time).
-#   flowreel data build --data-root ../shared/data --out cache/data_v1
+#   flowreel data build --data-root ../shared/data --out cache/data_v2
 #   flowreel train --config configs/default.yaml --nproc 2 --resume
 # (2 processes x 1 thread, DistributedDataParallel over gloo; --resume continues an interrupted run exactly, or
 # starts one if runs/default has no checkpoint yet). Measured on the shared 2-core machine: 2 x 1 thread gave
@@ -9,7 +9,7 @@
 # when it is idle. The LR is constant after warm-up so that the run can be continued across sessions; the EMA
 # weights (model.safetensors) are what ships.
 # Paths are relative to the working directory. Every key is documented in flowcore/train.py (TrainConfig).
-data: cache/data_v1
+data: cache/data_v2
 split: train
 val_split: val
 sources: null                # both bandai and mixamo

@@ -40,6 +40,10 @@ POSTPROCESS = True  # foot locking + leg IK + smoothing (paper Sec. Motion Post-
 #: shared 2-core machine a second thread gained little when idle and cost 2-3x per step as soon as
 #: another process wanted a core (`python benchmarks/threads.py`, docs/RESULTS.md "Speed").
 THREADS = 1
+#: render worker processes of `flowreel run` (--jobs): two on the 2-core machine, so videos render
+#: while the model runs and the comparison rows render two at a time (jobs/demo.yaml cold: 36.6 s
+#: with 1, 29 s with 2; docs/RESULTS.md "Speed")
+RENDER_JOBS = 2
 #: most generate tasks of a job that share one sampler run (`flowreel run`; same checkpoint, length
 #: and sampler settings). On a CPU a batch costs about what its rows cost alone; it saves the
 #: per-task overheads and feeds the render workers sooner (benchmarks/runner_batch.py).
@@ -52,8 +56,15 @@ class GenerateDefaults:
     count is given."""
 
     seconds: float = 4.0
-    solver: str = "rk4"
-    steps: int = 100
+    # Euler x 20 (paper: RK4 x 100), the cheapest setting within the confidence intervals of
+    # RK4 x 100 for both judges: the learned evaluator (64 test clips: R@1 0.820 +- 0.014 vs
+    # 0.777 +- 0.015, FID 0.368 +- 0.019 vs 0.362 +- 0.019, CLIP-score 0.792 vs 0.785) and the
+    # independent one (flowcore.judge, 70 clips: content 0.63 / 0.71 vs 0.70 / 0.76, style
+    # 0.87 / 0.81 vs 0.93 / 0.90), at 20 instead of 397 model evaluations. Euler x 10 stayed
+    # inside the evaluator's intervals but its style fell to 0.76 / 0.70 for the judge.
+    # (`python benchmarks/sampling_quality.py`, `flowreel eval judge`, docs/RESULTS.md "Speed")
+    solver: str = "euler"
+    steps: int = 20
     w_text: float = 2.0
     w_skel: float = 1.0
     seed: int = SEED

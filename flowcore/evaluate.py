@@ -252,10 +252,10 @@ def model_frames(engine: Any, frames: int | None) -> int:
 class GenerationSettings:
     """Sampling and metric settings of `evaluate_generation` (defaults: see flowcore.commands.eval)."""
 
-    solver: str = "euler"
-    steps: int = 20
-    w_text: float = 2.0
-    w_skel: float = 1.0
+    solver: str = _defaults.GENERATE.solver  # what `flowreel generate` uses (flowcore.defaults.GENERATE)
+    steps: int = _defaults.GENERATE.steps
+    w_text: float = _defaults.GENERATE.w_text
+    w_skel: float = _defaults.GENERATE.w_skel
     batch: int = 16
     repeats: int = 20
     gen_repeats: int = 1

@@ -93,7 +93,6 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
-from scipy.ndimage import gaussian_filter1d
 
 from flowcore.kinematics import fk_numpy
 from flowcore.rotations import matrix_to_rot6d, rot6d_to_matrix
@@ -252,6 +251,8 @@ def facing_directions(positions: np.ndarray, skeleton: "Skeleton", sigma: float 
         nearest = good[np.abs(np.arange(len(P))[:, None] - good[None]).argmin(axis=1)]
         fwd = fwd[nearest]
     if sigma > 0 and len(P) > 1:
+        from scipy.ndimage import gaussian_filter1d  # here, not at import: scipy.ndimage costs ~0.3 s of start-up
+
         fwd = gaussian_filter1d(fwd, sigma, axis=0, mode="nearest")
     fwd[:, 1] = 0.0
     n = np.linalg.norm(fwd, axis=-1, keepdims=True)

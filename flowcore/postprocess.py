@@ -24,7 +24,6 @@ from typing import Mapping, Sequence
 
 import numpy as np
 import torch
-from scipy.ndimage import uniform_filter1d
 
 from flowcore.kinematics import fk_numpy, two_bone_ik
 from flowcore.rotations import matrix_to_quat, quat_to_matrix, rotation_between
@@ -99,8 +98,11 @@ def _moving_average(x: np.ndarray, window: int) -> np.ndarray:
     window = 2 * h + 1
     head = 2 * x[:1] - x[1: h + 1][::-1]
     tail = 2 * x[-1:] - x[-h - 1: -1][::-1]
-    padded = np.concatenate([head, x, tail], axis=0)
-    return uniform_filter1d(padded, size=window, axis=0, mode="nearest")[h: h + len(x)]
+    padded = np.concatenate([head, x, tail], axis=0)  # [T + 2h, ...]
+    # running sum (what scipy's uniform_filter1d does; numpy here because importing scipy.ndimage
+    # costs ~0.3 s of every command's start-up): row i = mean of padded[i : i + window]
+    c = np.cumsum(np.concatenate([np.zeros_like(padded[:1]), padded], axis=0), axis=0)
+    return (c[window:] - c[:-window]) / window
 
 
 def smooth_rotations(local_rot: np.ndarray, window: int) -> np.ndarray:

@@ -618,6 +618,7 @@ class Runner:
         self._batched: dict[str, tuple[Any, float]] = {}  # task id -> (Motion made in a batch, seconds), until its turn
         self._batch_share: dict[str, float] = {}
         self._unbatchable: set[str] = set()  # tasks of a batch that failed: they run alone
+        self._pool: cf.ProcessPoolExecutor | None = None  # render workers (jobs > 1), see _render_pool
         self._floors: dict[str, dict | None] = {}  # floor checks (flowcore.grounding), per task
         self.records: dict[str, TaskRecord] = {t: TaskRecord(t) for t in job.tasks}
         for ids, what in ((force or [], "--force"), (only or [], "--only")):
@@ -878,7 +879,6 @@ class Runner:
             self._remove_stale_temps()
             bar = tqdm(total=len(self.selected) * 2, desc=f"{self.job.name}", unit="step",
                        disable=(not self.progress) if self.progress is not None else None, file=sys.stderr)
-            pool = None
             pending: dict[cf.Future, tuple[PlannedTask, TaskRecord]] = {}
             try:
                 for tid in self.selected:
@@ -909,33 +909,33 @@ class Runner:
                         continue
                     req = self._render_request(t)
                     if self.jobs > 1:
-                        if pool is None:
-                            import multiprocessing as mp
-
-                            pool = cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"))
-                        pending[pool.submit(self.executor.render, req)] = (t, rec)
+                        pending[self._render_pool().submit(self.executor.render, req)] = (t, rec)
                         self._collect(pending, bar, block=False)
                     else:
                         self._render_inline(t, rec, req, bar)
                 self._collect(pending, bar, block=True)
             except BaseException:
-                if pool is not None:
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    pool = None
+                self._close_pool(cancel=True)
                 raise
             finally:
-                if pool is not None:
-                    pool.shutdown(wait=True)
                 bar.close()
             self._load_unselected()
             index = None
             try:
                 if self.shard is None and self.pages:
-                    index = self.build_pages()
+                    # comparison-row renders go to the render workers first; the study clips are
+                    # composed meanwhile, then the pages wait for the renders
+                    renders = self._prerender_rows()
                     self.build_studies()
+                    for f in renders:
+                        with contextlib.suppress(Exception):
+                            f.result()
+                    index = self.build_pages()
                 manifest = self._manifest(started, time.perf_counter() - t_start)
             except OSError as exc:  # disk full, folder made read-only meanwhile: one line, naming the file
                 raise _output_error(exc, lay.root, "writing pages, studies and run.json") from None
+            finally:
+                self._close_pool(cancel=sys.exc_info()[0] is not None)
         return RunResult(out_dir=lay.root, index=index, records=self.records, manifest=manifest)
 
     def _cache_hit(self, t: PlannedTask, motion_key: str) -> dict | None:
@@ -1194,7 +1194,8 @@ class Runner:
             spec["color"] = colors[t.method]
         return spec
 
-    def _row_renders(self, c, r: int, cells: Sequence[str | None], used: set[Path]
+    def _row_renders(self, c, r: int, cells: Sequence[str | None], used: set[Path],
+                     pending: list[dict] | None = None
                      ) -> tuple[dict[int, tuple[Path | None, Path | None]], dict[int, dict], int]:
         """Renders of a comparison row under compare/<comparison id>/, cached by content: with
         `camera: shared` every cell again with one camera distance and height (so size differences
@@ -1202,7 +1203,9 @@ class Runner:
         or their frame sizes differ), a cell whose comparison styling differs from its task's, and
         posters of the row's start frame where a task's own poster shows another frame.
         Returns ({cell: (video or None = the task's own, poster)}, {cell: render dict}, start frame),
-        the start frame being the row's `poster_frame` (the page's scrubber and counter start there)."""
+        the start frame being the row's `poster_frame` (the page's scrubber and counter start there).
+        With `pending` a list, the renders still missing are appended to it instead of being made
+        (`_prerender_rows` makes them in worker processes)."""
         from renderer.api import poster_index
         from renderer.camera import shared_framing
 
@@ -1241,6 +1244,9 @@ class Runner:
                 req = {**self._render_request(t, spec), "video": str(video) if video else None,
                        "poster": str(poster) if poster else None, "poster_frame": want,
                        "filmstrip": None, "filmstrip_frames": 0, "camera_distance": dist, "camera_target_y": ty}
+                if pending is not None:
+                    pending.append(req)
+                    continue
                 try:
                     render_task(req)
                 except Exception as exc:  # noqa: BLE001 - the cell falls back to the task's own video
@@ -1250,6 +1256,31 @@ class Runner:
             used.update(p for p in (video, poster) if p is not None)
             out[k] = (video, poster)
         return out, specs, start
+
+    def _render_pool(self) -> cf.ProcessPoolExecutor:
+        """The run's render workers (`jobs` processes, spawned once, used by the task renders and
+        the comparison-row renders; closed at the end of `run`)."""
+        if self._pool is None:
+            import multiprocessing as mp
+
+            self._pool = cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"))
+        return self._pool
+
+    def _close_pool(self, cancel: bool = False) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
+            self._pool = None
+
+    def _prerender_rows(self) -> list[cf.Future]:
+        """With render workers (`jobs` > 1), start every comparison row's missing renders on them
+        (futures). A render that fails there is retried inline by `_row_renders`, which reports it."""
+        if self.jobs <= 1 or self.executor is None or self.executor.render is None:
+            return []
+        reqs: list[dict] = []
+        for c in self.job.comparisons:
+            for r, (_, cells) in enumerate(c.rows):
+                self._row_renders(c, r, cells, set(), pending=reqs)
+        return [self._render_pool().submit(self.executor.render, q) for q in reqs]
 
     def build_pages(self) -> Path:
         """Index page and one page per comparison (plots are cached by content)."""

@@ -3,8 +3,8 @@
 #
 #   flowreel run jobs/demo.yaml          # prints out/demo/index.html
 #
-# Runs on the shipped default (CPU) model in a few minutes on 2 cores: 30 steps instead of the
-# paper's 100, 384x384 videos. Every key is documented in README.md ("Job file reference").
+# Runs on the shipped default (CPU) model at the job defaults (flowcore/defaults.py, chosen by
+# measurement: docs/RESULTS.md "Speed"), 384x384 videos. Every key is documented in docs/JOBS.md.
 version: 1
 name: demo
 title: flowreel demo
@@ -15,8 +15,6 @@ description: >-
 defaults:
   model: default            # the shipped model; or a checkpoint folder / model.safetensors path
   seed: 0
-  steps: 30
-  solver: rk4
   render: {width: 384, height: 384, filmstrip: 6}
 
 tasks:
@@ -77,6 +75,14 @@ tasks:
     target_skeleton: child
     label: exhausted + child skeleton
 
+  # A deliberately floating motion: the demo walk raised 25 cm (jobs/assets/walk-floating.bvh). The
+  # floor stays at y = 0, so it floats on its video, and its cell and run.json carry a warning.
+  - id: walk-floating
+    kind: import
+    source: assets/walk-floating.bvh
+    prompt: a person walks forward
+    label: raised 25 cm (floor check)
+
 comparisons:
   - id: overview
     title: Generate, edit, retarget
@@ -88,6 +94,11 @@ comparisons:
     columns: [Source, Ours (child), Copy (child)]
     rows:
       - {label: a person walks forward, cells: [walk, walk-child, walk-child-copy]}
+  - id: floor-check
+    title: Floor check (the floor is y = 0 in every video; feet off it are flagged)
+    columns: [Generated, Raised 25 cm]
+    rows:
+      - {label: a person walks forward, cells: [walk, walk-floating]}
   - id: edit-strength
     title: Edit strength (tau_min)
     columns: [Source, tau_min 0.1, tau_min 0.3]

@@ -24,14 +24,14 @@
 #               val pairs, 4 start steps, no presets; writes docs/results/retarget_step3376_{joint_attention,ablation}.*
 #
 # Outputs: docs/results/<table>.{md,json} (+ edit_tradeoff.png); models under runs/ (git-ignored).
-# Environment: CHECKPOINT (default: the shipped model), DATA (cache/data_v1), THREADS (2).
+# Environment: CHECKPOINT (default: the shipped model), DATA (cache/data_v2), THREADS (2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh >/dev/null
 # shellcheck disable=SC1091
 . .venv/bin/activate
 
-DATA=${DATA:-cache/data_v1}
+DATA=${DATA:-cache/data_v2}
 CHECKPOINT=${CHECKPOINT:-flowcore/assets/default_model}
 THREADS=${THREADS:-2}
 ABLATION=runs/ablation_no_joint_attention

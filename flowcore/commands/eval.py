@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from flowcore import defaults as D
 from flowcore.commands.common import seed_value as _seed
 
 HELP = "evaluation: train the retrieval evaluator; generation, retargeting and editing metrics; independent judge"
@@ -70,9 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     g = sub.add_parser("generation", help="paper Table gen: R-Precision, FID, diversity, multimodality, CLIP-score",
                        description="Generate the prompts of the held-out clips and score them with the evaluator. "
-                       "Default sampling (euler x 20, batches of 16): the full test split (394 clips + 64 for "
-                       "multimodality) is ~9000 clip-steps, about 4-5 minutes per checkpoint for the default model on "
-                       "2 idle cores (3-4x longer while training runs beside it); --limit N keeps a run short.")
+                       f"Default sampling: `flowreel generate`'s ({D.GENERATE.solver} x {D.GENERATE.steps}), batches "
+                       "of 16; the full test split (394 clips + 64 for multimodality) takes a few minutes per "
+                       "checkpoint on 2 idle cores; --limit N keeps a run short.")
     _common(g)
     g.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
     g.add_argument("--label", default="ours", help="row label of --checkpoint (default 'ours')")
@@ -84,10 +85,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--limit", type=int, default=None, help="at most N clips (deterministic subset)")
     g.add_argument("--repeats", type=int, default=20, help="metric draws for the 95%% CIs (default 20)")
     g.add_argument("--gen-repeats", type=int, default=1, help="independent generation runs (default 1)")
-    g.add_argument("--solver", default="euler", choices=("euler", "heun", "rk4"), help="ODE solver (default euler)")
-    g.add_argument("--steps", type=int, default=20, help="solver steps (default 20; paper: rk4 x 100)")
-    g.add_argument("--w-text", type=float, default=2.0, help="text guidance (default 2.0, paper)")
-    g.add_argument("--w-skel", type=float, default=1.0, help="skeleton guidance (default 1.0, paper)")
+    g.add_argument("--solver", default=D.GENERATE.solver, choices=list(D.SOLVERS),
+                   help=f"ODE solver (default {D.GENERATE.solver}, as `flowreel generate`)")
+    g.add_argument("--steps", type=int, default=D.GENERATE.steps,
+                   help=f"solver steps (default {D.GENERATE.steps}, as `flowreel generate`; paper: rk4 x 100)")
+    g.add_argument("--w-text", type=float, default=D.GENERATE.w_text, help=f"text guidance (default {D.GENERATE.w_text}, paper)")
+    g.add_argument("--w-skel", type=float, default=D.GENERATE.w_skel, help=f"skeleton guidance (default {D.GENERATE.w_skel}, paper)")
     g.add_argument("--batch", type=int, default=16, help="clips per sampling batch (default 16)")
     g.add_argument("--mm-prompts", type=int, default=16, help="prompts for multimodality (default 16)")
     g.add_argument("--mm-samples", type=int, default=4, help="generations per multimodality prompt (default 4)")
@@ -108,11 +111,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "and plausibility (foot skate, lowest foot joint and frames below the real floor y = 0, "
                        "joint acceleration). Writes <out>/judge.json + judge.md; generated positions are kept in "
                        "<out>/judge_generated.npz and reused by a rerun with the same checkpoint and settings. "
-                       "The defaults (70 clips, rk4 x 100) take about 20 minutes on 2 CPU cores.")
+                       "At `flowreel generate`'s defaults the 70 clips take a few minutes on 2 CPU cores.")
     _common(j, "runs/eval")
     j.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
-    from flowcore import defaults as D
-
     j.add_argument("--seconds", type=float, default=D.GENERATE.seconds,
                    help=f"generated length (default {D.GENERATE.seconds:g}, `flowreel generate`'s)")
     j.add_argument("--solver", choices=list(D.SOLVERS), default=D.GENERATE.solver,

@@ -21,7 +21,8 @@ def register(subparsers) -> None:
     p.add_argument("--out-root", type=Path, default=Path("out"), help="output root (default: out)")
     p.add_argument("--data-root", type=Path, default=None,
                    help="folder for ${data_root} in the job (default: $FLOWREEL_DATA_ROOT or ../shared/data)")
-    p.add_argument("--jobs", "-j", type=int, default=1, metavar="N", help="render worker processes (default: 1)")
+    p.add_argument("--jobs", "-j", type=int, default=D.RENDER_JOBS, metavar="N",
+                   help=f"render worker processes (default {D.RENDER_JOBS}; 1 = render in this process)")
     p.add_argument("--batch", type=int, default=D.BATCH_TASKS, metavar="N",
                    help=f"most generate tasks sampled together (default {D.BATCH_TASKS}; 1 = one at a time)")
     p.add_argument("--threads", type=int, default=D.THREADS, metavar="N",
