@@ -1,5 +1,5 @@
 """Throughput of generate jobs (clips per second) for 1, 8 and 64 tasks: one job with batched
-tasks (the default), the same job one task at a time (`--batch 1`), and single-task runs (one
+tasks (`--batch 8`), the same job one task at a time (`--batch 1`), and single-task runs (one
 `flowreel run` process per clip, what a script calling the tool per prompt gets).
 
     python benchmarks/runner_batch.py                       # 1, 8, 64 tasks, videos on (~10 min)
@@ -71,7 +71,7 @@ def main() -> None:
         run_job(warm, tmp / "out", env, extra + ["--batch", "1"])
         for n in [int(x) for x in args.sizes.split(",")]:
             row = {"tasks": n}
-            for label, batch in (("batched", BATCH_TASKS), ("one_at_a_time", 1)):
+            for label, batch in (("batched", max(8, BATCH_TASKS)), ("one_at_a_time", 1)):
                 job = tmp / f"{label}{n}.yaml"
                 write_job(job, f"{label}{n}", n, video)
                 row[f"{label}_s"] = run_job(job, tmp / "out", env, extra + ["--batch", str(batch)])
@@ -90,7 +90,7 @@ def main() -> None:
             row["load"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(f"\nsampler {GENERATE.solver} x {GENERATE.steps}, batch {BATCH_TASKS}, videos {'on' if video else 'off'}, "
+    print(f"\nsampler {GENERATE.solver} x {GENERATE.steps}, batch {max(8, BATCH_TASKS)}, videos {'on' if video else 'off'}, "
           f"{os.cpu_count()} CPUs")
     print("| tasks | batched clips/s | one at a time clips/s | single-task runs clips/s | batched vs single runs "
           "| batched vs one at a time |")
@@ -102,7 +102,7 @@ def main() -> None:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"rows": rows, "sampler": f"{GENERATE.solver} x {GENERATE.steps}",
-                                               "batch": BATCH_TASKS, "video": video}, indent=1))
+                                               "batch": max(8, BATCH_TASKS), "video": video}, indent=1))
 
 
 if __name__ == "__main__":

@@ -44,10 +44,13 @@ THREADS = 1
 #: while the model runs and the comparison rows render two at a time (jobs/demo.yaml cold: 36.6 s
 #: with 1, 29 s with 2; docs/RESULTS.md "Speed")
 RENDER_JOBS = 2
-#: most generate tasks of a job that share one sampler run (`flowreel run`; same checkpoint, length
-#: and sampler settings). On a CPU a batch costs about what its rows cost alone; it saves the
-#: per-task overheads and feeds the render workers sooner (benchmarks/runner_batch.py).
-BATCH_TASKS = 8
+#: most generate tasks of a job that share one sampler run (`flowreel run --batch N`; same
+#: checkpoint, length and sampler settings). 1 on this CPU, by measurement: a batch costs what its
+#: rows cost alone (32 vs 37 ms per clip-evaluation), and while it runs the render workers wait, so
+#: 64 tasks ran at 0.82 clips/s in batches of 8 against 0.86 one at a time, both ~4.3x the clips/s
+#: of 64 single-task runs (benchmarks/runner_batch.py, docs/RESULTS.md "Speed"). Where a forward
+#: pass of many rows is cheaper than its rows (a GPU), pass --batch 8 or more.
+BATCH_TASKS = 1
 
 
 @dataclass(frozen=True)

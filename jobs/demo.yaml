@@ -10,7 +10,8 @@ name: demo
 title: flowreel demo
 description: >-
   One generated walk, edited with text (FlowEdit, two edit strengths), retargeted to a taller and
-  to a child-sized skeleton (beside the Copy baseline), and edited and retargeted at once.
+  to a child-sized skeleton (beside the Copy baseline), and edited and retargeted at once; and a
+  deliberately floating clip, which the pages flag.
 
 defaults:
   model: default            # the shipped model; or a checkpoint folder / model.safetensors path

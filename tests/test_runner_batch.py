@@ -1,4 +1,5 @@
-"""Batched model tasks in the job runner (flowcore.runner.Runner._prefetch, api.generate_batch): tasks
+"""Batched model tasks in the job runner (`flowreel run --batch N`; off by default on a CPU, see
+flowcore.defaults.BATCH_TASKS) (flowcore.runner.Runner._prefetch, api.generate_batch): tasks
 that share a checkpoint, a length and the sampler settings run as one sampler call, each task still
 gets the motion its own run makes, and a batch that fails falls back to one task at a time.
 
@@ -57,7 +58,8 @@ def engine():
 def test_compatible_tasks_share_one_sampler_run_and_match_single_runs(tmp_path, engine):
     calls = {"single": [], "batch": []}
     extra = "  - {id: other, kind: generate, prompt: a person runs, seed: 3, frames: 40, steps: 4}"
-    res = Runner(_job(tmp_path, extra), tmp_path / "out", _counting(api_executor(), calls), progress=False).run()
+    res = Runner(_job(tmp_path, extra), tmp_path / "out", _counting(api_executor(), calls), progress=False,
+                 batch_tasks=8).run()
     assert all(r.status == "done" for r in res.records.values()), {k: r.error for k, r in res.records.items()}
     assert calls["batch"] == [3]  # g0..g2 together; `other` (4 steps) cannot join them
     assert calls["single"] == [1]
@@ -72,15 +74,16 @@ def test_compatible_tasks_share_one_sampler_run_and_match_single_runs(tmp_path, 
 def test_a_failed_batch_falls_back_to_one_task_at_a_time(tmp_path):
     calls = {"single": [], "batch": []}
     res = Runner(_job(tmp_path), tmp_path / "out", _counting(api_executor(), calls, fail_batch=True),
-                 progress=False).run()
+                 progress=False, batch_tasks=8).run()
     assert calls["batch"] == [3] and len(calls["single"]) == 3
     assert all(r.status == "done" for r in res.records.values())
 
 
 def test_cached_tasks_are_not_batched_again(tmp_path):
     job = _job(tmp_path)
-    Runner(job, tmp_path / "out", api_executor(), progress=False).run()
+    Runner(job, tmp_path / "out", api_executor(), progress=False, batch_tasks=8).run()
     calls = {"single": [], "batch": []}
-    res = Runner(_job(tmp_path), tmp_path / "out", _counting(api_executor(), calls), progress=False).run()
+    res = Runner(_job(tmp_path), tmp_path / "out", _counting(api_executor(), calls), progress=False,
+                 batch_tasks=8).run()
     assert calls == {"single": [], "batch": []}
     assert all(r.status == "cached" for r in res.records.values())
