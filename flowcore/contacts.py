@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from flowcore.skeleton import CONTACT_ROLES, Skeleton
+from flowcore.skeleton import Skeleton
 
-#: Column order of every contacts array in flowreel.
-CONTACT_JOINTS = CONTACT_ROLES
+# Column order of every contacts array: flowcore.skeleton.CONTACT_ROLES (Skeleton.contact_joints()).
 #: Height threshold above the joint's standing height, as a fraction of character height.
 HEIGHT_FRACTION = 0.03
 #: Speed threshold, as a fraction of character height per second.
@@ -51,7 +50,7 @@ def foot_contacts(positions: np.ndarray, skeleton: Skeleton, fps: float,
     T = positions.shape[0]
     if T == 0:
         return np.zeros((0, 4), dtype=bool)
-    idx = [skeleton.index(r) for r in CONTACT_JOINTS]
+    idx = skeleton.contact_joints()
     feet = positions[:, idx]  # [T, 4, 3]
     H = max(skeleton.height(), 1e-6)
     rel = feet[..., 1] - rest_lift(skeleton)[None]  # height of the floor each joint implies

@@ -114,7 +114,6 @@ Progress = Callable[[str, int], Any] | None
 
 LOWER_BODY_ROLES = ("left_hip", "left_knee", "left_ankle", "left_toe", "right_hip", "right_knee", "right_ankle",
                     "right_toe")
-from flowcore.skeleton import CONTACT_ROLES  # noqa: E402  (the one contact-role order)
 DEFAULT_PRESETS = ("tall", "short", "short_legs", "long_legs", "long_arms", "short_arms", "child", "wide")
 RETARGET_TAUS = (0.05, 0.10, 0.20, 0.30, 0.40)
 EDIT_TAUS = (0.05, 0.10, 0.20, 0.35, 0.50)
@@ -562,7 +561,7 @@ def floor_aligned(positions: np.ndarray, skeleton) -> np.ndarray:
 
 
 def foot_joints(skeleton) -> list[int]:
-    return [skeleton.index(r) for r in CONTACT_ROLES]
+    return skeleton.contact_joints()
 
 
 def retarget_errors(pred: np.ndarray, gt: np.ndarray, skeleton, pred_contacts: np.ndarray | None,

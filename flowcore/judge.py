@@ -215,9 +215,7 @@ def turn_degrees(positions: np.ndarray, skeleton: Skeleton, fps: float) -> float
 
 
 def _foot_idx(skeleton: Skeleton) -> list[int]:
-    from flowcore.skeleton import CONTACT_ROLES
-
-    return [skeleton.index(r) for r in CONTACT_ROLES]
+    return skeleton.contact_joints()
 
 
 def _clean_contacts(c: np.ndarray, n: int = CONTACT_SMOOTH) -> np.ndarray:

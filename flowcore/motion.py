@@ -276,9 +276,9 @@ class Motion:
 
 def compute_contacts(motion: Motion) -> np.ndarray:
     """[T, 4] bool foot contacts of a motion (zeros when the skeleton lacks ankle/toe roles)."""
-    from flowcore.contacts import CONTACT_JOINTS, foot_contacts
+    from flowcore.contacts import foot_contacts
 
-    if not all(motion.skeleton.has(r) for r in CONTACT_JOINTS):
+    if not motion.skeleton.has_contact_joints():
         return np.zeros((motion.n_frames, 4), dtype=bool)
     return foot_contacts(motion.positions(), motion.skeleton, motion.fps)
 

@@ -838,13 +838,7 @@ class Runner:
         save_motion(m, self.layout.motion_npz(t.id))
         save_motion(m, self.layout.motion_bvh(t.id))
         pos = m.positions()
-        foot = None
-        try:
-            from flowcore.contacts import CONTACT_JOINTS
-
-            foot = [m.skeleton.index(r) for r in CONTACT_JOINTS]
-        except (ImportError, KeyError, ValueError):
-            foot = None
+        foot = m.skeleton.contact_joints() if m.skeleton.has_contact_joints() else None
         write_json_atomic(self.layout.metrics(t.id), motion_metrics(pos, m.contacts, m.fps, foot))
         self._motions[t.id] = m
         rec.model_s = time.perf_counter() - t0 + self._batch_share.pop(t.id, 0.0)

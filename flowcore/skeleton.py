@@ -168,6 +168,14 @@ class Skeleton:
         y = self.rest_positions()[:, 1]
         return float(y.max() - y.min())
 
+    def has_contact_joints(self) -> bool:
+        """Whether every contact role (CONTACT_ROLES: ankles and toes) maps to a joint."""
+        return all(self.has(r) for r in CONTACT_ROLES)
+
+    def contact_joints(self) -> list[int]:
+        """Joint indices of the contact roles, in CONTACT_ROLES order (the 4 contact channels)."""
+        return [self.index(r) for r in CONTACT_ROLES]
+
     def hip_height(self) -> float:
         """T-pose root (hip) height above the lowest foot joint (ankle or toe), cm.
 
