@@ -259,9 +259,8 @@ def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, fram
     overlap = window_overlap(engine) if n > engine.max_frames else None
     x = sample(engine.model, cond, n, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, seed=seed,
                progress=progress, window_overlap=overlap)  # [samples, T, D]
-    meta = {"task": "generate", "prompt": prompt, "skeleton": skel.name, "frames": n, "seed": seed, "solver": solver,
-            "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}
-    return [_generated(engine, x[i], skel, meta | {"sample": i}, postprocess) for i in range(samples)]
+    sampler = {"solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}
+    return [_generated(engine, x[i], prompt, skel, n, seed, i, sampler) for i in range(samples)]
 
 
 def generate_batch(engine: Engine, prompts: Sequence[str], skeletons: Sequence[Skeleton], seeds: Sequence[int],
@@ -285,16 +284,19 @@ def generate_batch(engine: Engine, prompts: Sequence[str], skeletons: Sequence[S
     overlap = window_overlap(engine) if n > engine.max_frames else None
     x = sample(engine.model, cond, n, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, x0=x0,
                progress=progress, window_overlap=overlap)  # [B, n, D]
-    return [_generated(engine, x[i], sk, {"task": "generate", "prompt": p, "skeleton": sk.name, "frames": n,
-                                          "sample": 0, "seed": int(sd), "solver": solver, "steps": steps,
-                                          "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}, postprocess)
+    sampler = {"solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}
+    return [_generated(engine, x[i], p, sk, n, int(sd), 0, sampler)
             for i, (p, sk, sd) in enumerate(zip(prompts, skeletons, seeds))]
 
 
-def _generated(engine: Engine, x, skeleton: Skeleton, meta: dict[str, Any], postprocess: bool) -> Motion:
-    """One sampled feature sequence [T, D] -> its Motion (post-processed when asked)."""
-    m = engine.decode(x, skeleton, engine.base_meta() | meta)
-    return _post(m) if postprocess else m
+def _generated(engine: Engine, x, prompt: str, skeleton: Skeleton, frames: int, seed: int, sample: int,
+               sampler: dict[str, Any]) -> Motion:
+    """One sampled feature sequence [T, D] -> its Motion with the generation's metadata
+    (post-processed when sampler["postprocess"])."""
+    meta = engine.base_meta() | {"task": "generate", "prompt": prompt, "skeleton": skeleton.name, "frames": frames,
+                                 "sample": sample, "seed": seed, **sampler}
+    m = engine.decode(x, skeleton, meta)
+    return _post(m) if sampler["postprocess"] else m
 
 
 def extend_frames(m: Motion, k: int) -> Motion:

@@ -617,7 +617,7 @@ class Runner:
         self._motions: dict[str, Any] = {}
         self._batched: dict[str, tuple[Any, float]] = {}  # task id -> (Motion made in a batch, seconds), until its turn
         self._batch_share: dict[str, float] = {}
-        self._unbatchable: set[str] = set()  # tasks of a batch that failed: they run alone
+        self._unbatchable: set[str] = set()  # cached tasks and those of a batch that failed: they run alone
         self._pool: cf.ProcessPoolExecutor | None = None  # render workers (jobs > 1), see _render_pool
         self._floors: dict[str, dict | None] = {}  # floor checks (flowcore.grounding), per task
         self.records: dict[str, TaskRecord] = {t: TaskRecord(t) for t in job.tasks}
@@ -950,7 +950,8 @@ class Runner:
         turn in the task loop. A batch that fails leaves nothing behind: its tasks then run one by
         one and report their own errors."""
         ex = self.executor
-        if ex is None or ex.batch_key is None or t.id in self._batched or t.id in self._unbatchable or not t.uses_model:
+        if (self.batch_tasks < 2 or ex is None or ex.batch_key is None or t.id in self._batched
+                or t.id in self._unbatchable or not t.uses_model):
             return
         key = ex.batch_key(t)
         if key is None or t.kind not in ex.batch:
@@ -965,6 +966,8 @@ class Runner:
                 continue
             if self._cache_hit(u, self.motion_key(u)) is None:
                 group.append(u)
+            else:  # cached: its own turn finds it so; never check its files again here
+                self._unbatchable.add(tid)
         if len(group) < 2:
             return
 

@@ -19,22 +19,7 @@ from renderer.devtools import Chromium
 
 FPS = 30.0
 
-
-def write_h264(path: Path, n_frames: int, color: tuple[int, int, int], size=(96, 64)) -> Path:
-    """A real H.264/yuv420p MP4 from synthetic frames (a bar moving one column per frame)."""
-    import imageio_ffmpeg
-
-    w, h = size
-    writer = imageio_ffmpeg.write_frames(str(path), (w, h), fps=FPS, codec="libx264", pix_fmt_out="yuv420p",
-                                         macro_block_size=16, output_params=["-movflags", "+faststart"])
-    writer.send(None)
-    for i in range(n_frames):
-        f = np.zeros((h, w, 3), np.uint8)
-        f[:] = color
-        f[:, (2 * i) % w] = 255
-        writer.send(f)
-    writer.close()
-    return path
+from video_helpers import write_h264  # noqa: E402  (tests/video_helpers.py, real H.264 test media)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -29,24 +29,9 @@ EVIL = "</script><b>x"
 VFPS = 30.0
 BG = np.array([237, 240, 245])  # the viewer's clear colour (0.93, 0.94, 0.96)
 
+from video_helpers import write_h264  # noqa: E402  (tests/video_helpers.py, real H.264 test media)
+
 needs_chromium = pytest.mark.skipif(find_chromium() is None, reason="Debian chromium is not installed")
-
-
-def write_h264(path: Path, n_frames: int, color: tuple[int, int, int], size=(128, 128)) -> Path:
-    """A real H.264/yuv420p MP4 at VFPS (a bar moving one column per frame)."""
-    import imageio_ffmpeg
-
-    w, h = size
-    writer = imageio_ffmpeg.write_frames(str(path), (w, h), fps=VFPS, codec="libx264", pix_fmt_out="yuv420p",
-                                         macro_block_size=16, output_params=["-movflags", "+faststart"])
-    writer.send(None)
-    for i in range(n_frames):
-        f = np.zeros((h, w, 3), np.uint8)
-        f[:] = color
-        f[:, (2 * i) % w] = 255
-        writer.send(f)
-    writer.close()
-    return path
 
 
 def load_motion_file(path: Path) -> tuple[str, dict]:
@@ -274,7 +259,7 @@ def test_viewer_draws_follows_the_row_and_keeps_one_scale(tmp_path):
     (tmp_path / "media").mkdir()
     cells = []
     for i, c in enumerate(clips):
-        write_h264(tmp_path / "media" / f"{i}.mp4", n_video, (60 + 40 * i, 60, 60))
+        write_h264(tmp_path / "media" / f"{i}.mp4", n_video, (60 + 40 * i, 60, 60), size=(128, 128), fps=VFPS)
         cells.append(report.Clip(label=c["label"], video=f"media/{i}.mp4", fps=VFPS, frames=n_video,
                                  prompt=EVIL if i == 0 else "a person walks", motion3d=motion3d(c)))
     rows = [report.Row("walk", cells), report.Row("alone", [cells[0], None])]
@@ -378,7 +363,7 @@ def test_viewer_draws_follows_the_row_and_keeps_one_scale(tmp_path):
 def test_viewer_reports_a_missing_data_file_without_script_errors(tmp_path):
     walk = synthetic.walk(30)
     report.copy_assets(tmp_path / "assets")
-    write_h264(tmp_path / "a.mp4", 30, (90, 60, 60))
+    write_h264(tmp_path / "a.mp4", 30, (90, 60, 60), size=(128, 128), fps=VFPS)
     rows = [report.Row("r", [report.Clip(label="a", video="a.mp4", fps=VFPS, frames=30, motion3d=motion3d(walk))])]
     path = report.write_comparison_page(tmp_path / "c.html", report.ComparisonPage("t", ["A"], rows))
     for f in (tmp_path / "c.motion").iterdir():
