@@ -45,7 +45,7 @@ import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -56,6 +56,7 @@ from flowcore.errors import FlowreelError, InputError
 if TYPE_CHECKING:
     from flowcore.motion import Motion
     from flowcore.skeleton import Skeleton
+    from flowcore.augment import SkeletonAugment
 
 PROMPT_DIR = Path(__file__).resolve().parent / "prompts"
 TOPOLOGY = "flowreel22"
@@ -648,6 +649,17 @@ def load_stats(cache_dir: str | Path) -> dict[str, np.ndarray]:
     return {k: (v.astype(np.float64) if v.dtype.kind == "f" else v) for k, v in st.items()}
 
 
+AUGMENT_MARGIN = 16  # frames of context on each side of an augmented crop (3 x the facing sigma)
+
+
+def _summary_topology(cache_dir: Path) -> str:
+    try:
+        return str(json.loads((cache_dir / "summary.json").read_text(encoding="utf-8"))["topology"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"cannot read the cache's topology for skeleton augmentation: {exc}",
+                         cache_dir / "summary.json") from exc
+
+
 class MotionWindows(torch.utils.data.Dataset):
     """torch Dataset of fixed-length windows from a data cache.
 
@@ -666,7 +678,8 @@ class MotionWindows(torch.utils.data.Dataset):
     """
 
     def __init__(self, cache_dir: str | Path, split: str = "train", window: int | None = None, seed: int = 0,
-                 sources: Sequence[str] | None = None):
+                 sources: Sequence[str] | None = None, stats: Mapping[str, np.ndarray] | None = None,
+                 augment: "SkeletonAugment | None" = None):
         root = Path(cache_dir)
         if not (root / "clips.npz").is_file():
             raise InputError("not a data cache (clips.npz missing); build it with `flowreel data build`", root)
@@ -680,7 +693,7 @@ class MotionWindows(torch.utils.data.Dataset):
         if window < 1:
             raise InputError(f"window must be positive, got {window}")
         z = _open_npz(root / "clips.npz")
-        st = load_stats(root)
+        st = dict(stats) if stats is not None else load_stats(root)
         try:
             with open(root / "prompts.json", encoding="utf-8") as fh:
                 prompts = json.load(fh)
@@ -699,6 +712,10 @@ class MotionWindows(torch.utils.data.Dataset):
         skel = (z["skel_cond"].astype(np.float64) - st["skel_mean"]) / st["skel_std"]
         self.skel = skel.astype(np.float32)
         self.prompts: list[list[str]] = prompts
+        self.augment = augment
+        self.skel_mean, self.skel_std = st["skel_mean"], st["skel_std"]
+        self.offsets, self.fps = z["offsets"], float(z["fps"])
+        self._topology = None
         self.source, self.character, self.name = z["source"], z["character"], z["name"]
         reps = np.maximum(1, np.rint(self.clip_len[self.clips] / self.window)).astype(np.int64)
         self.clip_of = np.repeat(self.clips, reps)
@@ -733,8 +750,37 @@ class MotionWindows(torch.utils.data.Dataset):
         mask[:n] = True
         phr = self.prompts[c]
         prompt = phr[int(rng.integers(len(phr)))] if phr else ""
-        return {"x": torch.from_numpy(x), "mask": torch.from_numpy(mask), "skel": torch.from_numpy(self.skel[c].copy()),
+        skel = self.skel[c].copy()
+        if self.augment is not None and self.augment.p > 0:
+            arng = np.random.default_rng([self.seed, i, draw, 1])  # own stream: unaugmented draws stay as they were
+            if arng.random() < self.augment.p:
+                n, feats, skel = self._augmented(c, start, n, arng)
+                x[:] = 0.0
+                x[:n] = self.normalize(feats)
+                mask[:] = False
+                mask[:n] = True
+        return {"x": torch.from_numpy(x), "mask": torch.from_numpy(mask), "skel": torch.from_numpy(skel),
                 "prompt": prompt, "clip": c, "start": start}
+
+    def _augmented(self, c: int, start: int, n: int, rng: np.random.Generator
+                   ) -> tuple[int, np.ndarray, np.ndarray]:
+        """Frames [start, start+n) of clip c on a random body (flowcore.augment): (frames kept, raw
+        features [n', D], normalised S [12J]). A margin of AUGMENT_MARGIN frames on each side keeps the
+        re-encoding's facing smoothing away from the crop's edges; the clip's last frame is lost to the
+        re-encoding's forward differences (n' = n - 1 there)."""
+        from flowcore.augment import augment_features, random_offsets
+        from flowcore.topology import load_topology
+
+        if self._topology is None:
+            self._topology = load_topology(_summary_topology(self.cache_dir))
+        L, s0 = int(self.clip_len[c]), int(self.clip_start[c])
+        a, b = max(0, start - AUGMENT_MARGIN), min(L, start + n + 1 + AUGMENT_MARGIN)
+        body = self._topology.skeleton(np.asarray(self.offsets[c], np.float64), name=str(self.character[c]))
+        feats, S = augment_features(self.features[s0 + a:s0 + b].astype(np.float64), body,
+                                    random_offsets(body, rng, self.augment), self.fps)
+        feats = feats[start - a:start - a + n]
+        skel = ((S.astype(np.float64) - self.skel_mean) / self.skel_std).astype(np.float32)
+        return int(feats.shape[0]), feats, skel
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         i = int(i)

@@ -52,6 +52,29 @@ from flowcore.errors import InputError
 # config
 
 
+class AugmentConfig(BaseModel):
+    """Skeleton augmentation (flowcore.augment.SkeletonAugment): probability per window, log-uniform
+    ranges of the per-bone-type and global scale factors."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    p: float = Field(0.5, ge=0, le=1)
+    limb: tuple[float, float] = (0.8, 1.25)
+    global_scale: tuple[float, float] = (0.5, 1.5)
+
+    @model_validator(mode="after")
+    def _check(self) -> "AugmentConfig":
+        for name, (lo, hi) in (("limb", self.limb), ("global_scale", self.global_scale)):
+            if not 0 < lo <= hi:
+                raise ValueError(f"{name} must be 0 < low <= high, got ({lo}, {hi})")
+        return self
+
+    def to_augment(self) -> "SkeletonAugment":
+        from flowcore.augment import SkeletonAugment
+
+        return SkeletonAugment(p=self.p, limb=self.limb, global_=self.global_scale)
+
+
 class TrainConfig(BaseModel):
     """All training hyper-parameters. Paths are relative to the working directory."""
 
@@ -87,6 +110,13 @@ class TrainConfig(BaseModel):
     p_text: float = Field(0.1, ge=0, le=1, description="P(text null only)")
     lambda_gen: float = Field(1.0, ge=0)
     lambda_ret: float = Field(1.0, ge=0)
+    # skeleton augmentation and fine-tuning
+    skeleton_augment: AugmentConfig | None = Field(
+        None, description="put windows on random bodies (flowcore.augment); null = off")
+    init_from: str | None = Field(
+        None, description="model directory (model.safetensors + model.json) whose EMA weights start the run "
+                          "(fine-tuning); its normalisation statistics replace the cache's so that the "
+                          "network sees what it was trained on")
     # bookkeeping
     seed: int = 0
     out: str = "runs/train"
@@ -517,6 +547,34 @@ def model_config_for(cfg: TrainConfig, J: int, D: int, d_text: int) -> Any:
     return mc
 
 
+def _init_stats(init_from: str, cache_stats: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The normalisation statistics of the model a fine-tuning run starts from (same shapes as the cache's)."""
+    d = ckpt.resolve_checkpoint_dir(init_from)
+    norm = ckpt.read_json(d / ckpt.MODEL_SIDECAR).get("normalization") or {}
+    out = dict(cache_stats)
+    for k in ("mean", "std", "skel_mean", "skel_std"):
+        if k not in norm:
+            raise InputError(f"key 'init_from': the model has no normalisation {k!r}", d / ckpt.MODEL_SIDECAR)
+        v = np.asarray(norm[k], dtype=np.float64)
+        if v.shape != np.shape(cache_stats[k]):
+            raise InputError(f"key 'init_from': normalisation {k!r} has shape {v.shape}, the data cache's "
+                             f"{np.shape(cache_stats[k])}", d / ckpt.MODEL_SIDECAR)
+        out[k] = v
+    return out
+
+
+def _load_init_weights(init_from: str, model: nn.Module, ema: nn.Module) -> None:
+    """Start model and EMA from a model directory's EMA weights (fine-tuning); keys and shapes must match."""
+    d = ckpt.resolve_checkpoint_dir(init_from)
+    state = ckpt.read_tensors(d / ckpt.MODEL_WEIGHTS)
+    try:
+        model.load_state_dict(state, strict=True)
+        ema.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise InputError(f"key 'init_from': weights do not fit the configured model: {exc}",
+                         d / ckpt.MODEL_WEIGHTS) from exc
+
+
 def build_components(cfg: TrainConfig, dist: Dist | None = None) -> Components:
     """Open the data cache (MotionWindows), embed its prompts once, and prepare the model factory.
 
@@ -531,6 +589,8 @@ def build_components(cfg: TrainConfig, dist: Dist | None = None) -> Components:
     if not root.is_dir():
         raise InputError("data cache directory not found (build it with `flowreel data build`)", root)
     stats = load_stats(root)
+    if cfg.init_from:
+        stats = _init_stats(cfg.init_from, stats)
     D = int(stats["mean"].shape[0])
     J = int(stats["skel_mean"].shape[0]) // 12
     fl = FeatureLayout(J)
@@ -540,12 +600,13 @@ def build_components(cfg: TrainConfig, dist: Dist | None = None) -> Components:
                          root / "stats.npz")
     summary = ckpt.read_json(root / "summary.json") if (root / "summary.json").is_file() else {}
     sources = list(cfg.sources) if cfg.sources else None
-    dataset = MotionWindows(root, cfg.split, cfg.window, cfg.seed, sources=sources)
+    augment = cfg.skeleton_augment.to_augment() if cfg.skeleton_augment else None
+    dataset = MotionWindows(root, cfg.split, cfg.window, cfg.seed, sources=sources, stats=stats, augment=augment)
     if len(dataset) == 0:
         raise InputError(f"split {cfg.split!r} has no clips" + (f" from {sources}" if sources else ""), root)
     val = None
     if cfg.val_split and cfg.eval_every > 0:
-        val = MotionWindows(root, cfg.val_split, cfg.window, cfg.seed + 1, sources=sources)
+        val = MotionWindows(root, cfg.val_split, cfg.window, cfg.seed + 1, sources=sources, stats=stats)
         if len(val) == 0:
             val = None
     all_prompts = sorted({p for phr in dataset.prompts for p in phr})  # every clip's phrasings (val too)
@@ -832,6 +893,8 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
     torch.manual_seed(_mix(cfg.seed, dist.rank, 2))  # model dropout stream, per rank
     step = 0
     wall_before = 0.0  # training wall time of earlier sessions (resume), s
+    if resume_path is None and cfg.init_from:
+        _load_init_weights(cfg.init_from, model, ema)
     if resume_path is not None:
         meta = load_training_checkpoint(resume_path, model, ema, opt, gen, cfg, dist)
         step = int(meta["step"])
