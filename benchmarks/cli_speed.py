@@ -9,8 +9,8 @@ Sections (wall seconds, median of --repeats, each a fresh `flowreel` process as 
   input error    `flowreel generate --prompt x --frames 1` (rejected before the model loads)
   first step     `flowreel generate ... --steps 1`: start-up (imports, model, prompt states) + one
                  model evaluation + decode + writing; with a cold prompt cache (text encoder loaded)
-                 and a warm one (flowcore.textenc.user_text_encoder)
-  defaults       `flowreel generate --prompt ... --seconds 4` at the defaults (flowcore.defaults)
+                 and a warm one (flowcore.model.textenc.user_text_encoder)
+  defaults       `flowreel generate --prompt ... --seconds 4` at the defaults (flowcore.base.defaults)
   threads        model time of the same clip in-process at 1 and 2 torch threads, alone and beside one
                  busy process (a Python loop), the two orders interleaved
 The load average of the machine is printed: it is shared, so compare rows of one run.
@@ -55,7 +55,7 @@ def model_seconds(threads: int, repeats: int) -> float:
     code = f"""
 import statistics, time, torch
 torch.set_num_threads({threads})
-from flowcore import api
+from flowcore.model import api
 e = api.Engine.load()
 api.generate(e, {PROMPT!r}, steps=1, solver="euler")
 ts = []
@@ -74,7 +74,7 @@ def main() -> None:
     ap.add_argument("--skip-threads", action="store_true")
     args = ap.parse_args()
     sys.path.insert(0, str(REPO))
-    from flowcore.defaults import GENERATE, THREADS
+    from flowcore.base.defaults import GENERATE, THREADS
 
     n = args.repeats
     res: dict[str, float | str | int] = {"cpus": os.cpu_count() or 0, "defaults": f"{GENERATE.solver} x {GENERATE.steps}",

@@ -410,7 +410,8 @@ def load_clip(path: Path, frames: int):
 
     sys.path.insert(0, str(REPO))
     if path.is_file():
-        from flowcore.commands.render import load_motion_checked, motion_to_character
+        from flowcore.batch.character import motion_to_character
+        from flowcore.cli.render import load_motion_checked
 
         m = load_motion_checked(str(path))
         ch = motion_to_character(m, label=path.name)

@@ -5,7 +5,7 @@ tasks (`--batch 8`), the same job one task at a time (`--batch 1`), and single-t
     python benchmarks/runner_batch.py                       # 1, 8, 64 tasks, videos on (~10 min)
     python benchmarks/runner_batch.py --sizes 8 --no-video --json out/bench_runner.json
 
-Every job uses the job defaults (flowcore.defaults: sampler, post-processing) and the job render
+Every job uses the job defaults (flowcore.base.defaults: sampler, post-processing) and the job render
 defaults (videos + posters) unless --no-video; prompts cycle through 8 phrasings, seed = task index.
 Single-task runs are measured on min(N, --single-max) runs and their rate is taken as the rate of N
 (each run is independent). `flowreel run` is started as a user would start it (a fresh process,
@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     sys.path.insert(0, str(REPO))
-    from flowcore.defaults import BATCH_TASKS, GENERATE
+    from flowcore.base.defaults import BATCH_TASKS, GENERATE
 
     extra = [] if args.jobs is None else ["--jobs", str(args.jobs)]
     video = not args.no_video

@@ -9,7 +9,7 @@ What is measured, per model config (random weights: speed does not depend on tra
                 (paper weights w_text 2, w_skel 1 need 2 branches, since v0 has weight 1 - w_skel = 0;
                 a general setting needs 3); median of several runs
   batched/sep   the 3-branch evaluation as ONE forward of 3 rows vs three forwards of 1 row (ratio)
-  clip          flowcore.flow.sample() end to end for RK4 and Euler at several step counts
+  clip          flowcore.model.flow.sample() end to end for RK4 and Euler at several step counts
                 (with --full every cell is measured; otherwise the long paper-config cells are
                 estimated as evaluations x eval time and marked "est")
   FLOPs         model FLOPs of one evaluation counted with torch.utils.flop_counter.FlopCounterMode
@@ -38,8 +38,8 @@ sys.path.insert(0, str(REPO))
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from flowcore.flow import Condition, cfg_velocity, model_evaluations, sample
-from flowcore.model import FlowTransformer, make_config
+from flowcore.model.flow import Condition, cfg_velocity, model_evaluations, sample
+from flowcore.model.transformer import FlowTransformer, make_config
 
 FRAMES = 120  # 4 s at 30 fps
 
@@ -158,7 +158,7 @@ def load_avg() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--configs", nargs="+", default=["default", "paper"], help="model presets (flowcore.model.PRESETS)")
+    ap.add_argument("--configs", nargs="+", default=["default", "paper"], help="model presets (flowcore.model.transformer.PRESETS)")
     ap.add_argument("--rk4-steps", nargs="+", type=int, default=[10, 25, 50, 100])
     ap.add_argument("--euler-steps", nargs="+", type=int, default=[25, 50, 100])
     ap.add_argument("--full", action="store_true", help="measure every clip cell end to end (no estimates)")
@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | " + " | ".join(cells) + " |")
 
     try:
-        from flowcore.textenc import MiniLMEncoder
+        from flowcore.model.textenc import MiniLMEncoder
 
         enc = MiniLMEncoder()
         t = timed(lambda: enc.encode(["a person walks forward happily and waves with the right hand"]), torch.device("cpu"), 5)

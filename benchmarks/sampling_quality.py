@@ -13,7 +13,7 @@ FlowEdit text edits and retargeting, measured with the repository's evaluations.
         --plot docs/results/sampling_quality.png
 
 What each part measures
-  generation  `flowcore.evaluate.evaluate_generation` (the learned evaluator; R@1, FID, CLIP-score,
+  generation  `flowcore.evaluation.evaluate.evaluate_generation` (the learned evaluator; R@1, FID, CLIP-score,
               mean +- 95% CI over 20 draws) on the first --limit test clips for every solver:steps,
               beside the real row. Cost: wall seconds of one 4-s clip as `flowreel generate` makes it
               (api.generate, post-processing on, 1 thread, median of --repeats), measured in the same run.
@@ -25,7 +25,7 @@ What each part measures
               tau_min for every number of steps over [tau_min, 1] (what `flowreel edit --steps N` runs).
 
 The evaluator (`runs/evaluator`, `flowreel eval train-evaluator --data cache/data_v2`) and the data
-cache (`flowreel data build`) must exist. Threads: 1 per process (flowcore.defaults.THREADS).
+cache (`flowreel data build`) must exist. Threads: 1 per process (flowcore.base.defaults.THREADS).
 """
 
 from __future__ import annotations
@@ -48,8 +48,8 @@ def _load() -> str:
 
 def clip_seconds(solver: str, steps: int, repeats: int) -> float:
     """Median wall seconds of one 4-s clip, `flowreel generate` style (post-processing on)."""
-    from flowcore import api
-    from flowcore.evaluate import load_engine
+    from flowcore.model import api
+    from flowcore.evaluation.evaluate import load_engine
 
     eng = load_engine(None)
     api.generate(eng, "a person walks forward", steps=1, solver="euler")  # warm-up (prompt cache, allocator)
@@ -62,7 +62,7 @@ def clip_seconds(solver: str, steps: int, repeats: int) -> float:
 
 
 def part_generation(args) -> dict:
-    from flowcore.evaluate import GenerationSettings, evaluate_generation
+    from flowcore.evaluation.evaluate import GenerationSettings, evaluate_generation
 
     rows = []
     for spec in args.settings.split(","):
@@ -94,8 +94,8 @@ def part_timing(args) -> dict:
 
 
 def part_retarget(args) -> dict:
-    from flowcore.defaults import RETARGET
-    from flowcore.evaluate import UserRetargetSettings, evaluate_retarget_user
+    from flowcore.base.defaults import RETARGET
+    from flowcore.evaluation.evaluate import UserRetargetSettings, evaluate_retarget_user
 
     rows = []
     for steps in [int(x) for x in args.steps.split(",")]:
@@ -115,8 +115,8 @@ def part_retarget(args) -> dict:
 
 
 def part_edit(args) -> dict:
-    from flowcore.defaults import EDIT
-    from flowcore.evaluate import EditSettings, evaluate_edit
+    from flowcore.base.defaults import EDIT
+    from flowcore.evaluation.evaluate import EditSettings, evaluate_edit
 
     rows = []
     for steps in [int(x) for x in args.steps.split(",")]:
@@ -243,7 +243,7 @@ def main() -> None:
         return
     import torch
 
-    from flowcore.defaults import THREADS
+    from flowcore.base.defaults import THREADS
 
     torch.set_num_threads(THREADS)
     out = {"generation": part_generation, "timing": part_timing, "retarget": part_retarget,

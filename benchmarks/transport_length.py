@@ -5,7 +5,7 @@
 
 A real Mixamo walk (Kaya 'Catwalk Walk', 15.2 s at 60 fps; slowed by resampling for the longer
 lengths, cropped for the shorter) is retargeted onto Goblin_m with `api.retarget` at the user's
-defaults (flowcore.defaults.RETARGET, post-processing off so the model part is measured; pass
+defaults (flowcore.base.defaults.RETARGET, post-processing off so the model part is measured; pass
 --postprocess to include it) and edited with `api.edit`. Printed per length: wall seconds, seconds
 per second of motion, windows, peak RSS growth, and the ratio of the per-second cost to the 4-s
 clip's measured in the same run (1.0 = linear). The machine may be shared: its load average is
@@ -23,8 +23,8 @@ from pathlib import Path
 
 import torch
 
-from flowcore import api
-from flowcore.motion import Motion, load_motion
+from flowcore.model import api
+from flowcore.motion.motion import Motion, load_motion
 
 DATA = Path(os.environ.get("FLOWREEL_DATA_ROOT", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

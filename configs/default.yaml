@@ -8,7 +8,7 @@
 # ~4x the samples/s of 1 x 2 threads when the machine is busy; ~30 samples/s (16-window batches, 120 frames)
 # when it is idle. The LR is constant after warm-up so that the run can be continued across sessions; the EMA
 # weights (model.safetensors) are what ships.
-# Paths are relative to the working directory. Every key is documented in flowcore/train.py (TrainConfig).
+# Paths are relative to the working directory. Every key is documented in flowcore/training/train.py (TrainConfig).
 data: cache/data_v2
 split: train
 val_split: val
@@ -17,7 +17,7 @@ window: 120                  # frames = 4 s at the cache's 30 fps; also the mode
 num_workers: 0               # windows are cheap numpy slices; a worker would compete for the 2 cores
 
 text_encoder: minilm
-model: default               # flowcore.model.PRESETS["default"] with the overrides below
+model: default               # flowcore.model.transformer.PRESETS["default"] with the overrides below
 model_overrides:
   dropout: 0.0               # the paper's 0.1 costs ~1/4 of a CPU step (mask RNG)
   d_hidden: 176              # 4 layers, D_h 176 (d = 8 per joint), 4 frame heads: 3.75M parameters

@@ -10,7 +10,7 @@ window: 120                  # frames = 4 s at the cache's 30 fps; also the mode
 num_workers: 0               # windows are cheap numpy slices; a worker would compete for the 2 cores
 
 text_encoder: minilm
-model: default               # flowcore.model.PRESETS["default"] with the overrides below
+model: default               # flowcore.model.transformer.PRESETS["default"] with the overrides below
 model_overrides:
   dropout: 0.0               # the paper's 0.1 costs ~1/4 of a CPU step (mask RNG)
   d_hidden: 176              # 4 layers, D_h 176 (d = 8 per joint), 4 frame heads: 3.75M parameters
@@ -34,7 +34,7 @@ lambda_gen: 1.0
 lambda_ret: 1.0
 
 seed: 0
-skeleton_augment:            # flowcore/augment.py
+skeleton_augment:            # flowcore/training/augment.py
   p: 0.5
   limb: [0.8, 1.25]
   global_scale: [0.5, 1.5]

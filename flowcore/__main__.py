@@ -1,5 +1,5 @@
 import sys
 
-from flowcore.cli import main
+from flowcore.cli.main import main
 
 sys.exit(main())

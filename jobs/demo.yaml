@@ -3,7 +3,7 @@
 #
 #   flowreel run jobs/demo.yaml          # prints out/demo/index.html
 #
-# Runs on the shipped default (CPU) model at the job defaults (flowcore/defaults.py, chosen by
+# Runs on the shipped default (CPU) model at the job defaults (flowcore/base/defaults.py, chosen by
 # measurement: docs/RESULTS.md "Speed"), 384x384 videos. Every key is documented in docs/JOBS.md.
 version: 1
 name: demo

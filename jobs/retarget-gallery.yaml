@@ -47,7 +47,7 @@ tasks:
   - {id: gt-mremireh, kind: import, source: "${data_root}/mixamo/Mremireh_m/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: Mremireh_m (Mixamo)}
   - {id: gt-vampire, kind: import, source: "${data_root}/mixamo/Vampire_m/Catwalk Walk.bvh.gz", seconds: 4, method: mixamo, label: Vampire_m (Mixamo)}
 
-  # The model-free baselines on the same pair (flowcore.baselines; `method: copy | copy_ik` loads no
+  # The model-free baselines on the same pair (flowcore.motion.baselines; `method: copy | copy_ik` loads no
   # model). Pages and studies show them as methods `copy` / `copy_ik` beside `ours`.
   - {id: kaya-copy, kind: retarget, source: source, target_skeleton: "${data_root}/mixamo/Kaya", method: copy, label: Kaya (Copy)}
   - {id: kaya-copy-ik, kind: retarget, source: source, target_skeleton: "${data_root}/mixamo/Kaya", method: copy_ik, label: Kaya (Copy + IK)}

@@ -1,5 +1,5 @@
 """Errors raised by the renderer. The renderer does not import flowcore, so it has its own types;
-`flowcore.commands.render` maps them onto `flowcore.errors` and exit codes."""
+`flowcore.cli.render` maps them onto `flowcore.base.errors` and exit codes."""
 
 from __future__ import annotations
 

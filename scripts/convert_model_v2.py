@@ -1,4 +1,4 @@
-"""Re-express a cm-v1 checkpoint's normalisation in the scaled-v2 feature units (flowcore.features).
+"""Re-express a cm-v1 checkpoint's normalisation in the scaled-v2 feature units (flowcore.model.features).
 
 Why this is possible: a network sees only *normalised* features. For the default (Bandai) skeleton,
 a v2 feature is the v1 feature divided by the Bandai hip height h_b, with heights measured from the
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from flowcore.atomic import atomic_write_json
-from flowcore.features import REPRESENTATION, FeatureLayout, floor_height, length_mask
-from flowcore.motion import load_motion
-from flowcore.skeleton import Skeleton
+from flowcore.base.atomic import atomic_write_json
+from flowcore.model.features import REPRESENTATION, FeatureLayout, floor_height, length_mask
+from flowcore.motion.motion import load_motion
+from flowcore.motion.skeleton import Skeleton
 
 
 def bandai_floor(data_root: Path, n: int = 60) -> float:

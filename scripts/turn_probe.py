@@ -4,7 +4,7 @@
 
 For w_text 2 / 4 / 6 it generates the two Bandai turn labels in all 7 styles (the label's canonical
 phrasing, seed = style index, `flowreel generate` defaults otherwise) and three free phrasings
-(5 seeds each), and prints the facing change over the clip in degrees (flowcore.judge.turn_degrees:
+(5 seeds each), and prints the facing change over the clip in degrees (flowcore.evaluation.judge.turn_degrees:
 left = counter-clockwise seen from above, > 0) and the share that turns the asked way by >= 45.
 With --crops DATA it first checks the training data: do the 4-s windows the model trains on
 (121 frames at a uniform random start) of the turn takes contain the turn?
@@ -16,9 +16,9 @@ import numpy as np
 import torch
 import yaml
 
-from flowcore import api
-from flowcore.data import bandai_prompts
-from flowcore.judge import turn_degrees
+from flowcore.model import api
+from flowcore.training.data import bandai_prompts
+from flowcore.evaluation.judge import turn_degrees
 from pathlib import Path
 
 
@@ -28,8 +28,8 @@ def degrees(e: api.Engine, prompt: str, seed: int, w_text: float) -> float:
 
 
 def crops(data: str, n_clips: int = 40, per_clip: int = 5) -> None:
-    from flowcore.evaluate import clip_motion
-    from flowcore.evaluator import CacheView
+    from flowcore.evaluation.evaluate import clip_motion
+    from flowcore.evaluation.evaluator import CacheView
 
     v = CacheView(data)
     rng = np.random.default_rng(0)

@@ -14,7 +14,7 @@ DATA_ROOT = Path(os.environ.get("FLOWREEL_DATA_ROOT", REPO.parent / "shared" / "
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
-# the per-user prompt cache (flowcore.textenc.user_cache_dir) of this test session, also for the
+# the per-user prompt cache (flowcore.model.textenc.user_cache_dir) of this test session, also for the
 # subprocesses tests start: tests neither read nor fill the user's own ~/.cache/flowreel
 os.environ["FLOWREEL_CACHE_DIR"] = tempfile.mkdtemp(prefix="flowreel-test-cache-")
 

@@ -2,7 +2,7 @@
 
 import torch
 
-from flowcore.flow import Condition
+from flowcore.model.flow import Condition
 
 
 def randomise(model, std=0.3, seed=0):

@@ -1,4 +1,4 @@
-"""Skeleton augmentation (flowcore.augment) on real clips, and fine-tuning a model with it.
+"""Skeleton augmentation (flowcore.training.augment) on real clips, and fine-tuning a model with it.
 
 The augmented window must be what Copy delivers on the new body: same rotations, root scaled by the
 hip-height ratio, positions by FK, and a skeleton condition that is the new body's."""
@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore import checkpoint as ckpt
-from flowcore import train as T
-from flowcore.augment import SkeletonAugment, augment_features, bone_type, random_offsets
-from flowcore.data import MotionWindows, build_cache, load_stats
-from flowcore.features import FeatureLayout, decode_ret_fk, skeleton_condition
-from flowcore.topology import load_topology
+from flowcore.model import checkpoint as ckpt
+from flowcore.training import train as T
+from flowcore.training.augment import SkeletonAugment, augment_features, bone_type, random_offsets
+from flowcore.training.data import MotionWindows, build_cache, load_stats
+from flowcore.model.features import FeatureLayout, decode_ret_fk, skeleton_condition
+from flowcore.motion.topology import load_topology
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]

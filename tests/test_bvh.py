@@ -18,9 +18,9 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from flowcore.bvh import MAX_JOINTS, BVH, read_bvh, write_bvh
-from flowcore.errors import BVHError
-from flowcore.kinematics import forward_kinematics
+from flowcore.motion.bvh import MAX_JOINTS, BVH, read_bvh, write_bvh
+from flowcore.base.errors import BVHError
+from flowcore.motion.kinematics import forward_kinematics
 
 torch.set_num_threads(1)
 

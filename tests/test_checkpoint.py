@@ -9,9 +9,9 @@ import pickle
 import pytest
 import torch
 
-from flowcore import checkpoint as ckpt
-from flowcore.errors import InputError
-from flowcore.model import PRESETS, FlowTransformer
+from flowcore.model import checkpoint as ckpt
+from flowcore.base.errors import InputError
+from flowcore.model.transformer import PRESETS, FlowTransformer
 
 torch.set_num_threads(1)
 

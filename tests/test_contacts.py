@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore.contacts import foot_contacts
-from flowcore.motion import load_motion
+from flowcore.motion.contacts import foot_contacts
+from flowcore.motion.motion import load_motion
 
 torch.set_num_threads(1)
 

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore.bvh import read_bvh
-from flowcore.cli import main
-from flowcore.motion import load_motion
-from flowcore.topology import load_map, source_rig
+from flowcore.motion.bvh import read_bvh
+from flowcore.cli.main import main
+from flowcore.motion.motion import load_motion
+from flowcore.motion.topology import load_map, source_rig
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]

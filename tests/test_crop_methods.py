@@ -13,12 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowcore import api, baselines
-from flowcore import defaults as D
-from flowcore.cli import build_parser, main
-from flowcore.errors import InputError, JobError
-from flowcore.jobs import Defaults, parse_job
-from flowcore.motion import Motion, load_motion
+from flowcore.model import api
+
+from flowcore.motion import baselines
+from flowcore.base import defaults as D
+from flowcore.cli.main import build_parser, main
+from flowcore.base.errors import InputError, JobError
+from flowcore.batch.jobs import Defaults, parse_job
+from flowcore.motion.motion import Motion, load_motion
 
 pytestmark = pytest.mark.data
 REPO = Path(__file__).resolve().parents[1]
@@ -138,9 +140,9 @@ def test_crop_and_method_enter_the_spec(tmp_path: Path, data_root: Path):
 
 def test_copy_job_runs_without_loading_the_model(tmp_path: Path, data_root: Path, walk_path: Path, no_model,
                                                  monkeypatch):
-    from flowcore import runner
-    from flowcore.presets import skeleton_preset
-    from flowcore.runner import Runner, _baseline_target, default_executor
+    from flowcore.batch import runner
+    from flowcore.motion.presets import skeleton_preset
+    from flowcore.batch.runner import Runner, _baseline_target, default_executor
 
     codes = runner.code_versions()  # fixed: others editing flowcore/ mid-test must not void the cache
     monkeypatch.setattr(runner, "code_versions", lambda: codes)

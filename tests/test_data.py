@@ -11,8 +11,8 @@ import pytest
 import torch
 import yaml
 
-from flowcore import data as D
-from flowcore import features as F
+from flowcore.training import data as D
+from flowcore.model import features as F
 
 torch.set_num_threads(1)
 
@@ -80,13 +80,13 @@ def test_splits_are_deterministic_hashes():
 
 
 def _load(path: Path):
-    from flowcore.motion import load_motion
+    from flowcore.motion.motion import load_motion
 
     return load_motion(path, topology="flowreel22")
 
 
 def _positions(m) -> np.ndarray:
-    from flowcore.kinematics import forward_kinematics
+    from flowcore.motion.kinematics import forward_kinematics
 
     _, p = forward_kinematics(torch.tensor(np.asarray(m.local_rot), dtype=torch.float64),
                               torch.tensor(np.asarray(m.root_pos), dtype=torch.float64),
@@ -133,7 +133,7 @@ def test_mirror_is_an_exact_reflection(bandai_files):
 
 @pytest.fixture(scope="module")
 def small_cache(tmp_path_factory, data_root) -> Path:
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     out = tmp_path_factory.mktemp("cache") / "small"
     rc = main(["data", "build", "--data-root", str(data_root), "--out", str(out), "--limit", "24",
@@ -163,7 +163,7 @@ def test_cache_arrays_are_consistent(small_cache):
     prompts = json.loads((small_cache / "prompts.json").read_text())
     assert len(prompts) == C and all(len(p) >= 2 and all(isinstance(s, str) and s for s in p) for p in prompts)
     # each clip's skeleton condition is that of its stored skeleton
-    from flowcore.topology import default_skeleton
+    from flowcore.motion.topology import default_skeleton
 
     base = default_skeleton()
     for c in (0, C - 1):

@@ -11,14 +11,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from flowcore import checkpoint as ckpt
+from flowcore.model import checkpoint as ckpt
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def cache(data_root, tmp_path_factory) -> Path:
-    from flowcore.data import build_cache
+    from flowcore.training.data import build_cache
 
     out = tmp_path_factory.mktemp("ddp") / "cache"
     build_cache(data_root, out, limit=4, characters=["Aj", "Kaya"], workers=1, progress=False)
@@ -29,7 +29,7 @@ def test_two_process_ddp_ranks_stay_identical(cache, tmp_path):
     out, dump = tmp_path / "run", tmp_path / "dump"
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           "-m", "flowcore.train", "--config", str(REPO / "configs" / "tiny.yaml"), "--debug-dump", str(dump),
+           "-m", "flowcore.cli.train", "--config", str(REPO / "configs" / "tiny.yaml"), "--debug-dump", str(dump),
            "--", f"data={cache}", f"out={out}", "steps=6", "batch_size=8", "log_every=2", "checkpoint_every=3"]
     res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -55,7 +55,7 @@ def test_two_process_ddp_ranks_stay_identical(cache, tmp_path):
 def _torchrun(cache: Path, cwd: Path, out: Path, dump: Path, *extra: str, resume: bool = False) -> None:
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           "-m", "flowcore.train", "--config", str(REPO / "configs" / "tiny.yaml"), "--debug-dump", str(dump),
+           "-m", "flowcore.cli.train", "--config", str(REPO / "configs" / "tiny.yaml"), "--debug-dump", str(dump),
            *(["--resume"] if resume else []), "--", f"data={cache}", f"out={out}", "batch_size=8",
            "schedule=constant", *extra]
     res = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)

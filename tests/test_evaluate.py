@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore import evaluate as E
-from flowcore.evaluator import CacheView
+from flowcore.evaluation import evaluate as E
+from flowcore.evaluation.evaluator import CacheView
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def tiny_cache(data_root, tmp_path_factory) -> Path:
     """6 Bandai clips + 6 Mixamo motions on Aj and Kaya (one test and one val motion on both)."""
-    from flowcore.data import build_cache
+    from flowcore.training.data import build_cache
 
     out = tmp_path_factory.mktemp("evalcache") / "tiny"
     build_cache(data_root, out, limit=6, characters=["Aj", "Kaya"], workers=1, progress=False)
@@ -112,7 +112,7 @@ def test_edit_specs_cover_style_and_hand_families(view):
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tiny_cache, tmp_path_factory) -> Path:
-    from flowcore import train as T
+    from flowcore.training import train as T
 
     out = tmp_path_factory.mktemp("evalck") / "run"
     cfg = T.load_config(REPO / "configs" / "tiny.yaml", [f"data={tiny_cache}", f"out={out}", "steps=6",
@@ -150,7 +150,7 @@ def _png_ok(path: Path) -> None:
 
 def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, data_root, tmp_path, capsys):
     """train-evaluator, generation, retarget and edit through the CLI, with --limit, on real clips."""
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     common = ["--data", str(tiny_cache), "--threads", "1", "--quiet"]
     ev = tmp_path / "ev"
@@ -230,7 +230,7 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, data_root, tmp_pa
 
 @pytest.fixture(scope="module")
 def mixamo_specs(data_root):
-    from flowcore.data import find_mixamo
+    from flowcore.training.data import find_mixamo
 
     return find_mixamo(data_root)
 
@@ -238,8 +238,8 @@ def mixamo_specs(data_root):
 @pytest.fixture(scope="module")
 def user_pair(data_root, mixamo_specs):
     """(Copy output, ground truth, target T-pose skeleton) of one real test pair, as a user loads them."""
-    from flowcore.api import resolve_skeleton
-    from flowcore.motion import load_motion
+    from flowcore.model.api import resolve_skeleton
+    from flowcore.motion.motion import load_motion
 
     pairs, _ = E.user_pairs(mixamo_specs, "test")
     p = next(q for q in pairs if q.frames <= 200)
@@ -269,8 +269,8 @@ def test_user_pairs_come_from_the_bvh_files(mixamo_specs):
 
 
 def test_user_copy_onto_its_own_character_scores_exactly_zero(data_root, mixamo_specs):
-    from flowcore.api import resolve_skeleton
-    from flowcore.motion import load_motion
+    from flowcore.model.api import resolve_skeleton
+    from flowcore.motion.motion import load_motion
 
     spec = next(s for s in mixamo_specs if s.split == "test")
     src = load_motion(spec.path, topology="flowreel22")
@@ -341,7 +341,7 @@ def test_win_rate_on_a_hand_made_set():
 
 
 def test_eval_retarget_user_baselines_cli(data_root, tmp_path, capsys):
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     out = tmp_path / "ev"
     assert main(["eval", "retarget", "--data-root", str(data_root), "--no-ours", "--baseline-pairs", "6",

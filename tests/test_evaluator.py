@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore.errors import InputError
-from flowcore.evaluator import (
+from flowcore.base.errors import InputError
+from flowcore.evaluation.evaluator import (
     CacheView,
     Evaluator,
     EvaluatorConfig,
@@ -26,7 +26,7 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="module")
 def tiny_cache(data_root, tmp_path_factory) -> Path:
     """8 Bandai clips + 8 Mixamo motions on 2 characters, 30 fps."""
-    from flowcore.data import build_cache
+    from flowcore.training.data import build_cache
 
     out = tmp_path_factory.mktemp("evcache") / "tiny"
     build_cache(data_root, out, limit=8, characters=["Aj", "Kaya"], workers=1, progress=False)
@@ -80,7 +80,7 @@ def test_retrieval_scores_perfect_and_random():
 def test_train_evaluator_command_learns_retrieval_on_real_clips(tiny_cache, tmp_path, capsys):
     """`flowreel eval train-evaluator` on real clips: train-split retrieval far above chance, files
     round-trip without pickle, tampering is detected."""
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     out = tmp_path / "ev"
     assert main(["eval", "train-evaluator", "--data", str(tiny_cache), "--out", str(out), "--steps", "100",

@@ -1,7 +1,7 @@
 """The dual feature representation: layout, canonicalisation, exact decoders, skeleton condition.
 
-Synthetic motions come from the real default skeleton and flowcore.kinematics FK; acceptance
-tests run on real Bandai and Mixamo clips loaded with flowcore.motion.load_motion."""
+Synthetic motions come from the real default skeleton and flowcore.motion.kinematics FK; acceptance
+tests run on real Bandai and Mixamo clips loaded with flowcore.motion.motion.load_motion."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore import features as F
-from flowcore.kinematics import forward_kinematics
-from flowcore.rotations import axis_angle_to_matrix
+from flowcore.model import features as F
+from flowcore.motion.kinematics import forward_kinematics
+from flowcore.motion.rotations import axis_angle_to_matrix
 
 torch.set_num_threads(1)
 J22 = 22
@@ -27,7 +27,7 @@ def _fk(m) -> np.ndarray:
 
 
 def _skeleton():
-    from flowcore.topology import default_skeleton
+    from flowcore.motion.topology import default_skeleton
 
     return default_skeleton()
 
@@ -35,7 +35,7 @@ def _skeleton():
 def _synthetic(T: int = 240, seed: int = 0, turn_rate: float = 0.3, speed: float = 3.0, fps: float = 30.0,
                skeleton=None, wobble: float = 0.25):
     """A walking-and-turning motion: smooth random joint rotations, yawing root, bobbing hips."""
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     sk = skeleton or _skeleton()
     rng = np.random.default_rng(seed)
@@ -122,7 +122,7 @@ def test_encode_decode_exact_on_synthetic_motion():
 
 def test_features_are_invariant_to_world_placement():
     m = _synthetic(seed=3)
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     R = axis_angle_to_matrix(torch.tensor([0.0, 2.1, 0.0], dtype=torch.float64)).numpy()
     local = np.asarray(m.local_rot).copy()
@@ -145,7 +145,7 @@ def test_features_are_invariant_to_world_placement():
 def test_yaw_velocity_and_heading_frame_velocity_of_a_rigid_turn():
     """A rigid T-pose character walking on a circle at a known rate: yaw velocity = -rate, the
     heading-frame root velocity points forward (+Z) with the walking speed."""
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     sk = _skeleton()
     T, rate, speed = 200, 0.02, 2.5  # rad/frame, cm/frame
@@ -167,7 +167,7 @@ def test_yaw_velocity_and_heading_frame_velocity_of_a_rigid_turn():
 
 def test_skeleton_condition_is_the_standing_tpose_frame():
     """S uses the x_ret layout: it equals x_ret of the character standing still in its T-pose."""
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     sk = _skeleton()
     T = 12
@@ -227,7 +227,7 @@ def test_decoders_accept_batches_and_tensors():
 
 
 def _load(path: Path):
-    from flowcore.motion import load_motion
+    from flowcore.motion.motion import load_motion
 
     return load_motion(path, topology="flowreel22")
 
@@ -298,7 +298,7 @@ def test_gen_root_drift_over_ten_seconds_of_walking(bandai_files):
 
 @pytest.mark.data
 def test_contact_channels_match_flowcore_contacts(bandai_files):
-    from flowcore.contacts import foot_contacts
+    from flowcore.motion.contacts import foot_contacts
 
     lay = F.FeatureLayout(J22)
     picks = [next(p for p in bandai_files if p.name.startswith(f"dataset-2_{c}_")) for c in ("walk", "run")]

@@ -9,8 +9,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from flowcore.errors import InputError, SamplingError
-from flowcore.flow import (
+from flowcore.base.errors import InputError, SamplingError
+from flowcore.model.flow import (
     SOLVERS,
     Condition,
     cfg_velocity,
@@ -21,7 +21,7 @@ from flowcore.flow import (
     velocity,
     window_starts,
 )
-from flowcore.model import FlowTransformer, make_config
+from flowcore.model.transformer import FlowTransformer, make_config
 
 torch.set_num_threads(1)
 

@@ -9,10 +9,10 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from flowcore.errors import InputError, SamplingError
-from flowcore.flow import Condition
-from flowcore.flowedit import flowedit
-from flowcore.model import FlowTransformer, make_config
+from flowcore.base.errors import InputError, SamplingError
+from flowcore.model.flow import Condition
+from flowcore.model.flowedit import flowedit
+from flowcore.model.transformer import FlowTransformer, make_config
 
 torch.set_num_threads(1)
 

@@ -17,12 +17,12 @@ import yaml
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from flowcore import bvh as B
-from flowcore.bvh import BVHError, read_bvh
-from flowcore.cli import main
-from flowcore.defaults import MAX_SEED
-from flowcore.errors import InputError, JobError, OutputError
-from flowcore.jobs import MAX_EXPANDED_TASKS, MAX_JOB_BYTES, load_job, parse_job
+from flowcore.motion import bvh as B
+from flowcore.motion.bvh import BVHError, read_bvh
+from flowcore.cli.main import main
+from flowcore.base.defaults import MAX_SEED
+from flowcore.base.errors import InputError, JobError, OutputError
+from flowcore.batch.jobs import MAX_EXPANDED_TASKS, MAX_JOB_BYTES, load_job, parse_job
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "jobs" / "demo.yaml"
@@ -403,13 +403,13 @@ def test_zero_frames_are_refused_where_motion_is_needed(tmp_path, capsys):
     assert read_bvh(p).n_frames == 0  # the reader itself accepts a hierarchy-only file (a T-pose)
     rc, err = cli(["convert", str(p), str(tmp_path / "out.npz")], capsys)
     assert rc == 2 and "m.bvh: the motion has no frames" in err and not (tmp_path / "out.npz").exists()
-    from flowcore.commands.common import load_source
-    from flowcore.motion import load_motion
+    from flowcore.cli.common import load_source
+    from flowcore.motion.motion import load_motion
 
     load_motion(p).save(tmp_path / "z.npz")  # a 0-frame motion file (as older versions wrote)
     with pytest.raises(InputError, match="z.npz: the motion has no frames"):
         load_source(str(tmp_path / "z.npz"))
-    from flowcore.commands.render import load_motion_checked
+    from flowcore.cli.render import load_motion_checked
 
     with pytest.raises(InputError, match="z.npz: the motion has no frames"):
         load_motion_checked(str(tmp_path / "z.npz"))
@@ -419,7 +419,7 @@ def test_zero_frames_are_refused_where_motion_is_needed(tmp_path, capsys):
                                            ("fps", 1e-300, "expected 1 to 1000 frames per second"),
                                            ("root_pos", 1e300, "key 'root_pos' holds non-finite values")])
 def test_motion_files_with_absurd_values_are_refused(tmp_path, key, value, msg):
-    from flowcore.motion import Motion, load_motion
+    from flowcore.motion.motion import Motion, load_motion
 
     load_motion(_bvh(tmp_path)).save(tmp_path / "m.npz")
     with np.load(tmp_path / "m.npz") as z:
@@ -551,8 +551,8 @@ def test_unwritable_output_root_is_one_line(tmp_path, data_root, capsys, monkeyp
 
 @pytest.mark.data
 def test_disk_full_names_the_file_and_a_rerun_cleans_up(tmp_path, data_root, capsys, monkeypatch):
-    from flowcore import motion as M
-    from flowcore.runner import Runner
+    from flowcore.motion import motion as M
+    from flowcore.batch.runner import Runner
     import renderer.report as report
 
     job = load_job(_import_job(tmp_path), data_root=data_root)
@@ -583,7 +583,7 @@ def test_disk_full_names_the_file_and_a_rerun_cleans_up(tmp_path, data_root, cap
 
 @pytest.mark.data
 def test_killed_study_build_leftovers_are_removed(tmp_path, data_root):
-    from flowcore.runner import Runner
+    from flowcore.batch.runner import Runner
 
     job = load_job(_import_job(tmp_path), data_root=data_root)
     work = tmp_path / "out" / "hj" / "study" / "s" / ".participant.k1ll3d"
@@ -594,8 +594,8 @@ def test_killed_study_build_leftovers_are_removed(tmp_path, data_root):
 
 
 def test_zero_frame_import_fails_naming_the_file(tmp_path):
-    from flowcore.motion import load_motion
-    from flowcore.runner import Runner
+    from flowcore.motion.motion import load_motion
+    from flowcore.batch.runner import Runner
 
     load_motion(_bvh(tmp_path, frames=0, rows=[])).save(tmp_path / "z.npz")
     (tmp_path / "j.yaml").write_text("tasks:\n  - {id: z, kind: import, source: z.npz, topology: full}\n")

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from flowcore.cli import main
-from flowcore.errors import InputError, JobError
-from flowcore.jobs import load_job, parse_job, safe_output_path
-from flowcore.runner import Layout
+from flowcore.cli.main import main
+from flowcore.base.errors import InputError, JobError
+from flowcore.batch.jobs import load_job, parse_job, safe_output_path
+from flowcore.batch.runner import Layout
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -338,10 +338,10 @@ def test_validate_cli_text_and_json(tmp_path, capsys):
 
 
 def test_sampler_defaults_are_per_kind_and_the_commands_own(tmp_path):
-    """With no `steps` anywhere each kind takes its own default (flowcore.defaults, what
+    """With no `steps` anywhere each kind takes its own default (flowcore.base.defaults, what
     `flowreel generate/edit/retarget` use); `defaults.steps` or a task's `steps` override them."""
-    from flowcore import defaults as D
-    from flowcore.commands import edit, generate, retarget
+    from flowcore.base import defaults as D
+    from flowcore.cli import edit, generate, retarget
     import argparse
 
     text = """

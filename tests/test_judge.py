@@ -1,4 +1,4 @@
-"""The independent judge (flowcore/judge.py, issue 12): features on constructed cases built from real
+"""The independent judge (flowcore/evaluation/judge.py, issue 12): features on constructed cases built from real
 Bandai-2 takes, and classifiers fitted on a small real subset that beat chance on held-out takes.
 
 Needs ../shared/data/bandai2 (or $FLOWREEL_DATA_ROOT); skips with the reason otherwise. ~15 s."""
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowcore import judge as J
+from flowcore.evaluation import judge as J
 
 # as tests/conftest.py: ../shared/data beside the repository, or $FLOWREEL_DATA_ROOT
 DATA_ROOT = Path(os.environ.get("FLOWREEL_DATA_ROOT", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -23,13 +23,13 @@ def specs():
     if not (DATA_ROOT / "bandai2" / "data").is_dir():
         pytest.skip(f"Bandai-2 data not found at {DATA_ROOT / 'bandai2'} (set FLOWREEL_DATA_ROOT or place "
                     "shared/data beside the repo)")
-    from flowcore.data import find_bandai
+    from flowcore.training.data import find_bandai
 
     return find_bandai(DATA_ROOT)
 
 
 def _load(spec) -> J.Clip:
-    from flowcore.motion import load_motion
+    from flowcore.motion.motion import load_motion
 
     m = load_motion(spec.path, topology="flowreel22")
     return J.Clip(m.positions(), m.skeleton, m.fps, spec.labels["content"], spec.labels["style"], spec.name)
@@ -149,7 +149,7 @@ def test_judge_fitted_on_a_small_real_subset_beats_chance_on_held_out_takes(spec
 
 
 def test_cli_help():
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     with pytest.raises(SystemExit) as exc:
         main(["eval", "judge", "--help"])

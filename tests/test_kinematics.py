@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
-from flowcore.kinematics import forward_kinematics, global_to_local, two_bone_ik
+from flowcore.motion.kinematics import forward_kinematics, global_to_local, two_bone_ik
 
 torch.set_num_threads(1)
 SETTINGS = settings(max_examples=40, deadline=3000, suppress_health_check=[HealthCheck.too_slow])
@@ -237,7 +237,7 @@ def test_two_bone_ik_float32_and_meta_device() -> None:
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
 def test_cuda_matches_cpu() -> None:
     """Rotations, FK and IK give the CPU results on CUDA (float32)."""
-    from flowcore import rotations as R
+    from flowcore.motion import rotations as R
 
     parents = [-1, 0, 1, 2, 0, 4]
     rot = torch.from_numpy(Rotation.random(32 * 6, random_state=7).as_matrix().reshape(32, 6, 3, 3)).float()

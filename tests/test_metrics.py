@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from flowcore import metrics
+from flowcore.evaluation import metrics
 
 
 def test_r_precision_perfect_and_chance():

@@ -8,7 +8,7 @@ import dataclasses
 import pytest
 import torch
 
-from flowcore.model import (
+from flowcore.model.transformer import (
     ADALN_MODES,
     PRESETS,
     FlowTransformer,

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore.bvh import read_bvh
-from flowcore.errors import InputError
-from flowcore.motion import FORMAT_VERSION, NPZ_KEYS, Motion, load_motion, save_motion
-from flowcore.topology import default_skeleton, source_rig
+from flowcore.motion.bvh import read_bvh
+from flowcore.base.errors import InputError
+from flowcore.motion.motion import FORMAT_VERSION, NPZ_KEYS, Motion, load_motion, save_motion
+from flowcore.motion.topology import default_skeleton, source_rig
 
 torch.set_num_threads(1)
 
@@ -80,7 +80,7 @@ def test_topology_import_matches_fk(mixamo_clip: Path, bandai_clip: Path) -> Non
         assert m.skeleton.num_joints == 22 and m.meta["topology"] == "flowreel22"
         names, pos = _full_fk(path)
         rig = m.meta["rig"]
-        from flowcore.topology import load_map
+        from flowcore.motion.topology import load_map
 
         tmap = load_map(rig)
         canon = [tmap.canonical_name(n) for n in names]

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore.bvh import read_bvh
-from flowcore.kinematics import forward_kinematics
-from flowcore.postprocess import contact_segments, foot_skate, lock_correction, postprocess, smooth_rotations
+from flowcore.motion.bvh import read_bvh
+from flowcore.motion.kinematics import forward_kinematics
+from flowcore.motion.postprocess import contact_segments, foot_skate, lock_correction, postprocess, smooth_rotations
 
 torch.set_num_threads(1)
 

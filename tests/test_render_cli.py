@@ -49,7 +49,7 @@ def test_render_bvh_to_mp4_with_poster_and_manifest(clip, tmp_path):
 
 @pytest.mark.data
 def test_render_npz_grid_of_two_motions(clip, tmp_path):
-    from flowcore.motion import load_motion, save_motion
+    from flowcore.motion.motion import load_motion, save_motion
 
     m = load_motion(clip, topology="flowreel22")
     npz = tmp_path / "walk22.npz"
@@ -129,7 +129,9 @@ def test_user_mesh_is_skinned_to_a_bvh(clip, tmp_path):
     import numpy as np
     from PIL import Image
 
-    from flowcore.commands.render import load_motion_checked, motion_to_character
+    from flowcore.batch.character import motion_to_character
+
+    from flowcore.cli.render import load_motion_checked
     from renderer.skinning import mannequin_mesh
 
     m = load_motion_checked(str(clip))

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowcore.errors import JobError
-from flowcore.jobs import OKABE_ITO, load_job, method_colors
-from flowcore.runner import Executor, Layout, Runner, render_task
+from flowcore.base.errors import JobError
+from flowcore.batch.jobs import OKABE_ITO, load_job, method_colors
+from flowcore.batch.runner import Executor, Layout, Runner, render_task
 
 REPO = Path(__file__).parents[1]
 WALK = "${data_root}/bandai2/data/dataset-2_walk_normal_001.bvh.gz"
@@ -151,8 +151,8 @@ def test_every_render_setting_enters_the_render_key(tmp_path):
 
 
 def test_job_caption_and_colours_never_reach_study_clips():
-    from flowcore import study as S
-    from flowcore.jobs import RenderSpec
+    from flowcore.batch import study as S
+    from flowcore.batch.jobs import RenderSpec
 
     job = RenderSpec(caption="label", labels=True, colors={"ours": "#ff0000"}, style="mannequin").model_dump()
     spec = S.study_render_spec(job, {})
@@ -235,7 +235,7 @@ def flowreel(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def prompted_npz(tmp_path_factory, data_root) -> Path:
-    from flowcore.motion import load_motion, save_motion
+    from flowcore.motion.motion import load_motion, save_motion
 
     m = load_motion(data_root / "bandai2" / "data" / "dataset-2_walk_normal_001.bvh.gz")
     m = m.cropped(0.0, 0.4)
@@ -266,9 +266,9 @@ def test_render_captions_with_the_stored_prompt_and_thumbnail_needs_no_value(pro
 
 
 def test_render_help_examples_parse():
-    from flowcore.cli import build_parser
+    from flowcore.cli.main import build_parser
 
-    doc = __import__("flowcore.commands.render", fromlist=["x"]).__doc__
+    doc = __import__("flowcore.cli.render", fromlist=["x"]).__doc__
     lines = [ln.strip().split("#")[0].split() for ln in doc.splitlines() if ln.strip().startswith("flowreel render")]
     assert len(lines) >= 5
     parser = build_parser()
@@ -306,7 +306,8 @@ def test_mesh_style_needs_a_mesh_file(tmp_path):
 
 
 def test_mesh_style_skins_the_mesh_to_the_motion(tmp_path, data_root, gl):
-    from flowcore.commands.render import load_motion_checked, motion_to_character
+    from flowcore.batch.character import motion_to_character
+    from flowcore.cli.render import load_motion_checked
     from renderer.skinning import mannequin_mesh
 
     src = data_root / "bandai2" / "data" / "dataset-2_walk_normal_001.bvh.gz"

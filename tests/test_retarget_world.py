@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore import api
-from flowcore.baselines import copy_retarget
-from flowcore.features import facing_directions
-from flowcore.motion import Motion, load_motion
-from flowcore.rotations import axis_angle_to_matrix
-from flowcore.skeleton import CONTACT_ROLES
+from flowcore.model import api
+from flowcore.motion.baselines import copy_retarget
+from flowcore.model.features import facing_directions
+from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.rotations import axis_angle_to_matrix
+from flowcore.motion.skeleton import CONTACT_ROLES
 
 torch.set_num_threads(1)
 PAIRS = [("BigVegas", "Goblin_m", "Jumping (1)"), ("Aj", "Kaya", "Box Turn"),
@@ -90,7 +90,7 @@ def test_flowedit_fades_out_to_the_zero_transport_decode(engine, data_root):
 def test_outputs_stay_in_the_source_world(engine, bandai_files):
     """A clip starting at (300, 0, -200) cm facing 135 degrees: retargets start there, travel the
     source's path scaled as Copy scales it and keep the facing; edits start there and keep the facing."""
-    from flowcore.presets import skeleton_preset
+    from flowcore.motion.presets import skeleton_preset
 
     walk = next(p for p in bandai_files if p.name.startswith("dataset-2_walk_normal_"))
     src = _placed(load_motion(walk, topology="flowreel22"), (300.0, -200.0), 135.0)
@@ -131,7 +131,7 @@ def test_any_length_without_seams(engine, data_root):
     acc = _accel(out.positions())
     # window joins in output frames: where each window's ramp ends (model fps -> source fps)
     W, K = engine.max_frames, api.window_overlap(engine)
-    from flowcore.flow import window_starts
+    from flowcore.model.flow import window_starts
 
     n = int(round(slow.duration * engine.fps))
     ratio = slow.fps / engine.fps
@@ -168,7 +168,7 @@ def test_long_edits_and_generation_keep_their_length(engine, data_root):
 def test_window_blend_joins_disagreeing_windows_without_a_jump():
     """Two world-frame windows that disagree on position (an edit that slowed the walk) join with
     continuous root velocity and rotations: no jump at either end of the overlap."""
-    from flowcore.topology import default_skeleton
+    from flowcore.motion.topology import default_skeleton
 
     sk = default_skeleton()
     n, L, K = 200, 120, 40

@@ -1,4 +1,4 @@
-"""Property tests for flowcore.rotations against scipy.spatial.transform.Rotation (an independent
+"""Property tests for flowcore.motion.rotations against scipy.spatial.transform.Rotation (an independent
 implementation) and against each other (round trips), in float64 and float32, incl. gimbal lock.
 
 scipy conventions used as the reference: upper-case Euler sequences are intrinsic, so scipy "ZXY" ==
@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
-from flowcore import rotations as R
+from flowcore.motion import rotations as R
 
 torch.set_num_threads(1)
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowcore.errors import InputError
-from flowcore.runner import (Executor, Layout, Runner, TaskRequest, code_versions, default_executor,
+from flowcore.base.errors import InputError
+from flowcore.batch.runner import (Executor, Layout, Runner, TaskRequest, code_versions, default_executor,
                              parse_shard, render_task, shard_assignment, sha256_file)
 
 pytestmark = [pytest.mark.data, pytest.mark.gl]
@@ -54,7 +54,7 @@ comparisons:
 
 def make(tmp: Path, data_root: Path, text: str):
     (tmp / "rt.yaml").write_text(text)
-    from flowcore.jobs import load_job
+    from flowcore.batch.jobs import load_job
 
     return load_job(tmp / "rt.yaml", data_root=data_root)
 
@@ -250,9 +250,9 @@ def test_failures_are_recorded_and_dependents_blocked(tmp_path, data_root):
     assert "failed: model: " in lay.index.read_text()
 
 
-# A test double for flowcore.api.TASKS: the runner's plumbing, not the model, is under test here.
+# A test double for flowcore.model.api.TASKS: the runner's plumbing, not the model, is under test here.
 def _shift_edit(req: TaskRequest):
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     src = req.source
     root = src.root_pos.copy()
@@ -296,7 +296,7 @@ def test_study_is_built_once_per_input_change(tmp_path, data_root):
     # `flowreel study build` re-packages from the run's videos
     import shutil
 
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     shutil.rmtree(part)
     assert main(["study", "build", str(tmp_path / "rt.yaml"), "--out-root", str(tmp_path / "out"),
@@ -305,7 +305,7 @@ def test_study_is_built_once_per_input_change(tmp_path, data_root):
 
 
 def test_cli_run_prints_the_index_path(tmp_path, data_root, capsys):
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     (tmp_path / "rt.yaml").write_text(job_text())
     rc = main(["run", str(tmp_path / "rt.yaml"), "--out-root", str(tmp_path / "out"),
@@ -329,10 +329,10 @@ def test_render_pool_with_two_workers(tmp_path, data_root):
 def test_remove_stale_temps_takes_only_a_crashed_writers_files(tmp_path):
     """A writer killed mid-write (os._exit inside atomic_write: no cleanup runs) leaves its
     temporary; remove_stale_temps deletes it and nothing else."""
-    from flowcore.atomic import remove_stale_temps
+    from flowcore.base.atomic import remove_stale_temps
 
     (tmp_path / "sub").mkdir()
-    code = ("import os, sys; from flowcore.atomic import atomic_write; "
+    code = ("import os, sys; from flowcore.base.atomic import atomic_write; "
             "atomic_write(sys.argv[1], lambda fh: (fh.write(b'half'), fh.flush(), os._exit(3)))")
     rc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "sub" / "motion.npz")], cwd=REPO).returncode
     assert rc == 3

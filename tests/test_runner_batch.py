@@ -1,5 +1,5 @@
 """Batched model tasks in the job runner (`flowreel run --batch N`; off by default on a CPU, see
-flowcore.defaults.BATCH_TASKS) (flowcore.runner.Runner._prefetch, api.generate_batch): tasks
+flowcore.base.defaults.BATCH_TASKS) (flowcore.batch.runner.Runner._prefetch, api.generate_batch): tasks
 that share a checkpoint, a length and the sampler settings run as one sampler call, each task still
 gets the motion its own run makes, and a batch that fails falls back to one task at a time.
 
@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowcore import api
-from flowcore.jobs import load_job
-from flowcore.motion import Motion
-from flowcore.runner import Executor, Runner, api_executor
+from flowcore.model import api
+from flowcore.batch.jobs import load_job
+from flowcore.motion.motion import Motion
+from flowcore.batch.runner import Executor, Runner, api_executor
 
 PROMPTS = ["a person walks forward", "a person jumps", "a person walks backward"]
 

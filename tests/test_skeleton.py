@@ -7,10 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from flowcore.errors import InputError
-from flowcore.presets import list_presets, preset_factors, scale_groups
-from flowcore.skeleton import Skeleton, skeleton_preset
-from flowcore.topology import default_skeleton, load_topology
+from flowcore.base.errors import InputError
+from flowcore.motion.presets import list_presets, preset_factors, scale_groups
+from flowcore.motion.presets import skeleton_preset
+from flowcore.motion.skeleton import Skeleton
+from flowcore.motion.topology import default_skeleton, load_topology
 
 EXPECTED_ORDER = (
     "Hips", "Spine", "Spine1", "Spine2", "Neck", "Head",

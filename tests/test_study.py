@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowcore import study as S
-from flowcore.errors import InputError
-from flowcore.jobs import parse_job
+from flowcore.batch import study as S
+from flowcore.base.errors import InputError
+from flowcore.batch.jobs import parse_job
 from renderer.browser import find_chromium
 from renderer.devtools import Chromium
 
@@ -334,7 +334,7 @@ def test_responses_from_another_study_or_bad_choices_are_errors(package, tmp_pat
 def test_cli_analyze_writes_page_chart_and_json(package, tmp_path):
     from PIL import Image
 
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     _, pkg, key = package
     resp = [_simulate(key, f"<b>P{p}</b>", 1 + p % 2, lambda i, c: True) for p in range(4)]

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowcore import study as S
-from flowcore.jobs import parse_job
+from flowcore.batch import study as S
+from flowcore.batch.jobs import parse_job
 
 pytestmark = [pytest.mark.gl]
 
@@ -185,9 +185,9 @@ def test_task_renders_with_labels_would_have_been_caught(world):
     import renderer
 
     job, motions, spec, _, _ = world
-    from flowcore.runner import _npz_arrays
+    from flowcore.batch.character import motion_file_arrays
 
-    a = _npz_arrays(motions["zqtask-tired-weak"])
+    a = motion_file_arrays(motions["zqtask-tired-weak"])
     ch = renderer.Character(positions=a["positions"], parents=a["parents"], fps=FPS, label=LABELS[0])
     s = renderer.RenderSettings(width=128, height=128, fps=FPS, shadows=False, floor_y=0.0, checker_size=S.CHECKER_CM)
     with renderer.FrameStream(renderer.Scene([ch]), s) as fs:

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from flowcore.errors import InputError
-from flowcore.textenc import (
+from flowcore.base.errors import InputError
+from flowcore.model.textenc import (
     MINILM_ID,
     CachedTextEncoder,
     MiniLMEncoder,
@@ -158,7 +158,7 @@ def test_real_local_t5_encoder():
 
 
 def test_condition_from_prompts_uses_null_text_for_the_empty_prompt(minilm):
-    from flowcore.flow import Condition
+    from flowcore.model.flow import Condition
 
     cond = Condition.from_prompts(minilm, ["a person waves", ""], torch.ones(12))
     assert cond.text.shape[:2] == cond.text_mask.shape and cond.skel.shape == (2, 12)
@@ -178,7 +178,7 @@ def test_user_prompt_cache_skips_the_encoder_and_gives_the_same_states(tmp_path)
 
     code = """
 import sys, torch
-from flowcore.textenc import user_text_encoder
+from flowcore.model.textenc import user_text_encoder
 enc = user_text_encoder("minilm-l6-v2", 384)
 s, m = enc.encode(["a person walks forward", "", "a person jumps"])
 torch.save({"s": s, "m": m}, sys.argv[1])
@@ -194,14 +194,14 @@ print("transformers" in sys.modules)
     assert torch.equal(a["s"], b["s"]) and torch.equal(a["m"], b["m"])
     assert list((tmp_path / "cache").glob("text-minilm-l6-v2-128.safetensors"))
     # the same prompts through the encoder itself, in one padded batch: equal up to float rounding
-    from flowcore.textenc import load_text_encoder
+    from flowcore.model.textenc import load_text_encoder
 
     s, m = load_text_encoder("minilm-l6-v2").encode(["a person walks forward", "", "a person jumps"])
     assert torch.equal(m, a["m"]) and torch.allclose(s, a["s"], atol=1e-5)
 
 
 def test_unwritable_prompt_cache_warns_once_and_still_encodes(tmp_path, monkeypatch):
-    from flowcore.textenc import user_text_encoder
+    from flowcore.model.textenc import user_text_encoder
 
     ro = tmp_path / "ro"
     ro.mkdir()

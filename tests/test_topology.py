@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore.bvh import read_bvh, write_bvh
-from flowcore.errors import InputError
-from flowcore.rotations import matrix_to_axis_angle, matrix_to_quat
-from flowcore.topology import (
+from flowcore.motion.bvh import read_bvh, write_bvh
+from flowcore.base.errors import InputError
+from flowcore.motion.rotations import matrix_to_axis_angle, matrix_to_quat
+from flowcore.motion.topology import (
     apply_topology,
     canonical_direction,
     character_skeleton,
@@ -167,7 +167,7 @@ def test_bandai_conversion_is_exact(bandai_sample: list[Path]) -> None:
         skel, local, root = apply_topology(bvh, tmap)
         # Spine1: identity local rotation, exactly at the midpoint of Spine -> Spine2
         assert np.allclose(local[:, skel.index("Spine1")], np.eye(3), atol=1e-9)
-        from flowcore.motion import Motion
+        from flowcore.motion.motion import Motion
 
         pos = Motion(skel, local, root, 30.0).positions()
         mid = 0.5 * (pos[:, skel.index("Spine")] + pos[:, skel.index("Spine2")])
@@ -196,7 +196,7 @@ def test_bandai_constructed_tpose(bandai_files: list[Path]) -> None:
         assert _angle_deg(bone(a, b), np.array([0, 1, 0])) < 1
     # every Bandai clip has the same skeleton (only the Hips OFFSET line differs), so the stored default
     # skeleton of flowreel22 is this T-pose
-    from flowcore.topology import default_skeleton
+    from flowcore.motion.topology import default_skeleton
 
     assert np.allclose(default_skeleton().offsets, skel.offsets, atol=1e-3)
 
@@ -232,7 +232,7 @@ def test_tpose_roll_matches_mixamo_anatomy(data_root: Path, bandai_sample: list[
 
 def test_stored_reference_pose_is_reproducible(data_root: Path) -> None:
     """bandai.yaml's reference pose is frame 0 of the clip it names (provenance of the numbers)."""
-    from flowcore.topology import _euler
+    from flowcore.motion.topology import _euler
 
     tmap = load_map("bandai")
     clip = data_root / "bandai2" / "data" / "dataset-2_raise-up-both-hands_normal_001.bvh.gz"
@@ -254,7 +254,7 @@ def test_tpose_from_file_makes_that_frame_identity(data_root: Path, tmp_path: Pa
     user_map.write_text(text)
     skel, local, root = apply_topology(bvh, user_map, tpose=path)
     # frame 40 of the file is now the identity pose (all global rotations identity)
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     g, pos = Motion(skel, local, root, 60.0).forward()
     assert np.allclose(g[40], np.eye(3), atol=1e-9)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore import train as T
-from flowcore.errors import InputError
-from flowcore.model import PRESETS, FlowTransformer
+from flowcore.training import train as T
+from flowcore.base.errors import InputError
+from flowcore.model.transformer import PRESETS, FlowTransformer
 
 torch.set_num_threads(1)
 
@@ -166,7 +166,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from flowcore import checkpoint as ckpt  # noqa: E402
+from flowcore.model import checkpoint as ckpt  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
@@ -175,7 +175,7 @@ TINY = REPO / "configs" / "tiny.yaml"
 @pytest.fixture(scope="module")
 def tiny_cache(data_root, tmp_path_factory) -> Path:
     """4 Bandai clips + 4 Mixamo motions on 2 characters (~14 clips), 30 fps."""
-    from flowcore.data import build_cache
+    from flowcore.training.data import build_cache
 
     out = tmp_path_factory.mktemp("cache") / "tiny"
     build_cache(data_root, out, limit=4, characters=["Aj", "Kaya"], workers=1, progress=False)
@@ -184,7 +184,7 @@ def tiny_cache(data_root, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def one_clip_cache(data_root, tmp_path_factory) -> Path:
-    from flowcore.data import build_cache
+    from flowcore.training.data import build_cache
 
     out = tmp_path_factory.mktemp("cache") / "one"
     build_cache(data_root, out, limit=1, sources=("bandai",), workers=1, progress=False)
@@ -248,7 +248,7 @@ def test_sigterm_saves_a_checkpoint_and_resume_matches(tiny_cache, tmp_path):
     out = tmp_path / "sig"
     common = ["schedule=constant", "log_every=1", "checkpoint_every=100000"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "flowcore.train", "--config", str(TINY), "--",
+    proc = subprocess.Popen([sys.executable, "-m", "flowcore.cli.train", "--config", str(TINY), "--",
                              f"data={tiny_cache}", f"out={out}", "steps=100000", *common],
                             cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -304,7 +304,7 @@ class _OneWindow(torch.utils.data.Dataset):
 
 def test_overfit_one_clip_and_sample_it(one_clip_cache, tmp_path):
     """Train on one real 32-frame window until it is memorised, then generate it with flow.sample."""
-    from flowcore import flow
+    from flowcore.model import flow
 
     out = tmp_path / "overfit"
     cfg = _cfg(one_clip_cache, out, "window=32", "batch_size=8", "steps=200", "lr=3e-3", "warmup=10",
@@ -331,7 +331,7 @@ def test_overfit_one_clip_and_sample_it(one_clip_cache, tmp_path):
 
 
 def test_flowreel_train_command(tiny_cache, tmp_path, capsys):
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     bad = tmp_path / "bad.yaml"
     bad.write_text(f"data: {tiny_cache}\nsteps: 3\nwindow: 60\nbatchsize: 4\n")

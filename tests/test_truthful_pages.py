@@ -10,15 +10,15 @@ import json
 import numpy as np
 import pytest
 
-from flowcore.grounding import FLOOR_ABOVE_CM, FLOOR_BELOW_CM, floor_check
-from flowcore.runner import Executor, Layout, Runner, TaskRequest, render_task
+from flowcore.motion.grounding import FLOOR_ABOVE_CM, FLOOR_BELOW_CM, floor_check
+from flowcore.batch.runner import Executor, Layout, Runner, TaskRequest, render_task
 
 WALK = "${data_root}/bandai2/data/dataset-2_walk_normal_001.bvh.gz"
 
 
 def _lift(req: TaskRequest):
     """Test double of an edit: the source raised by 30 cm (a floating result)."""
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     src = req.source
     return Motion(src.skeleton, src.local_rot, src.root_pos + np.array([0.0, 30.0, 0.0]), src.fps, {"test_double": True})
@@ -26,7 +26,7 @@ def _lift(req: TaskRequest):
 
 def _shrink(req: TaskRequest):
     """Test double of a retarget: the source on a skeleton scaled to 0.6 (a child)."""
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     src = req.source
     return Motion(src.skeleton.scaled(0.6), src.local_rot, src.root_pos * 0.6, src.fps, {"test_double": True})
@@ -34,7 +34,7 @@ def _shrink(req: TaskRequest):
 
 def _sink(req: TaskRequest):
     """Test double of an edit + retarget: the source lowered by 12 cm (sunk into the floor)."""
-    from flowcore.motion import Motion
+    from flowcore.motion.motion import Motion
 
     src = req.source
     return Motion(src.skeleton, src.local_rot, src.root_pos - np.array([0.0, 12.0, 0.0]), src.fps, {"test_double": True})
@@ -66,7 +66,7 @@ comparisons:
 
 @pytest.fixture(scope="module")
 def run_out(tmp_path_factory, data_root, gl):
-    from flowcore.jobs import load_job
+    from flowcore.batch.jobs import load_job
 
     tmp = tmp_path_factory.mktemp("truth")
     (tmp / "tp.yaml").write_text(JOB)

@@ -1,4 +1,4 @@
-"""Up-axis and unit checks on BVH input (flowcore.upaxis, load_motion(up=..., scale=...), --up/--scale).
+"""Up-axis and unit checks on BVH input (flowcore.motion.upaxis, load_motion(up=..., scale=...), --up/--scale).
 
 Z-up files are made from real Mixamo clips: the data is rotated +90 degrees about X (Y-up -> Z-up:
 (x, y, z) -> (x, -z, y), as Blender's default BVH export writes it) and written with the project's
@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowcore.bvh import BVH, read_bvh, write_bvh
-from flowcore.errors import InputError, InputWarning
-from flowcore.motion import Motion, load_motion
-from flowcore.topology import source_rig
-from flowcore.upaxis import HEIGHT_RANGE_CM, Z_TO_Y, detect_up, orient_bvh, rotate_bvh
+from flowcore.motion.bvh import BVH, read_bvh, write_bvh
+from flowcore.base.errors import InputError, InputWarning
+from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.topology import source_rig
+from flowcore.motion.upaxis import HEIGHT_RANGE_CM, Z_TO_Y, detect_up, orient_bvh, rotate_bvh
 
 #: Y-up -> Z-up: +90 degrees about X, (x, y, z) -> (x, -z, y).
 Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -36,7 +36,7 @@ def _mixamo(data_root: Path, char: str, motion: str) -> Path:
 
 def _write_rotated(src: BVH, out: Path, R: np.ndarray, scale: float = 1.0) -> Path:
     """Write `src` with all its data rotated by R (world p -> R p) and lengths times `scale`, through
-    rotation matrices and the project's writer (independent of flowcore.upaxis' channel relabelling)."""
+    rotation matrices and the project's writer (independent of flowcore.motion.upaxis' channel relabelling)."""
     rig = source_rig(src)
     L = src.local_rotations()
     write_bvh(out, src.joint_names, src.parents, scale * rig.offsets @ R.T, R @ L @ R.T,
@@ -85,7 +85,7 @@ def test_mixamo_clips_are_not_flagged(data_root: Path, char: str, motion: str) -
     p = _mixamo(data_root, char, motion)
     ref = read_bvh(p)
     m = _load_quiet(p)  # full rig: positions must be untouched
-    from flowcore.kinematics import fk_numpy
+    from flowcore.motion.kinematics import fk_numpy
 
     tr = ref.local_translations()
     _, pos = fk_numpy(ref.local_rotations(), tr[:, 0], tr, list(ref.parents))
@@ -147,7 +147,7 @@ def test_z_up_bandai_is_detected_from_the_motion(bandai_files: list[Path]) -> No
 
 
 def test_rotate_bvh_rotates_world_positions(clip: Path) -> None:
-    from flowcore.kinematics import fk_numpy
+    from flowcore.motion.kinematics import fk_numpy
 
     b = read_bvh(clip)
     b = BVH(joints=b.joints, frame_time=b.frame_time, motion=b.motion[:20], path=b.path)
@@ -189,7 +189,7 @@ def test_bad_options_are_input_errors(clip: Path, tmp_path: Path) -> None:
 
 # ------------------------------------------------------------------ CLI and job files
 def test_convert_cli_up_options(clip: Path, zup_file: Path, tmp_path: Path, capsys) -> None:
-    from flowcore.cli import main
+    from flowcore.cli.main import main
 
     ref = load_motion(clip)
     out = tmp_path / "auto.npz"
@@ -205,7 +205,7 @@ def test_convert_cli_up_options(clip: Path, zup_file: Path, tmp_path: Path, caps
 
 
 def test_source_commands_register_up() -> None:
-    from flowcore.cli import build_parser
+    from flowcore.cli.main import build_parser
 
     parser = build_parser()
     for argv in (["retarget", "--source", "a.bvh", "--target-skeleton", "x", "--out", "o"],
@@ -220,7 +220,7 @@ def test_source_commands_register_up() -> None:
 def test_job_import_task_up_key() -> None:
     from pydantic import ValidationError
 
-    from flowcore.jobs import ImportTask
+    from flowcore.batch.jobs import ImportTask
 
     assert ImportTask.model_validate({"id": "a", "kind": "import", "source": "a.bvh"}).up == "auto"
     assert ImportTask.model_validate({"id": "a", "kind": "import", "source": "a.bvh", "up": "z"}).up == "z"

@@ -134,8 +134,8 @@ def test_runner_pages_carry_each_clips_joints(tmp_path, data_root):
 
     if not available_platforms():
         pytest.skip("no off-screen OpenGL (EGL/OSMesa) for the runner's renders")
-    from flowcore.jobs import load_job
-    from flowcore.runner import Runner, default_executor
+    from flowcore.batch.jobs import load_job
+    from flowcore.batch.runner import Runner, default_executor
 
     big = "${data_root}/mixamo/Vampire_m/Catwalk Walk.bvh.gz"
     small = "${data_root}/mixamo/Kaya/Catwalk Walk.bvh.gz"
@@ -179,7 +179,7 @@ def _clips_for_browser() -> tuple[list[dict], str]:
     """Two clips of one walk on characters of different size: real Mixamo data (Vampire_m and Kaya,
     60 fps) when ../shared/data is there, else the synthetic walk and a 0.6-scaled copy (30 fps)."""
     if (DATA_ROOT / "mixamo" / "Kaya").is_dir() and (DATA_ROOT / "mixamo" / "Vampire_m").is_dir():
-        from flowcore.motion import load_motion
+        from flowcore.motion.motion import load_motion
 
         out = []
         for ch in ("Vampire_m", "Kaya"):

@@ -1,0 +1,126 @@
+"""Default parameters of generate / edit / retarget: the one place both the command line and the
+job files read them from.
+
+Why one place: `flowreel retarget ...` and a `kind: retarget` job task must make the same motion
+when nothing is overridden. The values are the paper's (100 integration steps, post-processing on,
+Sec. Motion Editing / Motion Retargeting weights). `flowcore.batch.jobs` builds its pydantic default
+models from these, `flowcore.cli.*` their argparse defaults; `flowcore.model.api`'s keyword
+defaults should read them too (`defaults.GENERATE.steps`, `defaults.EDIT.tau_min`, ...).
+
+Units: `seconds` is seconds of motion, `tau_min` is flow time in [0, 1) (the FlowEdit start time;
+smaller = stronger change), weights are classifier-free guidance scales, `steps` solver steps.
+This module imports nothing heavy: it is read by `flowreel --help`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+SOLVERS = ("euler", "heun", "rk4")
+VARIANTS = ("velocity", "x1")  # FlowEdit: the paper's velocity-difference rule, or the x1-difference one
+RETARGET_METHODS = ("flow", "copy", "copy_ik")  # the model, then the model-free baselines (flowcore.motion.baselines)
+
+# Why FlowEdit defaults to the x1-difference rule: with an x1-predicting model the paper's velocity
+# rule is de/dtau = (dx1 - e) / (1 - tau) for the edit e = y - x, i.e. e relaxes toward the
+# prediction difference dx1 at a rate that diverges as tau -> 1, and the last Euler step (h / (1 - tau)
+# = 1) sets e = dx1 outright. Its result is the predictions' difference near tau = 1 whatever tau_min
+# is: measured on real Mixamo retargets, tau_min 0.99 still moved joints 2.2-3.0 cm (mean) away from
+# the zero-transport decode. The x1 rule de/dtau = dx1 integrates to at most (1 - tau_min) max|dx1|
+# and fades out continuously (0.015-0.023 cm at 0.99, 0.17-0.23 cm at 0.9), and it scored better
+# against Mixamo's ground truth at every tau_min tried (tests/test_retarget_world.py, docs/RESULTS.md).
+FLOWEDIT_VARIANT = "x1"
+
+SEED = 0
+#: Largest seed (job files and --seed): torch generators take signed 64-bit seeds, and samples /
+#: batch members use seed + k, so 2^62 leaves room for every offset.
+MAX_SEED = 2**62
+POSTPROCESS = True  # foot locking + leg IK + smoothing (paper Sec. Motion Post-Processing)
+#: torch intra-op threads of a process that runs the model (generate / edit / retarget commands and
+#: the model phase of `flowreel run`). One thread, not torch's default of one per core: on the
+#: shared 2-core machine a second thread gained little when idle and cost 2-3x per step as soon as
+#: another process wanted a core (`python benchmarks/threads.py`, docs/RESULTS.md "Speed").
+THREADS = 1
+#: render worker processes of `flowreel run` (--jobs): two on the 2-core machine, so videos render
+#: while the model runs and the comparison rows render two at a time (jobs/demo.yaml cold: 36.6 s
+#: with 1, 29 s with 2; docs/RESULTS.md "Speed")
+RENDER_JOBS = 2
+#: most generate tasks of a job that share one sampler run (`flowreel run --batch N`; same
+#: checkpoint, length and sampler settings). 1 on this CPU, by measurement: a batch costs what its
+#: rows cost alone (32 vs 37 ms per clip-evaluation), and while it runs the render workers wait, so
+#: 64 tasks ran at 0.82 clips/s in batches of 8 against 0.86 one at a time, both ~4.3x the clips/s
+#: of 64 single-task runs (benchmarks/runner_batch.py, docs/RESULTS.md "Speed"). Where a forward
+#: pass of many rows is cheaper than its rows (a GPU), pass --batch 8 or more.
+BATCH_TASKS = 1
+
+
+@dataclass(frozen=True)
+class GenerateDefaults:
+    """Text-to-motion (paper: text guidance 2.0, skeleton 1.0). `seconds`: length when no frame
+    count is given."""
+
+    seconds: float = 4.0
+    # Euler x 20 (paper: RK4 x 100), the cheapest setting within the confidence intervals of
+    # RK4 x 100 for both judges: the learned evaluator (64 test clips: R@1 0.820 +- 0.014 vs
+    # 0.777 +- 0.015, FID 0.368 +- 0.019 vs 0.362 +- 0.019, CLIP-score 0.792 vs 0.785) and the
+    # independent one (flowcore.evaluation.judge, 70 clips: content 0.63 / 0.71 vs 0.70 / 0.76, style
+    # 0.87 / 0.81 vs 0.93 / 0.90), at 20 instead of 397 model evaluations. Euler x 10 stayed
+    # inside the evaluator's intervals but its style fell to 0.76 / 0.70 for the judge.
+    # (`python benchmarks/sampling_quality.py`, `flowreel eval judge`, docs/RESULTS.md "Speed")
+    solver: str = "euler"
+    steps: int = 20
+    w_text: float = 2.0
+    w_skel: float = 1.0
+    seed: int = SEED
+    postprocess: bool = POSTPROCESS
+
+
+@dataclass(frozen=True)
+class TransportDefaults:
+    """What every FlowEdit transport (edit, retarget, both) shares. `steps`: Euler steps over
+    [tau_min, 1] (each one forward of the source and target branches)."""
+
+    steps: int = 100
+    n_avg: int = 1
+    tail_steps: int = 0
+    variant: str = FLOWEDIT_VARIANT
+    seed: int = SEED
+    postprocess: bool = POSTPROCESS
+
+
+@dataclass(frozen=True)
+class EditDefaults(TransportDefaults):
+    """FlowEdit text edit (paper Sec. Motion Editing: text guidance 1.5 source / 3.5 target,
+    skeleton 1.0, tau_min about 0.1)."""
+
+    tau_min: float = 0.1
+    w_src: float = 1.5
+    w_tgt: float = 3.5
+    w_skel: float = 1.0
+    # 20 Euler steps over [tau_min, 1] (paper: 100): the same edit accuracy and within 3% of 100
+    # steps' root-path preservation on 16 test edits, at a fifth of the cost
+    # (`python benchmarks/sampling_quality.py edit`, docs/RESULTS.md "Speed")
+    steps: int = 20
+
+
+@dataclass(frozen=True)
+class RetargetDefaults(TransportDefaults):
+    """FlowEdit retargeting (paper Sec. Motion Retargeting: empty text, skeleton guidance 0.8,
+    start step 5..40 of 100, i.e. tau_min 0.05..0.4). `method`: `flow` (the model) or a baseline.
+    Text + skeleton at once (`edit_retarget`, `flowreel edit --target-skeleton`) takes its
+    skeleton weight from here and the rest from EDIT."""
+
+    # chosen on 20 Mixamo validation pairs among 0.5 / 0.7 / 0.9 (lowest mean world-frame MSE;
+    # `flowreel eval retarget`, docs/RESULTS.md): the paper's 0.05-0.4 moved this model further from
+    # Mixamo's ground truth than Copy is
+    tau_min: float = 0.9
+    w_skel: float = 0.8
+    w_text: float = 0.0
+    method: str = "flow"
+    # 5 Euler steps over [0.9, 1]: mean MSE 1.0062 against 1.0061 for 100 steps on 24 test pairs,
+    # the same median and win rate, at a twelfth of the model time (benchmarks/sampling_quality.py)
+    steps: int = 5
+
+
+GENERATE = GenerateDefaults()
+EDIT = EditDefaults()
+RETARGET = RetargetDefaults()

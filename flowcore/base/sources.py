@@ -1,0 +1,79 @@
+"""Content hashes of exactly the code a result depends on (the cache keys of the runner).
+
+Why: a cached motion must be recomputed when code that shapes it changes, and only then. Hashing a
+whole package meant that editing an evaluation or a test helper voided every cached motion and video.
+Here the dependency set is the static import closure of the modules that produce the result (every
+`import` and `from ... import` in their source, lazy imports inside functions included), read with
+`ast` without importing anything, plus the data files those modules read.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+from functools import lru_cache
+from pathlib import Path
+from typing import Iterable, Sequence
+
+PACKAGES = ("flowcore", "renderer")  # what a closure follows; everything else is a third-party dependency
+ROOT = Path(__file__).resolve().parents[2]  # the directory holding flowcore/ and renderer/
+
+
+def module_path(name: str, root: Path = ROOT) -> Path | None:
+    """The source file of a dotted module name under `root` (a package's __init__.py), or None."""
+    base = root.joinpath(*name.split("."))
+    for p in (base.with_suffix(".py"), base / "__init__.py"):
+        if p.is_file():
+            return p
+    return None
+
+
+def _direct_imports(path: Path, root: Path) -> tuple[str, ...]:
+    st = path.stat()
+    return _parse_imports(path, root, st.st_mtime_ns, st.st_size)
+
+
+@lru_cache(maxsize=None)
+def _parse_imports(path: Path, root: Path, mtime_ns: int, size: int) -> tuple[str, ...]:
+    """(mtime, size) are part of the cache key: an edited file is read again."""
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            for a in node.names:  # `from pkg import mod` depends on pkg.mod when that is a module
+                sub = f"{node.module}.{a.name}"
+                found.add(sub if module_path(sub, root) is not None else node.module)
+    return tuple(sorted(m for m in found if m.split(".")[0] in PACKAGES))
+
+
+def import_closure(modules: Iterable[str], root: Path = ROOT) -> list[Path]:
+    """Source files of `modules` and of everything they import inside PACKAGES, transitively
+    (parent packages' __init__.py included: importing a.b runs a/__init__.py)."""
+    seen: dict[str, Path] = {}
+    todo = list(modules)
+    while todo:
+        name = todo.pop()
+        parts = name.split(".")
+        for k in range(1, len(parts) + 1):
+            sub = ".".join(parts[:k])
+            if sub in seen:
+                continue
+            p = module_path(sub, root)
+            if p is None:
+                continue
+            seen[sub] = p
+            todo.extend(_direct_imports(p, root))
+    return sorted(set(seen.values()))
+
+
+def code_hash(modules: Sequence[str], data: Sequence[str] = (), root: Path = ROOT) -> str:
+    """16 hex digits over the import closure of `modules` and the files matching the `data` globs
+    (relative to `root`): paths and bytes, so a moved or renamed file changes it too."""
+    files = set(import_closure(modules, root))
+    for pattern in data:
+        files |= {p for p in root.glob(pattern) if p.is_file()}
+    h = hashlib.sha256()
+    for f in sorted(files):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]

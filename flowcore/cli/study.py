@@ -1,0 +1,96 @@
+"""`flowreel study`: user-study packages and their analysis.
+
+  flowreel study analyze RESPONSES... --key private/key.json --out results/
+  flowreel study build JOB [--out-root out] [--new-secret]   (re-package from an existing run's motions)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "study", help="build A/B user-study packages and analyse the responses",
+        description="A/B user studies (paper Sec. Perceptual Evaluation). `analyze` reads the JSON/CSV files "
+                    "participants downloaded, drops those failing attention checks, and writes a results page, "
+                    "a bar chart and a JSON summary. `build` re-packages the studies of a job from the motions "
+                    "of an existing run.")
+    sub = p.add_subparsers(dest="study_command", metavar="SUBCOMMAND")
+    a = sub.add_parser("analyze", help="analyse downloaded responses against the private key",
+                       description="Per criterion and item: share preferring each method, 95%% Wilson "
+                                   "interval, two-sided exact binomial test; excludes participants failing "
+                                   "the attention checks.")
+    a.add_argument("responses", nargs="+", type=Path, help="response files (.json or .csv) as downloaded")
+    a.add_argument("--key", required=True, type=Path, help="the study's private/key.json")
+    a.add_argument("--out", required=True, type=Path, help="folder for results.html, preference.png, summary.json")
+    a.add_argument("--json", action="store_true", help="print the summary as JSON instead of text")
+    a.set_defaults(func=run_analyze)
+    b = sub.add_parser("build", help="(re)build the study packages of a job from an existing run",
+                       description="Builds participant/ and private/ for each study of JOB from the motions a "
+                                   "previous `flowreel run` wrote under the output folder; the clips are "
+                                   "rendered with the study's own render spec (no labels). The secret that "
+                                   "decides order and sides is reused from private/key.json unless "
+                                   "--new-secret is given.")
+    b.add_argument("job", type=Path, help="job file (YAML)")
+    b.add_argument("--out-root", type=Path, default=Path("out"), help="output root of the run (default: out)")
+    b.add_argument("--data-root", type=Path, default=None, help="data root for ${data_root} (default: "
+                   "$FLOWREEL_DATA_ROOT or ../shared/data)")
+    b.add_argument("--study", action="append", default=None, help="only this study id (repeatable)")
+    b.add_argument("--new-secret", action="store_true",
+                   help="draw a new secret (new order and sides; earlier responses no longer match the key)")
+    b.set_defaults(func=run_build)
+    p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    from flowcore.batch import study as S
+
+    key = S.load_key(args.key)
+    responses = S.load_responses(args.responses)
+    summary = S.analyze(responses, key)
+    paths = S.write_results(summary, args.out)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return 0
+    parts = summary["participants"]
+    print(f"study {summary['study']}: {parts['included']} of {parts['total']} participants included "
+          f"({parts['excluded']} failed attention checks)")
+    for cmp in summary["comparisons"]:
+        m1, m2 = cmp["methods"]
+        for c in summary["criteria"]:
+            d = cmp["criteria"][c["id"]]
+            if not d["n"]:
+                continue
+            lo, hi = d["ci95"][m1]
+            print(f"  {c['label']:<20} {m1} {d['share'][m1] * 100:5.1f}% [{lo * 100:.1f}, {hi * 100:.1f}] vs "
+                  f"{m2}  n={d['n']}  p={d['p_value']:.3g}")
+    for name, path in paths.items():
+        print(f"  {name}: {path}")
+    return 0
+
+
+def run_build(args: argparse.Namespace) -> int:
+    from flowcore.batch import study as S
+    from flowcore.base.errors import InputError
+    from flowcore.batch.jobs import load_job
+    from flowcore.batch.runner import Layout
+
+    job = load_job(args.job, data_root=args.data_root)
+    layout = Layout(job.output_dir(args.out_root))
+    chosen = [s for s in job.studies if not args.study or s.id in args.study]
+    if not chosen:
+        raise InputError("the job has no study" + (f" named {', '.join(args.study)}" if args.study else ""), args.job)
+    for st in chosen:
+        import secrets
+
+        motions = {t: layout.motion_npz(t) for it in st.items for t in (it.a, it.b, it.source) if t}
+        spec = S.study_render_spec(job.defaults.render.model_dump(), st.render)
+        pkg = S.build_study(st, motions, layout.study_dir(st.id), render=spec, progress=sys.stderr.isatty(),
+                            secret=secrets.token_bytes(32) if args.new_secret else None)
+        print(f"study {st.id}: participant folder {pkg.participant_dir} ({', '.join(map(str, pkg.trials_per_set))} "
+              f"trials per set); key {pkg.key_path} (keep private)")
+    return 0

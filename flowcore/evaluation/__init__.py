@@ -1,0 +1,6 @@
+"""Layer 4, evaluation: the paper's metrics (metrics), the learned retrieval evaluator (evaluator),
+the generation / retargeting / editing evaluations (evaluate) and the independent judge fitted on
+real takes only (judge).
+
+May import base, motion, model and training (the data cache); never `renderer`.
+"""

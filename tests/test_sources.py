@@ -1,0 +1,56 @@
+"""Cache keys follow the code a result depends on (flowcore.base.sources): editing a module in the
+import closure of the model tasks or of the renderer changes the key; editing training, evaluation,
+pages or test-only renderer modules does not."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from flowcore.base.sources import code_hash, import_closure
+from flowcore.batch.runner import MODEL_CODE, MODEL_DATA, RENDER_CODE
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture()
+def tree(tmp_path) -> Path:
+    for pkg in ("flowcore", "renderer"):
+        shutil.copytree(REPO / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__", "assets"))
+    return tmp_path
+
+
+def _touch(root: Path, rel: str, text: str = "\n# edited\n") -> None:
+    p = root / rel
+    p.write_text(p.read_text(encoding="utf-8") + text, encoding="utf-8")
+
+
+def _keys(root: Path) -> tuple[str, str]:
+    return code_hash(MODEL_CODE, MODEL_DATA, root=root), code_hash(RENDER_CODE, root=root)
+
+
+@pytest.mark.parametrize("rel, model_changes, render_changes", [
+    ("flowcore/model/features.py", True, False),
+    ("flowcore/motion/skeleton.py", True, True),       # both: the render bridge reads contact roles
+    ("flowcore/motion/topologies/presets.yaml", True, False),
+    ("renderer/engine.py", False, True),
+    ("flowcore/evaluation/evaluate.py", False, False),
+    ("flowcore/training/train.py", False, False),
+    ("flowcore/batch/jobs.py", False, False),
+    ("renderer/report.py", False, False),
+    ("renderer/browser.py", False, False),
+])
+def test_a_key_changes_exactly_when_its_code_does(tree, rel, model_changes, render_changes):
+    before = _keys(tree)
+    _touch(tree, rel)
+    after = _keys(tree)
+    assert (before[0] != after[0], before[1] != after[1]) == (model_changes, render_changes)
+
+
+def test_a_new_lazy_import_joins_the_closure(tree):
+    names = lambda: {p.relative_to(tree).as_posix() for p in import_closure(MODEL_CODE, tree)}  # noqa: E731
+    assert "flowcore/evaluation/metrics.py" not in names()
+    _touch(tree, "flowcore/model/flow.py", "\ndef _late():\n    from flowcore.evaluation import metrics\n")
+    assert "flowcore/evaluation/metrics.py" in names()
