@@ -417,7 +417,7 @@ def load_clip(path: Path, frames: int):
         ch = motion_to_character(m, label=path.name)
         src = str(path)
     else:
-        from renderer.synthetic import walking_character
+        from devkit.synthetic import walking_character
 
         ch = walking_character(n_frames=frames)
         src = f"synthetic walk (clip {path} not found)"

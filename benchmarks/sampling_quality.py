@@ -13,7 +13,7 @@ FlowEdit text edits and retargeting, measured with the repository's evaluations.
         --plot docs/results/sampling_quality.png
 
 What each part measures
-  generation  `flowcore.evaluation.evaluate.evaluate_generation` (the learned evaluator; R@1, FID, CLIP-score,
+  generation  `flowcore.evaluation.generation.evaluate_generation` (the learned evaluator; R@1, FID, CLIP-score,
               mean +- 95% CI over 20 draws) on the first --limit test clips for every solver:steps,
               beside the real row. Cost: wall seconds of one 4-s clip as `flowreel generate` makes it
               (api.generate, post-processing on, 1 thread, median of --repeats), measured in the same run.
@@ -49,7 +49,7 @@ def _load() -> str:
 def clip_seconds(solver: str, steps: int, repeats: int) -> float:
     """Median wall seconds of one 4-s clip, `flowreel generate` style (post-processing on)."""
     from flowcore.model import api
-    from flowcore.evaluation.evaluate import load_engine
+    from flowcore.evaluation.common import load_engine
 
     eng = load_engine(None)
     api.generate(eng, "a person walks forward", steps=1, solver="euler")  # warm-up (prompt cache, allocator)
@@ -62,7 +62,8 @@ def clip_seconds(solver: str, steps: int, repeats: int) -> float:
 
 
 def part_generation(args) -> dict:
-    from flowcore.evaluation.evaluate import GenerationSettings, evaluate_generation
+    from flowcore.evaluation.generation import evaluate_generation
+    from flowcore.evaluation.settings import GenerationSettings
 
     rows = []
     for spec in args.settings.split(","):
@@ -95,7 +96,8 @@ def part_timing(args) -> dict:
 
 def part_retarget(args) -> dict:
     from flowcore.base.defaults import RETARGET
-    from flowcore.evaluation.evaluate import UserRetargetSettings, evaluate_retarget_user
+    from flowcore.evaluation.retargeting import evaluate_retarget_user
+    from flowcore.evaluation.settings import UserRetargetSettings
 
     rows = []
     for steps in [int(x) for x in args.steps.split(",")]:
@@ -116,7 +118,8 @@ def part_retarget(args) -> dict:
 
 def part_edit(args) -> dict:
     from flowcore.base.defaults import EDIT
-    from flowcore.evaluation.evaluate import EditSettings, evaluate_edit
+    from flowcore.evaluation.editing import evaluate_edit
+    from flowcore.evaluation.settings import EditSettings
 
     rows = []
     for steps in [int(x) for x in args.steps.split(",")]:

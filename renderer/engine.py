@@ -120,6 +120,30 @@ class _Programs:
     floor_inner_vao: Any = None
 
 
+@dataclass
+class _Frame:
+    """What one `Engine.render` call hands from phase to phase (set by `_upload`, `_base_layer`)."""
+
+    dl: DrawList
+    progs: _Programs                      # the programs of the current shader variant
+    shadows: bool                         # the variant draws shadows
+    edge: bool                            # aa="edge": figures blended for their analytic silhouettes
+    vp: np.ndarray                        # [4, 4] camera view-projection (row-major maths)
+    light_vp: np.ndarray                  # [4, 4] light view-projection (orthographic)
+    light_centre: np.ndarray              # [3] cm, centre of the shadow frustum (snapped to texels)
+    draws: dict[str, list[tuple[Any, Any, int]]]   # kind -> [(lit vao, depth vao, instances)]
+    casters: list[tuple[Any, Any, int]]   # shadow casters at SHADOW_LOD, same tuples
+    base: Any = None                      # base-layer framebuffer (out_fbo, or the 2x target for SSAA)
+    dist: float = 0.0                     # cm; camera distance (orthographic: 1.6 x view height)
+    focus_xz: tuple[float, float] = (0.0, 0.0)   # cm; view centre on the floor
+
+    @property
+    def floors(self) -> tuple:
+        """The floor program(s): the fading floor, plus the fade-free one where the variant has it."""
+        p = self.progs
+        return (p.floor,) if p.floor_inner is None else (p.floor, p.floor_inner)
+
+
 class Engine:
     """Renders DrawLists to uint8 RGB arrays [H, W, 3] (top row first)."""
 
@@ -469,54 +493,106 @@ class Engine:
         self.profile[stage] = self.profile.get(stage, 0.0) + now - self._t
         self._t = now
 
+    # -- the frame, phase by phase ----------------------------------------------------------------
+    # Each phase is one `_mark` stage of `profile` (the floor's stage also holds the base layer's
+    # set-up, or the trails' stage when there is no floor). GL state is handed from phase to phase
+    # as in one straight-line function: a phase relies on what the one before left enabled.
     def render(self, dl: DrawList) -> np.ndarray:
-        ctx, s, mgl = self.ctx, self.settings, self._mgl
+        """Draw one frame of `dl`; returns uint8 RGB [height, width, 3], top row first."""
         self.backend.make_current()
+        self._start_profile()
+        fr = self._upload(dl)
+        self._mark("upload")
+        if fr.shadows:
+            self._shadow_map(fr)
+            self._mark("shadow_map")
+        self._base_layer(fr)
+        if self.settings.floor:
+            self._floor(fr)
+            self._mark("floor")
+            if fr.shadows:
+                self._floor_shadow(fr)
+                self._mark("floor_shadow")
+        self._trails(fr)
+        self._mark("trails")
+        rect, layer = None, fr.base
+        if self.samples:
+            rect = self._screen_rect(dl, dl.camera)
+            if rect is not None:
+                layer = self._layer_clear(fr, rect)
+                self._mark("layer_clear")
+        if rect is not None or not self.samples:   # MSAA with nothing on screen: no figure pass
+            self._figures(fr, layer)
+            self._mark("figures")
+        self._resolve(rect)
+        self._mark("resolve")
+        out = self._readback()
+        self._mark("readback")
+        return out
+
+    def _start_profile(self) -> None:
+        """With `profile` on: finish queued GL work so the first stage starts from a clean clock."""
         if self.profile is not None:
             import time
 
             self.ctx.finish()
             self._t = time.process_time()
-        P = self._progs()
-        shadows, flat, fog, edge = self.variant
+
+    def _upload(self, dl: DrawList) -> _Frame:
+        """Phase "upload": write this frame's instance arrays ([N, 24] float32 each) into their GPU
+        buffers and place the light. Groups are uploaded once per (kind, LOD, group index), so each
+        group keeps its own buffer across frames; non-marker groups are uploaded a second time at
+        SHADOW_LOD as shadow casters (shadows are soft anyway: the coarsest tessellation will do).
+        With aa="edge" instances are sorted far to near first (blended silhouettes need it)."""
         cam = dl.camera
-        vp = cam.view_proj(self.width / self.height)
+        shadows, _flat, _fog, edge = self.variant
         draws: dict[str, list[tuple[Any, Any, int]]] = {"opaque": [], "ghost": [], "marker": []}
         casters: list[tuple[Any, Any, int]] = []
-        groups = dl.groups
-        if edge:
-            groups = self._back_to_front(groups, cam)
+        groups = self._back_to_front(dl.groups, cam) if edge else dl.groups
         for i, (kind, lod, inst) in enumerate(groups):
             if len(inst):
                 draws[kind].append(self.upload_instances((kind, lod, i), inst))
                 if kind != "marker":
-                    # shadows are soft anyway: casters use the coarsest tessellation
                     casters.append(self.upload_instances(("caster", SHADOW_LOD, i), inst))
         light_vp, light_centre = self.light_frame(dl.focus, dl.shadow_radius)
-        self._mark("upload")
+        return _Frame(dl=dl, progs=self._progs(), shadows=shadows, edge=edge,
+                      vp=cam.view_proj(self.width / self.height), light_vp=light_vp, light_centre=light_centre,
+                      draws=draws, casters=casters)
 
-        if shadows:
-            self.shadow_fbo.use()
-            ctx.viewport = (0, 0, self.shadow_size, self.shadow_size)
-            self.shadow_fbo.clear(depth=1.0)
-            ctx.enable(mgl.DEPTH_TEST | mgl.CULL_FACE)
-            ctx.disable(mgl.BLEND)
-            ctx.cull_face = "front"        # back faces into the map: no acne on lit surfaces
-            self.p_depth["u_view_proj"].write(_m(light_vp))
-            for _, dep, n in casters:
-                dep.render(mgl.TRIANGLES, instances=n)
-            if dl.meshes or dl.ghost_meshes:
-                self.p_skin_depth["u_view_proj"].write(_m(light_vp))
-                for md in dl.meshes + dl.ghost_meshes:
-                    self._bind_bones(md)
-                    self._mesh_vaos(md.mesh)[1].render(mgl.TRIANGLES)
-            ctx.cull_face = "back"
-            self.shadow_tex.use(location=0)
-            self._mark("shadow_map")
+    def _shadow_map(self, fr: _Frame) -> None:
+        """Phase "shadow_map": depth of every caster (instanced capsules, skinned meshes and their
+        ghosts) from the light into `shadow_tex` (shadow_size^2 texels), bound to texture unit 0.
+        Back faces go into the map (front-face culling), so lit surfaces show no shadow acne."""
+        ctx, mgl, dl = self.ctx, self._mgl, fr.dl
+        self.shadow_fbo.use()
+        ctx.viewport = (0, 0, self.shadow_size, self.shadow_size)
+        self.shadow_fbo.clear(depth=1.0)
+        ctx.enable(mgl.DEPTH_TEST | mgl.CULL_FACE)
+        ctx.disable(mgl.BLEND)
+        ctx.cull_face = "front"
+        self.p_depth["u_view_proj"].write(_m(fr.light_vp))
+        for _, dep, n in fr.casters:
+            dep.render(mgl.TRIANGLES, instances=n)
+        if dl.meshes or dl.ghost_meshes:
+            self.p_skin_depth["u_view_proj"].write(_m(fr.light_vp))
+            for md in dl.meshes + dl.ghost_meshes:
+                self._bind_bones(md)
+                self._mesh_vaos(md.mesh)[1].render(mgl.TRIANGLES)
+        ctx.cull_face = "back"
+        self.shadow_tex.use(location=0)
 
-        # Base layer (background, floor, floor shadows, trails): drawn once per pixel at the output
-        # size (the floor is analytically anti-aliased), or at 2x for supersampling.
-        base = self.fbo if self.scale > 1 else self.out_fbo
+    def _base_layer(self, fr: _Frame) -> None:
+        """Bind and clear the base layer (background, floor, floor shadows, trails) and set the
+        per-frame uniforms of every program. The base layer is drawn once per pixel at the output
+        size (the floor is analytically anti-aliased), or at 2x (rw x rh) for supersampling.
+
+        Sets `fr.base`, `fr.dist` (camera distance in cm; 1.6 x the view height when orthographic:
+        fog, floor fade and floor size scale with it) and `fr.focus_xz` (view centre on the floor,
+        cm). Leaves depth test, culling and blending off: the floor, drawn first, is a plane and
+        needs no depth test or depth writes, so figures are never hidden by it in either
+        anti-aliasing path."""
+        ctx, s, mgl, P, cam = self.ctx, self.settings, self._mgl, fr.progs, fr.dl.camera
+        fr.base = base = self.fbo if self.scale > 1 else self.out_fbo
         base.use()
         ctx.viewport = (0, 0, self.rw, self.rh)
         bg = s.background
@@ -525,53 +601,65 @@ class Engine:
         dist = float(np.linalg.norm(np.asarray(cam.eye) - np.asarray(cam.target)))
         if cam.projection == "orthographic":
             dist = cam.ortho_height * 1.6
+        fr.dist = dist
         fog_k = s.fog_density / (2.2 * dist)
-        vpb, lvb = _m(vp), _m(light_vp)
-        focus_xz = (float(cam.target[0]), float(cam.target[2]))   # the floor fades around the view centre
+        vpb, lvb = _m(fr.vp), _m(fr.light_vp)
+        fr.focus_xz = (float(cam.target[0]), float(cam.target[2]))   # the floor fades around the view centre
         fade = (FLOOR_FADE[0] * dist, FLOOR_FADE[1] * dist)
-        floors = (P.floor,) if P.floor_inner is None else (P.floor, P.floor_inner)
-        for prog in (P.lit, P.floor_shadow, P.trail, P.skin) + floors:
+        for prog in (P.lit, P.floor_shadow, P.trail, P.skin) + fr.floors:
             self._set(prog, "u_view_proj", vpb)
             self._set(prog, "u_light_vp", lvb)
             self._set(prog, "u_eye", eye)
             self._set(prog, "u_fog_k", float(fog_k))
-            self._set(prog, "u_focus", focus_xz)
+            self._set(prog, "u_focus", fr.focus_xz)
             self._set(prog, "u_fade", fade)
-
-        # The floor is the first thing drawn and a plane: no depth test or depth writes needed
-        # (figures are then never hidden by the floor, in either anti-aliasing path).
         ctx.disable(mgl.DEPTH_TEST | mgl.CULL_FACE | mgl.BLEND)
-        if s.floor:
-            for fp in floors:
-                self._set(fp, "u_center", focus_xz)
-                self._set(fp, "u_half", FLOOR_HALF * dist)   # just past the fade into the background
-                self._set(fp, "u_floor_y", float(dl.floor_y))
-            # Rows of the frame whose floor lies entirely inside the fade radius (fade = 0) are drawn
-            # with the variant that skips the fade: same quad, so the pixels are bit-identical.
-            split = 0 if P.floor_inner is None else self._inner_rows(vp, dl.floor_y, focus_xz, FLOOR_FADE[0] * dist)
-            if split:
-                ctx.scissor = (0, 0, self.rw, split)
-                P.floor_inner_vao.render(mgl.TRIANGLE_STRIP)
-                if split < self.rh:
-                    ctx.scissor = (0, split, self.rw, self.rh - split)
-                    P.floor_vao.render(mgl.TRIANGLE_STRIP)
-                ctx.scissor = None
-            else:
+
+    def _floor(self, fr: _Frame) -> None:
+        """Phase "floor": the checker quad (FLOOR_HALF camera distances across, fading into the
+        background between FLOOR_FADE camera distances of the view centre). Rows of the frame whose
+        floor lies entirely inside the fade radius are drawn with the variant that skips the fade
+        computation: same quad, so the pixels are bit-identical, only cheaper."""
+        ctx, mgl, P, dist = self.ctx, self._mgl, fr.progs, fr.dist
+        for fp in fr.floors:
+            self._set(fp, "u_center", fr.focus_xz)
+            self._set(fp, "u_half", FLOOR_HALF * dist)   # just past the fade into the background
+            self._set(fp, "u_floor_y", float(fr.dl.floor_y))
+        split = 0 if P.floor_inner is None else self._inner_rows(fr.vp, fr.dl.floor_y, fr.focus_xz,
+                                                                  FLOOR_FADE[0] * dist)
+        if split:
+            ctx.scissor = (0, 0, self.rw, split)
+            P.floor_inner_vao.render(mgl.TRIANGLE_STRIP)
+            if split < self.rh:
+                ctx.scissor = (0, split, self.rw, self.rh - split)
                 P.floor_vao.render(mgl.TRIANGLE_STRIP)
-            self._mark("floor")
-            if shadows:
-                # Shadows on the floor: multiply the casters' footprint only (few pixels pay for PCF).
-                cast = [inst for kind, _, inst in dl.groups if kind != "marker" and len(inst)]
-                cast_arr = np.concatenate(cast) if cast and not (dl.meshes or dl.ghost_meshes) else None
-                self.footprint_vbo.write(self._footprint(light_centre, dl.shadow_radius, dl.floor_y,
-                                                         cast_arr).tobytes())
-                ctx.enable(mgl.BLEND)
-                ctx.blend_func = mgl.DST_COLOR, mgl.ZERO
-                P.floor_shadow_vao.render(mgl.TRIANGLE_STRIP)
-                self._mark("floor_shadow")
+            ctx.scissor = None
+        else:
+            P.floor_vao.render(mgl.TRIANGLE_STRIP)
+
+    def _floor_shadow(self, fr: _Frame) -> None:
+        """Phase "floor_shadow": multiply the floor by the shadow map, over the casters' footprint
+        only (a floor quad [4, 3] from `_footprint`), so few pixels pay for the PCF lookups. With
+        skinned meshes in the frame the footprint is the whole shadow frustum (their extent is not
+        known on the CPU). Leaves blending on."""
+        ctx, mgl, dl = self.ctx, self._mgl, fr.dl
+        cast = [inst for kind, _, inst in dl.groups if kind != "marker" and len(inst)]
+        cast_arr = np.concatenate(cast) if cast and not (dl.meshes or dl.ghost_meshes) else None
+        self.footprint_vbo.write(self._footprint(fr.light_centre, dl.shadow_radius, dl.floor_y,
+                                                 cast_arr).tobytes())
+        ctx.enable(mgl.BLEND)
+        ctx.blend_func = mgl.DST_COLOR, mgl.ZERO
+        fr.progs.floor_shadow_vao.render(mgl.TRIANGLE_STRIP)
+
+    def _trails(self, fr: _Frame) -> None:
+        """Phase "trails": alpha-blended ribbons on the floor, each revealed up to the current frame
+        (2 vertices per source frame; fewer than 4 vertices draw nothing). They lie on the floor:
+        drawn over it without depth writes, so they never cover figures. Leaves depth test on for
+        the figures."""
+        ctx, mgl, P, dl, base = self.ctx, self._mgl, fr.progs, fr.dl, fr.base
         ctx.enable(mgl.BLEND)
         ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
-        base.depth_mask = False     # trails lie on the floor: drawn over it, never over figures
+        base.depth_mask = False
         for tr in dl.trails:
             self._set(P.trail, "u_now", float(dl.frame))
             self._set(P.trail, "u_span", float(tr.span))
@@ -581,65 +669,83 @@ class Engine:
                 self._trail_vao(tr).render(mgl.TRIANGLE_STRIP, vertices=n)
         base.depth_mask = True
         ctx.enable(mgl.DEPTH_TEST)
-        self._mark("trails")
 
-        # Figure layer. With MSAA the figures go into a multisampled layer with a transparent
-        # background, limited (scissor) to their screen rectangle, and are composited over the base:
-        # MSAA then costs in proportion to the figures' area, not the frame's.
-        rect = None
-        layer = base
-        if self.samples:
-            rect = self._screen_rect(dl, cam)
-            if rect is not None:
-                x, y, w, h = rect
-                layer = self._layer(w, h)
-                layer.use()
-                layer.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-                ctx.viewport = (0, 0, w, h)
-                # crop the projection to the rectangle: NDC of the rectangle -> the layer's [-1, 1]
-                x0, x1 = 2.0 * x / self.rw - 1.0, 2.0 * (x + w) / self.rw - 1.0
-                y0, y1 = 2.0 * y / self.rh - 1.0, 2.0 * (y + h) / self.rh - 1.0
-                crop = np.eye(4)
-                crop[0, 0], crop[0, 3] = 2.0 / (x1 - x0), -(x1 + x0) / (x1 - x0)
-                crop[1, 1], crop[1, 3] = 2.0 / (y1 - y0), -(y1 + y0) / (y1 - y0)
-                cvp = _m(crop @ vp)
-                for prog in (P.lit, P.skin):
-                    self._set(prog, "u_view_proj", cvp)
-                self._mark("layer_clear")
-        if rect is not None or not self.samples:
-            ctx.enable(mgl.BLEND)
-            # premultiplied-alpha "over" for the alpha channel (the layer is composited later)
-            ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA, mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
-            layer.depth_mask = False
-            for lit, _, n in draws["marker"]:
-                lit.render(mgl.TRIANGLES, instances=n)
-            layer.depth_mask = True
-            if not edge:
-                ctx.disable(mgl.BLEND)
-            ctx.enable(mgl.CULL_FACE)
-            for lit, _, n in draws["opaque"]:
-                lit.render(mgl.TRIANGLES, instances=n)
+    def _rect_ndc(self, rect: tuple[int, int, int, int]) -> tuple[float, float, float, float]:
+        """(x0, y0, x1, y1): the render-target rectangle `rect` (x, y, w, h in px, GL bottom-left
+        origin) in normalised device coordinates [-1, 1]."""
+        x, y, w, h = rect
+        return (2.0 * x / self.rw - 1.0, 2.0 * y / self.rh - 1.0,
+                2.0 * (x + w) / self.rw - 1.0, 2.0 * (y + h) / self.rh - 1.0)
+
+    def _layer_clear(self, fr: _Frame, rect: tuple[int, int, int, int]) -> Any:
+        """Phase "layer_clear" (MSAA only): bind and clear the multisampled figure layer to
+        transparent, sized to the figures' screen rectangle `rect` (x, y, w, h px) rather than the
+        frame, so MSAA costs in proportion to the figures' area; the layer is composited over the
+        base in `_resolve`. Crops the figure programs' projection to the rectangle (its NDC ->
+        the layer's [-1, 1]). Returns the layer framebuffer."""
+        ctx, P = self.ctx, fr.progs
+        _, _, w, h = rect
+        layer = self._layer(w, h)
+        layer.use()
+        layer.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.viewport = (0, 0, w, h)
+        x0, y0, x1, y1 = self._rect_ndc(rect)
+        crop = np.eye(4)
+        crop[0, 0], crop[0, 3] = 2.0 / (x1 - x0), -(x1 + x0) / (x1 - x0)
+        crop[1, 1], crop[1, 3] = 2.0 / (y1 - y0), -(y1 + y0) / (y1 - y0)
+        cvp = _m(crop @ fr.vp)
+        for prog in (P.lit, P.skin):
+            self._set(prog, "u_view_proj", cvp)
+        return layer
+
+    def _figures(self, fr: _Frame, layer: Any) -> None:
+        """Phase "figures", into `layer` (the MSAA figure layer, else the base layer): contact
+        markers (blended, no depth writes), opaque capsules (blended only with aa="edge", for the
+        analytic silhouettes), skinned meshes, then ghosts. Blending uses premultiplied-alpha "over"
+        for the alpha channel, because the MSAA layer is composited later."""
+        ctx, mgl, P, dl, draws = self.ctx, self._mgl, fr.progs, fr.dl, fr.draws
+        ctx.enable(mgl.BLEND)
+        ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA, mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
+        layer.depth_mask = False
+        for lit, _, n in draws["marker"]:
+            lit.render(mgl.TRIANGLES, instances=n)
+        layer.depth_mask = True
+        if not fr.edge:
             ctx.disable(mgl.BLEND)
-            for md in dl.meshes:
-                self._set(P.skin, "u_color", md.color)
-                self._bind_bones(md)
-                self._mesh_vaos(md.mesh)[0].render(mgl.TRIANGLES)
-            if draws["ghost"] or dl.ghost_meshes:
-                # Ghosts: depth pre-pass (blend ZERO, ONE keeps the colour; moderngl's color_mask
-                # does not reach GL here), then colour only the nearest surface (no inner faces).
-                ctx.enable(mgl.BLEND)
-                ctx.blend_func = mgl.ZERO, mgl.ONE
-                self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
-                ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA, mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
-                ctx.depth_func = "<="
-                layer.depth_mask = False
-                self._draw_ghosts(draws["ghost"], dl.ghost_meshes, P)
-                layer.depth_mask = True
-                ctx.depth_func = "<"
-                ctx.disable(mgl.BLEND)
-            ctx.disable(mgl.CULL_FACE)
-            self._mark("figures")
+        ctx.enable(mgl.CULL_FACE)
+        for lit, _, n in draws["opaque"]:
+            lit.render(mgl.TRIANGLES, instances=n)
+        ctx.disable(mgl.BLEND)
+        for md in dl.meshes:
+            self._set(P.skin, "u_color", md.color)
+            self._bind_bones(md)
+            self._mesh_vaos(md.mesh)[0].render(mgl.TRIANGLES)
+        if draws["ghost"] or dl.ghost_meshes:
+            self._ghosts(fr, layer)
+        ctx.disable(mgl.CULL_FACE)
 
+    def _ghosts(self, fr: _Frame, layer: Any) -> None:
+        """Translucent ghosts in two passes: a depth pre-pass (blend ZERO, ONE keeps the colour;
+        moderngl's color_mask does not reach GL here), then colour at depth <= the pre-pass, so
+        only each ghost's nearest surface is blended (no inner faces show through)."""
+        ctx, mgl, P, dl = self.ctx, self._mgl, fr.progs, fr.dl
+        ctx.enable(mgl.BLEND)
+        ctx.blend_func = mgl.ZERO, mgl.ONE
+        self._draw_ghosts(fr.draws["ghost"], dl.ghost_meshes, P)
+        ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA, mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
+        ctx.depth_func = "<="
+        layer.depth_mask = False
+        self._draw_ghosts(fr.draws["ghost"], dl.ghost_meshes, P)
+        layer.depth_mask = True
+        ctx.depth_func = "<"
+        ctx.disable(mgl.BLEND)
+
+    def _resolve(self, rect: tuple[int, int, int, int] | None) -> None:
+        """Phase "resolve": bring the frame to `out_fbo` (width x height). MSAA: composite the
+        figure layer (premultiplied alpha, texelFetch of every sample in a shader: ~2x cheaper than
+        a blit on llvmpipe) by a quad over `rect` only. SSAA: 2x2 box downsample of the big
+        target. Otherwise everything is already in `out_fbo`: nothing to do."""
+        ctx, mgl = self.ctx, self._mgl
         if rect is not None:
             self.out_fbo.use()
             ctx.viewport = (0, 0, self.width, self.height)
@@ -648,8 +754,9 @@ class Engine:
             ctx.blend_func = mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA
             self.ms_tex.use(location=3)
             self.p_resolve["u_offset"].value = (int(rect[0]), int(rect[1]))
+            x0, y0, x1, y1 = self._rect_ndc(rect)
             self.rect_vbo.write(np.array([x0, y0, x1, y0, x0, y1, x1, y1], dtype=np.float32).tobytes())
-            self.rect_resolve_vao.render(mgl.TRIANGLE_STRIP)   # a quad over the rectangle only
+            self.rect_resolve_vao.render(mgl.TRIANGLE_STRIP)
             ctx.disable(mgl.BLEND)
         elif self.scale > 1:
             self.out_fbo.use()
@@ -657,12 +764,13 @@ class Engine:
             ctx.disable(mgl.DEPTH_TEST)
             self.big_tex.use(location=2)
             self.down_vao.render(mgl.TRIANGLE_STRIP)
-        self._mark("resolve")
+
+    def _readback(self) -> np.ndarray:
+        """Phase "readback": `out_fbo` into a reused byte buffer, flipped to top row first; returns
+        a fresh uint8 array [height, width, 3] (the buffer is overwritten by the next frame)."""
         self.out_fbo.read_into(self._readbuf, components=3, alignment=1)
         img = np.frombuffer(self._readbuf, dtype=np.uint8).reshape(self.height, self.width, 3)
-        out = np.ascontiguousarray(img[::-1])
-        self._mark("readback")
-        return out
+        return np.ascontiguousarray(img[::-1])
 
     @staticmethod
     def _back_to_front(groups: list[tuple[str, int, np.ndarray]], cam: Camera) -> list[tuple[str, int, np.ndarray]]:

@@ -4,15 +4,15 @@ Why a module of its own: pages are the product a user opens first, and they must
 `file://` with no network (all assets are local files copied next to the page; a
 Content-Security-Policy meta tag forbids remote loads), show user text safely (Jinja2 autoescape;
 data for scripts goes through `|tojson` into `<script type="application/json">`), and keep the
-videos of a row in sync (templates/assets/report.js).
+videos of a row in sync (renderer/templates/assets/report.js).
 
 The renderer never imports flowcore: callers hand over plain data (dataclasses below, strings,
 numbers) and plain arrays (positions [T, J, 3] in cm, Y up; contacts [T, 4] bool in the order
 L heel, L toe, R heel, R toe; fps in frames per second).
 
 3D viewer: a Clip with `motion3d` (positions, parents, fps) gets a "3D" button on its cell that
-opens an orbit/scrub WebGL2 view of its joints (templates/assets/viewer.js), synced with the row's
-videos. The joints are written as a small script file per clip, `<page stem>.motion/<hash>.js`
+opens an orbit/scrub WebGL2 view of its joints (renderer/templates/assets/viewer.js), synced with
+the row's videos. The joints are written as a small script file per clip, `<page stem>.motion/<hash>.js`
 beside the page, assigning `window.FLOWREEL_MOTIONS[hash]` (a <script>, because Chromium blocks
 fetch/XHR from file:// pages); the file holds numbers only, no user text.
 """
@@ -35,7 +35,8 @@ import numpy as np
 
 from renderer.errors import RenderInputError
 
-TEMPLATE_DIR = Path(__file__).resolve().parents[1] / "templates"
+#: The Jinja page templates and their assets (package data: they ship in the wheel).
+TEMPLATE_DIR = Path(__file__).resolve().parent / "templates"
 ASSET_DIR = TEMPLATE_DIR / "assets"
 
 #: No remote loads: everything comes from the page's own folder (file://), data: or blob: URLs.
@@ -149,7 +150,8 @@ class IndexPage:
 # --------------------------------------------------------------------------------------------------
 
 def make_environment(template_dir: str | Path | None = None) -> jinja2.Environment:
-    """Jinja2 environment over `templates/` with autoescape on for every template (HTML only).
+    """Jinja2 environment over `template_dir` (default `TEMPLATE_DIR`, renderer/templates/) with
+    autoescape on for every template (HTML only).
 
     StrictUndefined: a misspelt variable fails loudly instead of rendering as nothing.
     """
@@ -197,7 +199,7 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 
 def render_template(name: str, context: Mapping[str, Any], path: str | Path,
                     env: jinja2.Environment | None = None) -> Path:
-    """Render `templates/<name>` with `context` to `path` (atomic)."""
+    """Render `TEMPLATE_DIR/<name>` with `context` to `path` (atomic)."""
     env = env or make_environment()
     html = env.get_template(name).render(**context)
     write_text_atomic(path, html)
@@ -205,7 +207,7 @@ def render_template(name: str, context: Mapping[str, Any], path: str | Path,
 
 
 def copy_assets(dest_dir: str | Path, names: Iterable[str] = ("report.css", "report.js", "viewer.js")) -> list[Path]:
-    """Copy page assets from templates/assets/ into `dest_dir` (atomic per file); returns the copies."""
+    """Copy page assets from TEMPLATE_DIR/assets/ into `dest_dir` (atomic per file); returns the copies."""
     dest = Path(dest_dir)
     out = []
     for name in names:
@@ -451,7 +453,7 @@ def _table(rows: Sequence[Row], attr: str) -> list[tuple[str, list[list[str]]]]:
 
 
 # --------------------------------------------------------------------------------------------------
-# 3D viewer data (templates/assets/viewer.js)
+# 3D viewer data (renderer/templates/assets/viewer.js)
 # --------------------------------------------------------------------------------------------------
 
 #: Bone radius per body part (renderer.mannequin.body_part of the bone's parent joint), as a share of

@@ -28,7 +28,7 @@ def degrees(e: api.Engine, prompt: str, seed: int, w_text: float) -> float:
 
 
 def crops(data: str, n_clips: int = 40, per_clip: int = 5) -> None:
-    from flowcore.evaluation.evaluate import clip_motion
+    from flowcore.evaluation.common import clip_motion
     from flowcore.evaluation.evaluator import CacheView
 
     v = CacheView(data)

@@ -142,7 +142,8 @@ def test_copy_job_runs_without_loading_the_model(tmp_path: Path, data_root: Path
                                                  monkeypatch):
     from flowcore.batch import runner
     from flowcore.motion.presets import skeleton_preset
-    from flowcore.batch.runner import Runner, _baseline_target, default_executor
+    from flowcore.batch.execution import baseline_target
+    from flowcore.batch.runner import Runner, default_executor
 
     codes = runner.code_versions()  # fixed: others editing flowcore/ mid-test must not void the cache
     monkeypatch.setattr(runner, "code_versions", lambda: codes)
@@ -163,10 +164,10 @@ def test_copy_job_runs_without_loading_the_model(tmp_path: Path, data_root: Path
     out = Motion.load(res.out_dir / "tasks" / "c" / "motion.npz")
     assert out.meta["method"] == "copy" and out.n_frames == 60
     src = load_motion(walk_path, topology="flowreel22").cropped(0, 3).cropped(0.5, 2)
-    want = baselines.copy_retarget(src, _baseline_target(job.tasks["c"].skeleton, "default"))
+    want = baselines.copy_retarget(src, baseline_target(job.tasks["c"].skeleton, "default"))
     np.testing.assert_allclose(out.positions(), want.positions(), atol=1e-3)
     assert Motion.load(res.out_dir / "tasks" / "k" / "motion.npz").meta["method"] == "copy_ik"
-    assert _baseline_target(job.tasks["c"].skeleton, "default").name == skeleton_preset("tall").name
+    assert baseline_target(job.tasks["c"].skeleton, "default").name == skeleton_preset("tall").name
     # a changed crop reruns only that task
     job2 = _job(tmp_path, data_root,
                 "  - {id: c, kind: retarget, source: src, target_skeleton: tall, method: copy, start: 1, seconds: 2}\n"

@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from flowcore.evaluation import evaluate as E
+from flowcore.base.errors import InputError
+from flowcore.evaluation import common, editing, retargeting
 from flowcore.evaluation.evaluator import CacheView
+from flowcore.motion.baselines import copy_retarget
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
@@ -37,44 +39,44 @@ def view(tiny_cache) -> CacheView:
 
 def test_copy_is_identity_on_own_skeleton_and_exact_on_same_character(view):
     c = int(view.clips("test", ["mixamo"])[0])
-    src = E.clip_motion(view, c, frames=60)
-    cp = E.copy_retarget(src, src.skeleton)
+    src = common.clip_motion(view, c, frames=60)
+    cp = copy_retarget(src, src.skeleton)
     assert cp.meta["root_scale"] == 1.0
     assert np.array_equal(cp.positions(), src.positions())  # bit-identical, not just close
-    gt = E.clip_motion(view, c, frames=60)
-    err = E.retarget_errors(cp.positions(), gt.positions(), gt.skeleton, cp.contacts, gt.contacts, view.fps)
+    gt = common.clip_motion(view, c, frames=60)
+    err = retargeting.retarget_errors(cp.positions(), gt.positions(), gt.skeleton, cp.contacts, gt.contacts, view.fps)
     assert err["mse"] == 0.0 and err["contact_acc"] == 1.0 and err["frame_contact_acc"] == 1.0
     assert err["bone_err"] < 1e-9
 
 
 def test_copy_between_characters_has_error_and_scales_the_root(view):
-    pairs = E.mixamo_pairs(view, "test", None)
+    pairs = retargeting.mixamo_pairs(view, "test", None)
     assert pairs and all(view.name[a] == view.name[t] and view.character[a] != view.character[t] for a, t in pairs)
     a, t = pairs[0]
-    src, gt = E.clip_motion(view, a, frames=60), E.clip_motion(view, t, frames=60)
-    cp = E.copy_retarget(src, gt.skeleton)
+    src, gt = common.clip_motion(view, a, frames=60), common.clip_motion(view, t, frames=60)
+    cp = copy_retarget(src, gt.skeleton)
     ratio = gt.skeleton.hip_height() / src.skeleton.hip_height()
     assert abs(ratio - 1.0) > 0.02  # Aj and Kaya differ in size
     start = src.root_pos[0] * [1, 0, 1]  # the path is scaled about the start; heights about the floor
     assert np.allclose(cp.root_pos, (src.root_pos - start) * ratio + start)
     assert np.allclose(cp.root_pos[0, [0, 2]], src.root_pos[0, [0, 2]])
-    err = E.retarget_errors(cp.positions(), gt.positions(), gt.skeleton, cp.contacts, gt.contacts, view.fps)
+    err = retargeting.retarget_errors(cp.positions(), gt.positions(), gt.skeleton, cp.contacts, gt.contacts, view.fps)
     # Mixamo's own retarget is close to Copy (reference notes: median ~0.5 x10^3), but not equal
     print(f"Copy {view.character[a]} -> {view.character[t]} '{view.name[t]}': MSE x10^3 {err['mse']:.3f}, "
           f"skate {err['skate']:.2f} cm/s, contact acc {err['contact_acc']:.3f}")
     assert 1e-4 < err["mse"] < 20.0
     # the error ignores where the clip starts on the floor plane and where each motion's floor is
     shifted = cp.positions() + np.array([13.0, 2.5, -7.0])
-    err2 = E.retarget_errors(shifted, gt.positions(), gt.skeleton, None, None, view.fps)
+    err2 = retargeting.retarget_errors(shifted, gt.positions(), gt.skeleton, None, None, view.fps)
     assert err2["mse"] == pytest.approx(err["mse"], rel=1e-9, abs=1e-12)
     # a real difference (a constant forward offset after the first frame) is counted
     moved = cp.positions().copy()
     moved[1:, :, 2] += 5.0
-    assert E.retarget_errors(moved, gt.positions(), gt.skeleton, None, None, view.fps)["mse"] > err["mse"]
+    assert retargeting.retarget_errors(moved, gt.positions(), gt.skeleton, None, None, view.fps)["mse"] > err["mse"]
 
 
 def test_val_pairs_do_not_use_test_clips(view):
-    val = E.mixamo_pairs(view, "val", None, exclude_source_splits=("test",))
+    val = retargeting.mixamo_pairs(view, "val", None, exclude_source_splits=("test",))
     assert val and all(view.split[t] == "val" and view.split[a] != "test" for a, t in val)
 
 
@@ -84,10 +86,10 @@ def test_val_pairs_do_not_use_test_clips(view):
 def test_dtw_identity_and_time_shift():
     t = np.linspace(0, 2 * np.pi, 50)
     a = np.stack([np.sin(t), np.cos(t)], 1) * 30.0
-    cost, path = E.dtw(a, a)
+    cost, path = editing.dtw(a, a)
     assert cost == 0.0 and np.array_equal(path[:, 0], path[:, 1])
     b = np.concatenate([np.repeat(a[:1], 6, 0), a[:-6]])  # the same path, 6 frames late
-    cost_b, path_b = E.dtw(a, b)
+    cost_b, path_b = editing.dtw(a, b)
     frame_aligned = np.linalg.norm(a - b, axis=1).mean()
     assert cost_b < 0.2 * frame_aligned  # DTW forgives the delay ...
     offset = np.abs(path_b[:, 0] - path_b[:, 1]).mean()
@@ -95,7 +97,7 @@ def test_dtw_identity_and_time_shift():
 
 
 def test_edit_specs_cover_style_and_hand_families(view):
-    specs = E.edit_specs(view, "train", None)
+    specs = editing.edit_specs(view, "train", None)
     fams = {s.family for s in specs}
     assert "style" in fams
     for s in specs:
@@ -122,21 +124,21 @@ def tiny_checkpoint(tiny_cache, tmp_path_factory) -> Path:
 
 
 def test_inpainting_keeps_the_known_channels(tiny_checkpoint, view):
-    eng = E.load_engine(tiny_checkpoint)  # kept for the commands below (same process)
+    eng = common.load_engine(tiny_checkpoint)  # kept for the commands below (same process)
     c = int(view.clips("train", ["bandai"])[0])
     f = view.clip_features(c, 40)
-    x, fm = E._pad_batch(eng, [f])
+    x, fm = common.pad_batch(eng, [f])
     sk = view.skeleton(c)
-    known = torch.from_numpy(E.known_channels(view.layout, sk, "hand"))
+    known = torch.from_numpy(editing.known_channels(view.layout, sk, "hand"))
     assert known[:4].all() and not known[view.layout.gen_rot6d.start + 6 * sk.index("left_wrist")]
     cond = eng.condition(["a person waves with the right hand"], [sk])
-    y = E.inpaint_sample(eng.model, cond, x, known, fm, steps=4, w_text=2.0, w_skel=1.0, seed=0)
+    y = editing.inpaint_sample(eng.model, cond, x, known, fm, steps=4, w_text=2.0, w_skel=1.0, seed=0)
     assert torch.equal(y[..., known], x[..., known])
     assert not torch.allclose(y[..., ~known], x[..., ~known])
     # the kept channels pin the decoded lower body and root path to the source's
-    pos_src = E.clip_motion(view, c, f).positions()
+    pos_src = common.clip_motion(view, c, f).positions()
     pos_out = eng.decode(y[0], sk, {}).positions()
-    pres = E.preservation(pos_src, pos_out, sk, view.fps, "hand")
+    pres = editing.preservation(pos_src, pos_out, sk, view.fps, "hand")
     print(f"inpainting (4 steps, tiny model): {pres}")
     assert pres["root_dtw_cm"] < 1e-3 and pres["lower_body_cm"] < 1e-3
 
@@ -152,13 +154,13 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, data_root, tmp_pa
     """train-evaluator, generation, retarget and edit through the CLI, with --limit, on real clips."""
     from flowcore.cli.main import main
 
-    common = ["--data", str(tiny_cache), "--threads", "1", "--quiet"]
+    cache_args = ["--data", str(tiny_cache), "--threads", "1", "--quiet"]
     ev = tmp_path / "ev"
-    assert main(["eval", "train-evaluator", *common, "--out", str(ev), "--steps", "10", "--batch-size", "8",
+    assert main(["eval", "train-evaluator", *cache_args, "--out", str(ev), "--steps", "10", "--batch-size", "8",
                  "--d-model", "32", "--layers", "1"]) == 0
     out = tmp_path / "eval"
     ck = str(tiny_checkpoint)
-    assert main(["eval", "generation", *common, "--out", str(out), "--checkpoint", ck, "--ablation", ck,
+    assert main(["eval", "generation", *cache_args, "--out", str(out), "--checkpoint", ck, "--ablation", ck,
                  "--evaluator", str(ev), "--split", "train", "--limit", "6", "--repeats", "3", "--steps", "3",
                  "--mm-prompts", "2", "--mm-samples", "2", "--batch", "4"]) == 0
     g = json.loads((out / "generation.json").read_text())
@@ -172,7 +174,7 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, data_root, tmp_pa
     md = (out / "generation.md").read_text()
     assert "| Method | R@1" in md and "nearest-neighbour" in md and "ours without joint attention" in md
 
-    assert main(["eval", "retarget", "--protocol", "cache", *common, "--out", str(out), "--checkpoint", ck,
+    assert main(["eval", "retarget", "--protocol", "cache", *cache_args, "--out", str(out), "--checkpoint", ck,
                  "--limit", "2", "--val-limit", "2", "--steps", "5", "--taus", "0.1,0.3", "--presets", "tall,child",
                  "--preset-sources", "1", "--batch", "4"]) == 0
     r = json.loads((out / "retarget_cache.json").read_text())
@@ -208,7 +210,7 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, data_root, tmp_pa
         assert 0.0 <= u["ours_subset"]["fk"]["win_vs_copy"]["win"] <= 1.0 and u["cost"]["fk"]["s_per_pair"] > 0
     assert "tau_min sweep" in (out / "retarget.md").read_text()
 
-    assert main(["eval", "edit", *common, "--out", str(out), "--checkpoint", ck, "--evaluator", str(ev),
+    assert main(["eval", "edit", *cache_args, "--out", str(out), "--checkpoint", ck, "--evaluator", str(ev),
                  "--split", "train", "--limit", "4", "--steps", "4", "--gen-steps", "3", "--taus", "0.1,0.5",
                  "--batch", "4"]) == 0
     e = json.loads((out / "edit.json").read_text())
@@ -241,30 +243,30 @@ def user_pair(data_root, mixamo_specs):
     from flowcore.model.api import resolve_skeleton
     from flowcore.motion.motion import load_motion
 
-    pairs, _ = E.user_pairs(mixamo_specs, "test")
+    pairs, _ = retargeting.user_pairs(mixamo_specs, "test")
     p = next(q for q in pairs if q.frames <= 200)
     src = load_motion(p.source_path, topology="flowreel22")
     gt = load_motion(p.target_path, topology="flowreel22")
     tpose = resolve_skeleton(str(data_root / "mixamo" / p.target), src.skeleton)
-    return E.copy_retarget(src, tpose), gt, tpose
+    return copy_retarget(src, tpose), gt, tpose
 
 
 def test_user_pairs_come_from_the_bvh_files(mixamo_specs):
-    pairs, skipped = E.user_pairs(mixamo_specs, "test")
+    pairs, skipped = retargeting.user_pairs(mixamo_specs, "test")
     print(f"{len(pairs)} test pairs, {len(skipped)} left out (length): {skipped}")
     assert len(pairs) > 600 and len({p.key for p in pairs}) == len(pairs)
     split = {(s.name, s.character): s.split for s in mixamo_specs}
     for p in pairs:
         assert p.source != p.target and split[(p.motion, p.target)] == "test" and p.fps == 60.0
-        assert E.bvh_header(p.source_path) == E.bvh_header(p.target_path) == (p.frames, p.fps)
+        assert retargeting.bvh_header(p.source_path) == retargeting.bvh_header(p.target_path) == (p.frames, p.fps)
     assert all(s["source_frames"] != s["target_frames"] for s in skipped)
     assert {"unseen motion", "unseen character", "unseen motion + character"} <= {p.stratum for p in pairs}
-    sub = E.stratified_subset(pairs, 200)
-    assert len(sub) == 200 and sub == E.stratified_subset(pairs, 200)  # deterministic
+    sub = retargeting.stratified_subset(pairs, 200)
+    assert len(sub) == 200 and sub == retargeting.stratified_subset(pairs, 200)  # deterministic
     assert [p for p in pairs if p in sub] == sub  # keeps the hash order
     assert {"unseen motion", "unseen character"} <= {p.stratum for p in sub}
     assert {p.target for p in sub if p.stratum == "unseen character"} == {"Goblin_m"}
-    val, _ = E.user_pairs(mixamo_specs, "val", exclude_source_splits=("test",))
+    val, _ = retargeting.user_pairs(mixamo_specs, "val", exclude_source_splits=("test",))
     assert val and all(split[(p.motion, p.source)] != "test" for p in val)
 
 
@@ -275,7 +277,7 @@ def test_user_copy_onto_its_own_character_scores_exactly_zero(data_root, mixamo_
     spec = next(s for s in mixamo_specs if s.split == "test")
     src = load_motion(spec.path, topology="flowreel22")
     tpose = resolve_skeleton(str(data_root / "mixamo" / spec.character), src.skeleton)
-    row = E.score_user(E.copy_retarget(src, tpose), src, tpose)
+    row = retargeting.score_user(copy_retarget(src, tpose), src, tpose)
     assert row["mse"] == 0.0 and row["mse_root"] == 0.0 and row["mse_body"] == 0.0 and row["mse_old"] == 0.0
     assert row["contact_acc"] == 1.0 and row["frame_contact_acc"] == 1.0 and row["bone_err"] < 1e-9
     assert row["frames_out"] == src.n_frames and row["root_dy_cm"] == 0.0
@@ -287,53 +289,53 @@ def test_user_protocol_does_not_refloor(user_pair):
     (5 / height)^2 / 3 x10^3. The old protocol (own floor) does not see it at all."""
     cp, gt, tpose = user_pair
     h = tpose.height()
-    exact = E.user_retarget_errors(gt.positions() + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)
+    exact = retargeting.user_retarget_errors(gt.positions() + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)
     assert exact["mse"] == pytest.approx(1e3 * 25.0 / 3.0 / h ** 2, rel=1e-9)
     assert exact["root_dy_cm"] == pytest.approx(5.0) and exact["feet_dy_cm"] == pytest.approx(5.0)
     pred = cp.positions()
-    base = E.user_retarget_errors(pred, gt.positions(), tpose, None, None, gt.fps)
-    up = E.user_retarget_errors(pred + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)
-    dy = (E.align_first_root_xz(pred, gt.positions()) - gt.positions())[..., 1].mean()
+    base = retargeting.user_retarget_errors(pred, gt.positions(), tpose, None, None, gt.fps)
+    up = retargeting.user_retarget_errors(pred + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)
+    dy = (retargeting.align_first_root_xz(pred, gt.positions()) - gt.positions())[..., 1].mean()
     assert up["mse"] - base["mse"] == pytest.approx(1e3 * (10.0 * dy + 25.0) / 3.0 / h ** 2, rel=1e-7)
     assert up["mse"] != pytest.approx(base["mse"])
-    old = E.retarget_errors(pred, gt.positions(), tpose, None, None, gt.fps)["mse"]
-    old_up = E.retarget_errors(pred + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)["mse"]
+    old = retargeting.retarget_errors(pred, gt.positions(), tpose, None, None, gt.fps)["mse"]
+    old_up = retargeting.retarget_errors(pred + [0.0, 5.0, 0.0], gt.positions(), tpose, None, None, gt.fps)["mse"]
     assert old_up == pytest.approx(old, rel=1e-9)  # re-flooring hides it
 
 
 def test_user_protocol_aligns_only_the_first_frame_root_xz(user_pair):
     cp, gt, tpose = user_pair
     pred, g = cp.positions(), gt.positions()
-    base = E.user_retarget_errors(pred, g, tpose, cp.contacts, gt.contacts, gt.fps)
-    shifted = E.user_retarget_errors(pred + [13.0, 0.0, -7.0], g, tpose, cp.contacts, gt.contacts, gt.fps)
+    base = retargeting.user_retarget_errors(pred, g, tpose, cp.contacts, gt.contacts, gt.fps)
+    shifted = retargeting.user_retarget_errors(pred + [13.0, 0.0, -7.0], g, tpose, cp.contacts, gt.contacts, gt.fps)
     for k in ("mse", "mse_root", "mse_body", "skate", "contact_acc_pos"):
         assert shifted[k] == pytest.approx(base[k], rel=1e-9, abs=1e-12), k
-    a = E.align_first_root_xz(pred + [13.0, 2.0, -7.0], g)
+    a = retargeting.align_first_root_xz(pred + [13.0, 2.0, -7.0], g)
     assert np.allclose(a[0, 0, [0, 2]], g[0, 0, [0, 2]]) and np.allclose(a[..., 1], pred[..., 1] + 2.0)
     moved = pred.copy()
     moved[1:, :, 2] += 5.0  # a real drift after the first frame is counted
-    assert E.user_retarget_errors(moved, g, tpose, None, None, gt.fps)["mse"] > base["mse"]
+    assert retargeting.user_retarget_errors(moved, g, tpose, None, None, gt.fps)["mse"] > base["mse"]
     with pytest.raises(ValueError):
-        E.user_retarget_errors(pred[:-1], g, tpose, None, None, gt.fps)
+        retargeting.user_retarget_errors(pred[:-1], g, tpose, None, None, gt.fps)
 
 
 def test_user_output_must_cover_the_clip(user_pair):
     cp, gt, tpose = user_pair
-    short = E._head(cp, gt.n_frames // 2)
-    with pytest.raises(E.InputError, match="does not cover the clip"):
-        E.score_user(short, gt, tpose)
+    short = retargeting._head(cp, gt.n_frames // 2)
+    with pytest.raises(InputError, match="does not cover the clip"):
+        retargeting.score_user(short, gt, tpose)
     half = cp.resampled(30.0)  # another frame rate is compared on the ground truth's clock
-    row = E.score_user(half, gt, tpose, old=False)
-    assert row["fps_out"] == 30.0 and row["mse"] < 1.0 + E.score_user(cp, gt, tpose, old=False)["mse"]
+    row = retargeting.score_user(half, gt, tpose, old=False)
+    assert row["fps_out"] == 30.0 and row["mse"] < 1.0 + retargeting.score_user(cp, gt, tpose, old=False)["mse"]
 
 
 def test_win_rate_on_a_hand_made_set():
-    w = E.win_rate([1.0, 2.0, 3.0, float("nan"), 0.5], [2.0, 2.0, 1.0, 1.0, 1.0])
+    w = retargeting.win_rate([1.0, 2.0, 3.0, float("nan"), 0.5], [2.0, 2.0, 1.0, 1.0, 1.0])
     assert w == {"win": 0.5, "tie": 0.25, "n": 4}
-    assert E.win_rate([], [])["n"] == 0
+    assert retargeting.win_rate([], [])["n"] == 0
     rows = [{"stratum": "unseen motion", "copy": {"mse": c}, "fk": {"mse": f}}
             for c, f in ((1.0, 0.5), (2.0, 3.0), (4.0, 1.0))]
-    s = E._summaries(rows, ("copy", "fk"))
+    s = retargeting._summaries(rows, ("copy", "fk"))
     assert s["fk"]["win_vs_copy"]["win"] == pytest.approx(2 / 3) and s["copy"]["win_vs_copy"]["tie"] == 1.0
     m = s["fk"]["metrics"]["mse"]
     assert (m["mean"], m["median"], m["max"], m["n"]) == (1.5, 1.0, 3.0, 3)

@@ -13,7 +13,7 @@ import pytest
 from flowcore.cli.main import main
 from flowcore.base.errors import InputError, JobError
 from flowcore.batch.jobs import load_job, parse_job, safe_output_path
-from flowcore.batch.runner import Layout
+from flowcore.batch.layout import Layout
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,6 +1,6 @@
 """Renderer core checked on real pixels: projection, sides, colours, floor, shadows, meshes, layout.
 
-All scenes are small synthetic arrays (renderer.synthetic: forward kinematics of a 22-joint
+All scenes are small synthetic arrays (devkit.synthetic: forward kinematics of a 22-joint
 skeleton), so these tests need no data; they need an off-screen GL context (EGL or OSMesa).
 """
 
@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
+from devkit.synthetic import tpose, walking_character
 from renderer import Character, FrameStream, RenderSettings, Scene
 from renderer.errors import GLUnavailableError, RenderInputError
-from renderer.synthetic import tpose, walking_character
 
 pytestmark = pytest.mark.gl
 

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from devkit.synthetic import walking_character
 from renderer import Scene
 from renderer.golden import GoldenCase, check_scenes, compare_images, diff_image
-from renderer.synthetic import walking_character
 
 pytestmark = [pytest.mark.gl, pytest.mark.usefixtures("gl")]
 

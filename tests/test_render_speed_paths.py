@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from devkit.synthetic import walking_character
 from renderer import FrameStream, RenderSettings, Scene
 from renderer.encode import VideoWriter, encoder_args, read_video_frames
 from renderer.errors import EncoderError
 from renderer.settings import H264_CRF, H264_PRESET, H264_TUNE
-from renderer.synthetic import walking_character
 
 
 def _frames(n: int = 30) -> list[np.ndarray]:
@@ -82,7 +82,7 @@ def test_llvmpipe_rasterises_in_the_calling_thread_by_default_without_leaking_th
     import sys
 
     code = ("import os; from renderer import FrameStream, RenderSettings, Scene; "
-            "from renderer.synthetic import walking_character\n"
+            "from devkit.synthetic import walking_character\n"
             "with FrameStream(Scene([walking_character(n_frames=3)]), RenderSettings(width=64, height=64)) as fs:\n"
             "    fs.frame(0)\n"
             "    r = fs.backend.renderer\n"

@@ -17,7 +17,10 @@ import pytest
 
 from flowcore.base.errors import JobError
 from flowcore.batch.jobs import OKABE_ITO, load_job, method_colors
-from flowcore.batch.runner import Executor, Layout, Runner, render_task
+from flowcore.batch.execution import Executor
+from flowcore.batch.layout import Layout
+from flowcore.batch.rendering import render_task
+from flowcore.batch.runner import Runner
 
 REPO = Path(__file__).parents[1]
 WALK = "${data_root}/bandai2/data/dataset-2_walk_normal_001.bvh.gz"

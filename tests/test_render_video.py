@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from devkit.synthetic import walking_character
 from renderer import (FrameStream, RenderSettings, Scene, render_filmstrip, render_frames, render_grid,
                       render_poster, render_thumbnail, render_video)
 from renderer.encode import probe_video, read_video_frames
-from renderer.synthetic import walking_character
 
 pytestmark = [pytest.mark.gl, pytest.mark.usefixtures("gl")]
 
@@ -52,7 +52,7 @@ def test_webm_vp9_decodes(tmp_path):
 
 @pytest.mark.browser
 def test_mp4_plays_in_chromium_and_mp4v_does_not(tmp_path):
-    from renderer.browser import find_chromium, probe_video_playback
+    from devkit.browser import find_chromium, probe_video_playback
     from renderer.encode import ffmpeg_exe
 
     if find_chromium() is None:

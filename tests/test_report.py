@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from devkit.browser import find_chromium
+from devkit.devtools import Chromium
 from renderer import report
-from renderer.browser import find_chromium
-from renderer.devtools import Chromium
 
 FPS = 30.0
 

@@ -17,8 +17,11 @@ import numpy as np
 import pytest
 
 from flowcore.base.errors import InputError
-from flowcore.batch.runner import (Executor, Layout, Runner, TaskRequest, code_versions, default_executor,
-                             parse_shard, render_task, shard_assignment, sha256_file)
+from flowcore.batch.execution import Executor, TaskRequest
+from flowcore.batch.layout import Layout
+from flowcore.batch.planning import code_versions, parse_shard, sha256_file, shard_assignment
+from flowcore.batch.rendering import render_task
+from flowcore.batch.runner import Runner, default_executor
 
 pytestmark = [pytest.mark.data, pytest.mark.gl]
 REPO = Path(__file__).resolve().parents[1]
@@ -250,7 +253,7 @@ def test_failures_are_recorded_and_dependents_blocked(tmp_path, data_root):
     assert "failed: model: " in lay.index.read_text()
 
 
-# A test double for flowcore.model.api.TASKS: the runner's plumbing, not the model, is under test here.
+# A test double for the model tasks of flowcore.batch.execution.api_executor: the runner's plumbing, not the model, is under test here.
 def _shift_edit(req: TaskRequest):
     from flowcore.motion.motion import Motion
 

@@ -14,7 +14,8 @@ import pytest
 from flowcore.model import api
 from flowcore.batch.jobs import load_job
 from flowcore.motion.motion import Motion
-from flowcore.batch.runner import Executor, Runner, api_executor
+from flowcore.batch.execution import Executor, api_executor
+from flowcore.batch.runner import Runner
 
 PROMPTS = ["a person walks forward", "a person jumps", "a person walks backward"]
 

@@ -1,6 +1,6 @@
 """Cache keys follow the code a result depends on (flowcore.base.sources): editing a module in the
 import closure of the model tasks or of the renderer changes the key; editing training, evaluation,
-pages or test-only renderer modules does not."""
+pages or the golden-image check (renderer/golden.py) does not."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from flowcore.base.sources import code_hash, import_closure
-from flowcore.batch.runner import MODEL_CODE, MODEL_DATA, RENDER_CODE
+from flowcore.batch.planning import MODEL_CODE, MODEL_DATA, RENDER_CODE
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -36,11 +36,17 @@ def _keys(root: Path) -> tuple[str, str]:
     ("flowcore/motion/skeleton.py", True, True),       # both: the render bridge reads contact roles
     ("flowcore/motion/topologies/presets.yaml", True, False),
     ("renderer/engine.py", False, True),
-    ("flowcore/evaluation/evaluate.py", False, False),
+    ("flowcore/evaluation/generation.py", False, False),
     ("flowcore/training/train.py", False, False),
     ("flowcore/batch/jobs.py", False, False),
+    ("flowcore/batch/execution.py", True, False),    # the executor shapes motions (parameters, skeletons, crops)
+    ("flowcore/batch/rendering.py", False, True),    # render_task makes the pixels
+    ("flowcore/batch/runner.py", False, False),      # orchestration, pages, records: neither
+    ("flowcore/batch/pages.py", False, False),
+    ("flowcore/batch/manifest.py", False, False),
+    ("flowcore/batch/planning.py", False, False),
     ("renderer/report.py", False, False),
-    ("renderer/browser.py", False, False),
+    ("renderer/golden.py", False, False),   # check-render only: not in the render closure
 ])
 def test_a_key_changes_exactly_when_its_code_does(tree, rel, model_changes, render_changes):
     before = _keys(tree)

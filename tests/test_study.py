@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from devkit.browser import find_chromium
+from devkit.devtools import Chromium
 from flowcore.batch import study as S
 from flowcore.base.errors import InputError
 from flowcore.batch.jobs import parse_job
-from renderer.browser import find_chromium
-from renderer.devtools import Chromium
 
 FPS = 30.0
 W, H = 64, 48

@@ -46,7 +46,7 @@ TOKEN = re.compile(r"\b[stc][0-9a-z]{12}\b")
 
 
 def _motion(path: Path, scale: float = 1.0, lift: float = 0.0, speed: float = 110.0, phase: float = 0.0) -> Path:
-    from renderer import synthetic as syn
+    from devkit import synthetic as syn
 
     d = syn.walk(n_frames=N, fps=FPS, speed=speed, phase=phase)
     pos = d["positions"] * scale

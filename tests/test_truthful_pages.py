@@ -11,7 +11,10 @@ import numpy as np
 import pytest
 
 from flowcore.motion.grounding import FLOOR_ABOVE_CM, FLOOR_BELOW_CM, floor_check
-from flowcore.batch.runner import Executor, Layout, Runner, TaskRequest, render_task
+from flowcore.batch.execution import Executor, TaskRequest
+from flowcore.batch.layout import Layout
+from flowcore.batch.rendering import render_task
+from flowcore.batch.runner import Runner
 
 WALK = "${data_root}/bandai2/data/dataset-2_walk_normal_001.bvh.gz"
 
@@ -97,7 +100,7 @@ def _posters(lay: Layout, page: str, n: int = 3) -> list[np.ndarray]:
 
 
 def test_floor_check_thresholds():
-    from renderer import synthetic as syn
+    from devkit import synthetic as syn
 
     d = syn.walk(n_frames=30)
     feet = d["contact_joints"]

@@ -1,4 +1,4 @@
-"""The comparison page's 3D viewer (templates/assets/viewer.js): the per-clip joint data files that
+"""The comparison page's 3D viewer (renderer/templates/assets/viewer.js): the per-clip joint data files that
 renderer/report.py writes, the runner handing each clip's joints to the page, and the viewer in
 the real Debian chromium from file://: it draws (the WebGL canvas is not blank: the floor grid and a
 coloured figure), follows the row's scrubber and playing videos frame by frame, orbits and zooms
@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from renderer import report, synthetic
-from renderer.browser import find_chromium
-from renderer.devtools import Chromium
+from devkit import synthetic
+from devkit.browser import find_chromium
+from devkit.devtools import Chromium
+from renderer import report
 
 REPO = Path(__file__).resolve().parents[1]
 DATA_ROOT = Path(os.environ.get("FLOWREEL_DATA_ROOT", REPO.parent / "shared" / "data"))

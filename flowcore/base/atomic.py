@@ -8,12 +8,13 @@ not mkstemp's 0600. (`renderer` keeps its own copy in renderer/report.py: it mus
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import tempfile
 from pathlib import Path
-from typing import Any, BinaryIO, Callable
+from typing import Any, BinaryIO, Callable, Iterator
 
 
 def _umask() -> int:
@@ -48,9 +49,34 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def atomic_write_json(path: str | Path, obj: Any, indent: int = 1) -> None:
-    """JSON (UTF-8, strict: NaN is an error) written atomically; non-JSON values go through str()."""
-    atomic_write_text(path, json.dumps(obj, indent=indent, ensure_ascii=False, default=str, allow_nan=False) + "\n")
+def atomic_write_json(path: str | Path, obj: Any, indent: int = 1, *, ensure_ascii: bool = False,
+                      allow_nan: bool = False) -> None:
+    """JSON (UTF-8, strict by default: NaN is an error) written atomically; non-JSON values go through
+    str(). `ensure_ascii` / `allow_nan` as in json.dumps (the job runner's task.json and run.json keep
+    json.dumps' own defaults, True / True, so their bytes do not change)."""
+    atomic_write_text(path, json.dumps(obj, indent=indent, ensure_ascii=ensure_ascii, default=str,
+                                       allow_nan=allow_nan) + "\n")
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path, ext: str = "") -> Iterator[Path]:
+    """For writers that need a file name rather than a file object (ffmpeg, a video writer): yields a
+    temporary path beside `path` (".<stem>.<random>.tmp<ext>" with `ext`, so the writer sees the
+    container's extension; ".<name>.<random>.tmp" without), which is moved onto `path` when the block
+    ends without an exception and deleted otherwise."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    prefix = "." + (path.stem if ext else path.name) + "."
+    fd, name = tempfile.mkstemp(prefix=prefix, suffix=".tmp" + ext, dir=path.parent)
+    tmp = Path(name)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+        os.close(fd)
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 # ".<name>.<8 random chars>.tmp", optionally followed by an extension: the names atomic_write and

@@ -4,8 +4,10 @@ job files read them from.
 Why one place: `flowreel retarget ...` and a `kind: retarget` job task must make the same motion
 when nothing is overridden. The values are the paper's (100 integration steps, post-processing on,
 Sec. Motion Editing / Motion Retargeting weights). `flowcore.batch.jobs` builds its pydantic default
-models from these, `flowcore.cli.*` their argparse defaults; `flowcore.model.api`'s keyword
-defaults should read them too (`defaults.GENERATE.steps`, `defaults.EDIT.tau_min`, ...).
+models from these, `flowcore.cli.*` their argparse defaults, `flowcore.model.api` its keyword
+defaults (`defaults.GENERATE.steps`, `defaults.EDIT.tau_min`, ...). The typed task parameters at the
+end (`GenerateParams`, `EditParams`, ...) are what a job task's `params` are resolved with and what
+`flowcore.model.api.run_task` takes.
 
 Units: `seconds` is seconds of motion, `tau_min` is flow time in [0, 1) (the FlowEdit start time;
 smaller = stronger change), weights are classifier-free guidance scales, `steps` solver steps.
@@ -14,7 +16,8 @@ This module imports nothing heavy: it is read by `flowreel --help`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
+from typing import Any, Mapping
 
 SOLVERS = ("euler", "heun", "rk4")
 VARIANTS = ("velocity", "x1")  # FlowEdit: the paper's velocity-difference rule, or the x1-difference one
@@ -124,3 +127,121 @@ class RetargetDefaults(TransportDefaults):
 GENERATE = GenerateDefaults()
 EDIT = EditDefaults()
 RETARGET = RetargetDefaults()
+
+
+# --------------------------------------------------------------------------------------------------
+# Task parameters: one typed object per task kind, shared by the job schema (flowcore.batch.jobs
+# resolves a task's `params` field by field from these classes) and the model API
+# (flowcore.model.api.run_task takes them), so that a parameter's name is written once, here.
+# Field order is the order of a job task's `params` (run.json, task.json); cache keys sort keys.
+# --------------------------------------------------------------------------------------------------
+
+#: field metadata: the field is left out of `params` while it holds its default, so that a task that
+#: does not use it keeps its earlier cache key (a generate task's `frames`, a source crop)
+OMIT_DEFAULT = {"omit_default": True}
+
+
+@dataclass(frozen=True)
+class TaskParams:
+    """Base of the task-parameter classes: conversion from and to a job task's `params` dict."""
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, Any]) -> "TaskParams":
+        """The typed parameters of a `params` dict (keys of other kinds' parameters are ignored)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in params.items() if k in names})
+
+    def to_params(self) -> dict[str, Any]:
+        """The `params` dict: every field, except OMIT_DEFAULT ones that hold their default."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.metadata.get("omit_default") and v == f.default:
+                continue
+            out[f.name] = v
+        return out
+
+
+@dataclass(frozen=True)
+class SamplerParams(TaskParams):
+    """What every model task has (`solver` is recorded for transports too, which always use Euler)."""
+
+    prompt: str = ""
+    seed: int = SEED
+    steps: int = GENERATE.steps
+    solver: str = GENERATE.solver
+    postprocess: bool = POSTPROCESS
+
+
+@dataclass(frozen=True)
+class GenerateParams(SamplerParams):
+    """A generate task: `frames`, else `seconds` (the job default GENERATE.seconds)."""
+
+    w_text: float = GENERATE.w_text
+    w_skel: float = GENERATE.w_skel
+    frames: int | None = field(default=None, metadata=OMIT_DEFAULT)
+    seconds: float | None = field(default=None, metadata=OMIT_DEFAULT)
+
+
+@dataclass(frozen=True)
+class _SourcePrompt(TaskParams):
+    """(A base of its own so that `source_prompt` comes first in an edit's `params`.)"""
+
+    source_prompt: str | None = None
+
+
+@dataclass(frozen=True)
+class EditParams(SamplerParams, _SourcePrompt):
+    """A text edit (`edit`): `source_prompt` -> `prompt`, skeleton kept; `start` / `seconds` crop the
+    source (seconds; Motion.cropped)."""
+
+    steps: int = EDIT.steps
+    tau_min: float = EDIT.tau_min
+    w_src: float = EDIT.w_src
+    w_tgt: float = EDIT.w_tgt
+    w_skel: float = EDIT.w_skel
+    n_avg: int = EDIT.n_avg
+    start: float = field(default=0.0, metadata=OMIT_DEFAULT)
+    seconds: float | None = field(default=None, metadata=OMIT_DEFAULT)
+
+
+@dataclass(frozen=True)
+class EditRetargetParams(EditParams):
+    """Text edit and retarget at once: the edit's weights, the retarget's skeleton weight."""
+
+    w_skel: float = RETARGET.w_skel
+
+
+@dataclass(frozen=True)
+class RetargetParams(SamplerParams):
+    """A `flow` retarget: the prompt (paper: empty) on both branches, skeleton guidance on both."""
+
+    steps: int = RETARGET.steps
+    tau_min: float = RETARGET.tau_min
+    w_skel: float = RETARGET.w_skel
+    w_text: float = RETARGET.w_text
+    method: str = RETARGET.method
+    start: float = field(default=0.0, metadata=OMIT_DEFAULT)
+    seconds: float | None = field(default=None, metadata=OMIT_DEFAULT)
+
+
+@dataclass(frozen=True)
+class BaselineParams(TaskParams):
+    """A model-free retarget (`method` copy / copy_ik): no sampling parameters."""
+
+    prompt: str = ""
+    method: str = "copy"
+    start: float = field(default=0.0, metadata=OMIT_DEFAULT)
+    seconds: float | None = field(default=None, metadata=OMIT_DEFAULT)
+
+
+#: task kind -> its parameter class (a retarget with a baseline `method` takes BaselineParams)
+TASK_PARAMS: dict[str, type[TaskParams]] = {"generate": GenerateParams, "edit": EditParams,
+                                            "retarget": RetargetParams, "edit_retarget": EditRetargetParams}
+
+
+def params_class(kind: str, method: str | None = None) -> type[TaskParams]:
+    """The parameter class of a model task of `kind` (retarget `method` copy / copy_ik: BaselineParams)."""
+    if kind == "retarget" and method not in (None, "flow"):
+        return BaselineParams
+    return TASK_PARAMS[kind]

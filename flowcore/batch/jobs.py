@@ -33,6 +33,7 @@ import os
 import re
 import types
 import typing
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Mapping, Sequence, Union
@@ -61,8 +62,6 @@ _SLUG_RE = re.compile(rf"^{SLUG_PATTERN}$")
 _DERIVED_RE = re.compile(r"^[a-z0-9][a-z0-9_.-]*$")
 MAX_ID_LEN = 64
 MAX_DERIVED_ID_LEN = 200
-#: Skeleton presets (bone-length scalings of the model's default skeleton), see docs/ARCHITECTURE.md.
-SKELETON_PRESETS = ("tall", "short", "short_legs", "long_legs", "long_arms", "short_arms", "child", "wide")
 MOTION_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
 TASK_KINDS = ("generate", "edit", "retarget", "edit_retarget", "import")
 MAX_JOB_BYTES = 4 * 1024 * 1024
@@ -445,8 +444,8 @@ class GenerateDefaults(_Model):
 
 
 class EditDefaults(_Model):
-    """Paper Sec. Motion Editing: 100 steps, text guidance 1.5 / 3.5, skeleton 1.0, tau_min ~0.1.
-    Values from flowcore.base.defaults.EDIT (shared with `flowreel edit`)."""
+    """FlowEdit text edits (paper Sec. Motion Editing). Values from flowcore.base.defaults.EDIT
+    (shared with `flowreel edit` and flowcore.model.api)."""
 
     tau_min: Annotated[float, Field(ge=0.0, lt=1.0)] = D.EDIT.tau_min
     w_src: Weight = D.EDIT.w_src
@@ -457,8 +456,8 @@ class EditDefaults(_Model):
 
 
 class RetargetDefaults(_Model):
-    """Paper Sec. Motion Retargeting: w_skel 0.8, empty text, start step 5..40 of 100 (tau 0.05..0.4).
-    Values from flowcore.base.defaults.RETARGET (shared with `flowreel retarget`)."""
+    """FlowEdit retargeting (paper Sec. Motion Retargeting). Values from flowcore.base.defaults.RETARGET
+    (shared with `flowreel retarget` and flowcore.model.api)."""
 
     tau_min: Annotated[float, Field(ge=0.0, lt=1.0)] = D.RETARGET.tau_min
     w_skel: Weight = D.RETARGET.w_skel
@@ -861,11 +860,10 @@ def resolve_data_root(value: str | Path | None = None) -> Path:
 
 
 def skeleton_presets() -> tuple[str, ...]:
-    """Preset names from flowcore.motion.presets (the data file), else the list in docs/ARCHITECTURE.md."""
-    try:
-        from flowcore.motion.presets import list_presets
-    except ImportError:
-        return SKELETON_PRESETS
+    """Preset names (bone-length scalings of the model's default skeleton) from their data file,
+    flowcore/motion/topologies/presets.yaml, read by flowcore.motion.presets."""
+    from flowcore.motion.presets import list_presets
+
     return tuple(list_presets())
 
 
@@ -1512,40 +1510,33 @@ class _Resolver:
         model = self._model_path(t.model, at("model")) if t.model else self._model_path(d.model, ("defaults", "model"))
         skel = None
         deps: tuple[str, ...] = (ref.task,) if ref and ref.task else ()
+        # Each parameter of the kind's class (flowcore.base.defaults.TASK_PARAMS): the task's value, else
+        # the job's `defaults.<kind>` one (edit_retarget: `edit`'s, the skeleton weight `retarget`'s),
+        # else the class default. A task without a crop or a frame count gets none in its params.
+        given: dict[str, Any] = {**common, **_crop_params(t)}
         if t.kind == "generate":
-            g = d.generate
-            params = {"prompt": t.prompt, **common, "w_text": pick("w_text", g.w_text),
-                      "w_skel": pick("w_skel", g.w_skel)}
             if t.frames is not None:
-                params["frames"] = t.frames
-            else:
-                params["seconds"] = pick("seconds", g.seconds)
-            skel_value = t.skeleton or d.skeleton
-            skel_path = at("skeleton") if t.skeleton else ("defaults", "skeleton")
-            skel = self.skeleton(skel_value, skel_path, "skeleton")
-        elif t.kind == "edit":
-            e = d.edit
-            params = {"source_prompt": t.source_prompt, "prompt": t.prompt, **common,
-                      "tau_min": pick("tau_min", e.tau_min), "w_src": pick("w_src", e.w_src),
-                      "w_tgt": pick("w_tgt", e.w_tgt), "w_skel": pick("w_skel", e.w_skel),
-                      "n_avg": pick("n_avg", e.n_avg)}
-        elif t.kind == "retarget" and t.method != "flow":  # a baseline: no model, no sampling parameters
-            params = {"prompt": t.prompt, "method": t.method}  # `model` still names the preset base skeleton
-            skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton")
-        elif t.kind == "retarget":
-            r = d.retarget
-            params = {"prompt": t.prompt, **common, "tau_min": pick("tau_min", r.tau_min),
-                      "w_skel": pick("w_skel", r.w_skel), "w_text": pick("w_text", r.w_text),
-                      "method": t.method}
-            skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton")
-        else:  # edit_retarget: text weights and tau_min from `edit`, skeleton weight from `retarget`
-            e, r = d.edit, d.retarget
-            params = {"source_prompt": t.source_prompt, "prompt": t.prompt, **common,
-                      "tau_min": pick("tau_min", e.tau_min), "w_src": pick("w_src", e.w_src),
-                      "w_tgt": pick("w_tgt", e.w_tgt), "w_skel": pick("w_skel", r.w_skel),
-                      "n_avg": pick("n_avg", e.n_avg)}
-            skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton")
-        params.update(_crop_params(t))
+                given["seconds"] = None
+            skel = self.skeleton(t.skeleton or d.skeleton, at("skeleton") if t.skeleton else ("defaults", "skeleton"),
+                                 "skeleton")
+        else:
+            skel = self.skeleton(t.target_skeleton, at("target_skeleton"), "target_skeleton") \
+                if t.kind != "edit" else None
+        cls = D.params_class(t.kind, getattr(t, "method", None))
+        if cls is D.BaselineParams:  # no model, no sampling parameters; `model` still names the preset base skeleton
+            given = _crop_params(t)
+        kind_defaults = {"generate": (d.generate,), "edit": (d.edit,), "retarget": (d.retarget,),
+                         "edit_retarget": (d.edit,)}[t.kind]
+        for f in dataclasses.fields(cls):
+            if f.name in given:
+                continue
+            fallbacks = [getattr(m, f.name, None) for m in kind_defaults]
+            if t.kind == "edit_retarget" and f.name == "w_skel":
+                fallbacks = [d.retarget.w_skel]
+            v = pick(f.name, *fallbacks)
+            if v is not None:
+                given[f.name] = v
+        params = cls(**given).to_params()
         return PlannedTask(id=tid, kind=t.kind, group=t.id, label=label, method=method, params=params,
                            render=render, source=ref, skeleton=skel, model=model, deps=deps, index=i,
                            where=where)

@@ -50,6 +50,7 @@ from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from flowcore.base.atomic import atomic_output, atomic_write_bytes, atomic_write_text
 from flowcore.base.errors import InputError
 from flowcore.batch.jobs import PlannedItem, PlannedStudy
 
@@ -181,38 +182,65 @@ def compose_clip(out: str | Path, panels: Sequence[tuple[Panel, bool]], fps: flo
     width = sum(widths) + GAP_PX * (len(panels) - 1)
     strip = _badge_strip(badges, widths, max(20, int(round(0.11 * h)) // 2 * 2)) if badges else None
     height = h + (strip.shape[0] if strip is not None else 0)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".tmp.mp4", dir=out.parent)
-    mask = os.umask(0)
-    os.umask(mask)
-    os.fchmod(fd, 0o666 & ~mask)
-    os.close(fd)
-    tmp = Path(tmp_name)
     writer = None
-    try:
-        writer = _writer(tmp, (width, height), fps)
-        canvas = np.full((height, width, 3), 255, np.uint8)
-        if strip is not None:
-            canvas[h:] = strip
-        for k in range(n_out):
-            x = 0
-            for (p, freeze), f0 in zip(panels, first):
-                img = f0 if (freeze or k == 0) else p.frame(min(k, p.n_frames - 1))
-                canvas[:h, x:x + img.shape[1]] = img
-                x += img.shape[1] + GAP_PX
-            writer.send(np.ascontiguousarray(canvas))
-        writer.close()
-        writer = None
-        os.replace(tmp, out)
-    finally:
-        if writer is not None:
-            try:
-                writer.close()
-            except Exception:  # noqa: BLE001
-                pass
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_output(out, ".mp4") as tmp:
+        try:
+            writer = _writer(tmp, (width, height), fps)
+            canvas = np.full((height, width, 3), 255, np.uint8)
+            if strip is not None:
+                canvas[h:] = strip
+            for k in range(n_out):
+                x = 0
+                for (p, freeze), f0 in zip(panels, first):
+                    img = f0 if (freeze or k == 0) else p.frame(min(k, p.n_frames - 1))
+                    canvas[:h, x:x + img.shape[1]] = img
+                    x += img.shape[1] + GAP_PX
+                writer.send(np.ascontiguousarray(canvas))
+            writer.close()
+            writer = None
+        finally:
+            if writer is not None:
+                try:
+                    writer.close()
+                except Exception:  # noqa: BLE001
+                    pass
     return out
+
+
+def build_job_studies(job: Any, layout: Any, motion_files: Mapping[str, Mapping[str, str]], render_code: str,
+                      progress: bool = False) -> None:
+    """Build each of a job's studies (flowcore.batch.runner) unless its inputs are unchanged since
+    the last build: the study, its render spec, the sha256 of its motions (`motion_files`: task id ->
+    {file name: sha256} of the run's records), this module and its templates, and the render code.
+    `layout`: flowcore.batch.layout.Layout."""
+    import sys
+
+    from flowcore.base.atomic import atomic_write_json
+    from flowcore.batch.planning import canonical, sha256_bytes, tree_hash
+
+    from renderer.report import TEMPLATE_DIR
+
+    study_code = tree_hash(Path(__file__).resolve().parent, ["study.py"]) + tree_hash(
+        TEMPLATE_DIR, ["study_*.html", "assets/survey.js"])
+    for s in job.studies:
+        tids = sorted({t for it in s.items for t in (it.a, it.b, it.source) if t})
+        bad = [t for t in tids if "motion.npz" not in motion_files[t]]
+        if bad:
+            print(f"flowreel run: study {s.id} not built: no motion for {', '.join(bad)}", file=sys.stderr)
+            continue
+        # Study clips are rendered from the motions with the study's own spec (never the task videos).
+        spec = study_render_spec(job.defaults.render.model_dump(), s.render)
+        key = sha256_bytes(canonical([s.to_dict(), spec, [motion_files[t]["motion.npz"] for t in tids],
+                                      study_code, render_code]))
+        d = layout.study_dir(s.id)
+        stamp = d / "private" / "build.json"
+        try:
+            if json.loads(stamp.read_text()).get("key") == key and (d / "participant" / "index.html").is_file():
+                continue
+        except (OSError, ValueError):
+            pass
+        build_study(s, {t: layout.motion_npz(t) for t in tids}, d, render=spec, progress=progress)
+        atomic_write_json(stamp, {"key": key}, ensure_ascii=True, allow_nan=True)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -475,8 +503,8 @@ def build_study(study: PlannedStudy, motions: Mapping[str, str | Path], out_dir:
                    "clips": names, "specs": [{"spec": list(k), "clips": v} for k, v in jobs.items()]},
     }
     key_path = private / "key.json"
-    report.write_text_atomic(key_path, json.dumps(key, indent=1))
-    report.write_text_atomic(private / "README.txt",
+    atomic_write_text(key_path, json.dumps(key, indent=1))
+    atomic_write_text(private / "README.txt",
                              "This folder holds the key of the study (which method is on which side) and\n"
                              "the secret the trial order, sides and attention checks were drawn from.\n"
                              "Do not give it to participants. Analyse responses with:\n"
@@ -699,8 +727,6 @@ def plot_preferences(summary: Mapping[str, Any], path: str | Path) -> Path:
     into the share preferring each method, with the 95% Wilson interval and a 50% line."""
     from matplotlib.figure import Figure
 
-    from renderer.report import _atomic_write_bytes
-
     comps = summary["comparisons"]
     crit = summary["criteria"]
     rows = [(cmp, c) for cmp in comps for c in crit]
@@ -736,7 +762,7 @@ def plot_preferences(summary: Mapping[str, Any], path: str | Path) -> Path:
     ax.set_title(f"Pairwise preference ({n} participant{'s' if n != 1 else ''}; bars: 95% Wilson CI)", fontsize=9)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    _atomic_write_bytes(Path(path), buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     return Path(path)
 
 
@@ -747,7 +773,7 @@ def write_results(summary: Mapping[str, Any], out_dir: str | Path) -> dict[str, 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"summary": out / "summary.json", "chart": out / "preference.png", "page": out / "results.html"}
-    report.write_text_atomic(paths["summary"], json.dumps(summary, indent=1))
+    atomic_write_text(paths["summary"], json.dumps(summary, indent=1))
     plot_preferences(summary, paths["chart"])
     report.copy_assets(out / "assets", ("report.css",))
     report.render_template("study_results.html", {"s": summary, "assets": "assets", "chart": "preference.png"},

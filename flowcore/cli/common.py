@@ -239,7 +239,7 @@ def render_outputs(d: Path, rows: list[dict], motions: list) -> None:
     encoder) are an OutputError naming the saved motion."""
     from flowcore.base.errors import OutputError
     from flowcore.batch.jobs import OKABE_ITO, RenderSpec
-    from flowcore.batch.runner import render_task
+    from flowcore.batch.rendering import render_task
 
     spec = RenderSpec().model_dump()
     spec.pop("colors", None)

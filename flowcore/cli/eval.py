@@ -10,8 +10,8 @@
 
 Each writes <out>/<name>.json (every number and setting) and <out>/<name>.md (the table); `edit`
 also writes <out>/edit_tradeoff.png. Without --checkpoint the shipped default model is used.
-Protocols are documented in flowcore/evaluation/evaluate.py and flowcore/evaluation/evaluator.py; docs/RESULTS.md lists
-the commands behind the published tables.
+Protocols are documented in docs/RESULTS.md (with the commands behind the published tables) and
+flowcore/evaluation/evaluator.py; the code is in flowcore/evaluation/generation.py, retargeting.py and editing.py.
 """
 
 from __future__ import annotations
@@ -27,8 +27,20 @@ from typing import Any
 
 from flowcore.base import defaults as D
 from flowcore.cli.common import seed_value as _seed
+from flowcore.evaluation.settings import (
+    ALL_PRESETS,
+    EDIT_TAUS,
+    RETARGET_TAUS,
+    USER_RETARGET_TAUS,
+    EditSettings,
+    GenerationSettings,
+    RetargetSettings,
+    UserRetargetSettings,
+)
 
 HELP = "evaluation: train the retrieval evaluator; generation, retargeting and editing metrics; independent judge"
+# the flags' defaults are the settings' (flowcore.evaluation.settings, torch-free)
+G, U, R, E = GenerationSettings, UserRetargetSettings, RetargetSettings, EditSettings
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -36,6 +48,10 @@ def _floats(text: str) -> tuple[float, ...]:
         return tuple(float(t) for t in text.split(",") if t.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a comma list of numbers, got {text!r}") from None
+
+
+def _csv_floats(xs: tuple[float, ...]) -> str:
+    return ",".join(f"{x:g}" for x in xs)
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -83,19 +99,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--split", default="test", help="split to evaluate on (default test)")
     g.add_argument("--sources", type=_csv, default=None, help="comma list of sources (default all)")
     g.add_argument("--limit", type=int, default=None, help="at most N clips (deterministic subset)")
-    g.add_argument("--repeats", type=int, default=20, help="metric draws for the 95%% CIs (default 20)")
-    g.add_argument("--gen-repeats", type=int, default=1, help="independent generation runs (default 1)")
+    g.add_argument("--repeats", type=int, default=G.repeats,
+                   help=f"metric draws for the 95%% CIs (default {G.repeats})")
+    g.add_argument("--gen-repeats", type=int, default=G.gen_repeats,
+                   help=f"independent generation runs (default {G.gen_repeats})")
     g.add_argument("--solver", default=D.GENERATE.solver, choices=list(D.SOLVERS),
                    help=f"ODE solver (default {D.GENERATE.solver}, as `flowreel generate`)")
     g.add_argument("--steps", type=int, default=D.GENERATE.steps,
                    help=f"solver steps (default {D.GENERATE.steps}, as `flowreel generate`; paper: rk4 x 100)")
     g.add_argument("--w-text", type=float, default=D.GENERATE.w_text, help=f"text guidance (default {D.GENERATE.w_text}, paper)")
     g.add_argument("--w-skel", type=float, default=D.GENERATE.w_skel, help=f"skeleton guidance (default {D.GENERATE.w_skel}, paper)")
-    g.add_argument("--batch", type=int, default=16, help="clips per sampling batch (default 16)")
-    g.add_argument("--mm-prompts", type=int, default=16, help="prompts for multimodality (default 16)")
-    g.add_argument("--mm-samples", type=int, default=4, help="generations per multimodality prompt (default 4)")
+    g.add_argument("--batch", type=int, default=G.batch, help=f"clips per sampling batch (default {G.batch})")
+    g.add_argument("--mm-prompts", type=int, default=G.mm_prompts,
+                   help=f"prompts for multimodality (default {G.mm_prompts})")
+    g.add_argument("--mm-samples", type=int, default=G.mm_samples,
+                   help=f"generations per multimodality prompt (default {G.mm_samples})")
     g.add_argument("--frames", type=int, default=None, help="feature frames per clip (default: the model window)")
-    g.add_argument("--embed-from", default="fk", choices=("fk", "gen"),
+    g.add_argument("--embed-from", default=G.embed_from, choices=("fk", "gen"),
                    help="embed motions as rendered (fk: FK decode re-encoded, default) or the raw x_gen output")
     g.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour retrieval baseline")
     g.set_defaults(func=run_generation)
@@ -149,31 +169,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
     r.add_argument("--split", default="test", help="target split (default test)")
     r.add_argument("--val-split", default="val", help="split whose pairs choose tau_min (default val)")
-    r.add_argument("--pairs", type=int, default=200,
-                   help="user: test pairs for ours, a stratified hash subset (default 200; 0 = all)")
+    r.add_argument("--pairs", type=int, default=U.pairs,
+                   help=f"user: test pairs for ours, a stratified hash subset (default {U.pairs}; 0 = all)")
     r.add_argument("--baseline-pairs", type=int, default=0,
                    help="user: test pairs for Copy / Copy + IK (default 0 = all); ours' pairs are always included")
-    r.add_argument("--val-pairs", type=int, default=30, help="user: validation pairs of the tau_min sweep (default 30)")
+    r.add_argument("--val-pairs", type=int, default=U.val_pairs,
+                   help=f"user: validation pairs of the tau_min sweep (default {U.val_pairs})")
     r.add_argument("--max-seconds", type=float, default=None,
                    help="user: run ours only on pairs up to this length (development; default all)")
     r.add_argument("--no-ours", action="store_true", help="user: baselines only (no model)")
     r.add_argument("--no-post", action="store_true", help="user: do not score ours + post-processing")
-    r.add_argument("--worst", type=int, default=10, help="user: worst pairs listed per method (default 10)")
-    r.add_argument("--limit", type=int, default=40, help="cache: test pairs (default 40; 0 = all)")
-    r.add_argument("--val-limit", type=int, default=20, help="cache: validation pairs (default 20; 0 = all)")
+    r.add_argument("--worst", type=int, default=U.worst,
+                   help=f"user: worst pairs listed per method (default {U.worst})")
+    r.add_argument("--limit", type=int, default=R.limit, help=f"cache: test pairs (default {R.limit}; 0 = all)")
+    r.add_argument("--val-limit", type=int, default=R.val_limit,
+                   help=f"cache: validation pairs (default {R.val_limit}; 0 = all)")
     r.add_argument("--taus", type=_floats, default=None,
-                   help="start steps tau_min to sweep (user default 0.5,0.7,0.8,0.9 on the val pairs; "
-                   "cache default 0.05,0.1,0.2,0.3,0.4)")
+                   help=f"start steps tau_min to sweep (user default {_csv_floats(USER_RETARGET_TAUS)} on the val "
+                   f"pairs; cache default {_csv_floats(RETARGET_TAUS)})")
     r.add_argument("--steps", type=int, default=None,
                    help="FlowEdit steps (user default: `flowreel retarget`'s, flowcore.base.defaults.RETARGET.steps; "
-                   "cache: Euler steps of the [0,1] grid, default 40)")
-    r.add_argument("--w-skel", type=float, default=0.8, help="skeleton guidance, both sides (default 0.8, paper and "
-                   "`flowreel retarget`)")
-    r.add_argument("--batch", type=int, default=8, help="cache: pairs per batch (default 8)")
-    r.add_argument("--presets", type=_csv, default=("tall", "short", "short_legs", "long_legs", "long_arms",
-                                                    "short_arms", "child", "wide"),
-                   help="cache: unseen skeleton presets (comma list; empty string = none)")
-    r.add_argument("--preset-sources", type=int, default=6, help="cache: source clips for the preset targets (default 6)")
+                   f"cache: Euler steps of the [0,1] grid, default {R.steps})")
+    r.add_argument("--w-skel", type=float, default=U.w_skel,
+                   help=f"skeleton guidance, both sides (default {U.w_skel:g}, paper and `flowreel retarget`)")
+    r.add_argument("--batch", type=int, default=R.batch, help=f"cache: pairs per batch (default {R.batch})")
+    r.add_argument("--presets", type=_csv, default=ALL_PRESETS,
+                   help="cache: unseen skeleton presets (comma list; empty string = none; default: every "
+                        "preset of flowcore/motion/topologies/presets.yaml)")
+    r.add_argument("--preset-sources", type=int, default=R.preset_sources,
+                   help=f"cache: source clips for the preset targets (default {R.preset_sources})")
     r.add_argument("--frames", type=int, default=None, help="cache: feature frames per pair (default: the model window)")
     r.set_defaults(func=run_retarget)
 
@@ -185,14 +209,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--checkpoint", default=None, help="the model (default: the shipped default model)")
     e.add_argument("--evaluator", required=True, help="evaluator directory")
     e.add_argument("--split", default="test", help="split of the source clips (default test)")
-    e.add_argument("--limit", type=int, default=32, help="edits (default 32; 0 = all)")
-    e.add_argument("--taus", type=_floats, default=(0.05, 0.1, 0.2, 0.35, 0.5), help="FlowEdit tau_min sweep")
-    e.add_argument("--steps", type=int, default=40, help="FlowEdit grid steps over [0,1] (default 40; paper 100)")
-    e.add_argument("--gen-steps", type=int, default=20, help="Euler steps of the baselines (default 20)")
-    e.add_argument("--families", type=_csv, default=("style", "hand"), help="edit families (default style,hand)")
-    e.add_argument("--batch", type=int, default=8, help="edits per batch (default 8)")
+    e.add_argument("--limit", type=int, default=E.limit, help=f"edits (default {E.limit}; 0 = all)")
+    e.add_argument("--taus", type=_floats, default=EDIT_TAUS,
+                   help=f"FlowEdit tau_min sweep (default {_csv_floats(EDIT_TAUS)})")
+    e.add_argument("--steps", type=int, default=E.steps,
+                   help=f"FlowEdit grid steps over [0,1] (default {E.steps}; paper 100)")
+    e.add_argument("--gen-steps", type=int, default=E.gen_steps,
+                   help=f"Euler steps of the baselines (default {E.gen_steps})")
+    e.add_argument("--families", type=_csv, default=E.families,
+                   help=f"edit families (default {','.join(E.families)})")
+    e.add_argument("--batch", type=int, default=E.batch, help=f"edits per batch (default {E.batch})")
     e.add_argument("--frames", type=int, default=None, help="feature frames per clip (default: the model window)")
-    e.add_argument("--embed-from", default="fk", choices=("fk", "gen"), help="embed motions as rendered (default)")
+    e.add_argument("--embed-from", default=E.embed_from, choices=("fk", "gen"),
+                   help="embed motions as rendered (fk, default) or the raw x_gen output")
     e.set_defaults(func=run_edit)
     p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
 
@@ -280,11 +309,7 @@ def run_train_evaluator(args: argparse.Namespace) -> int:
 
 def run_generation(args: argparse.Namespace) -> int:
     _setup(args)
-    from flowcore.evaluation.evaluate import (
-        GenerationSettings,
-        evaluate_generation,
-        generation_markdown,
-    )
+    from flowcore.evaluation.generation import evaluate_generation, generation_markdown
 
     t0 = time.time()
     s = GenerationSettings(solver=args.solver, steps=args.steps, w_text=args.w_text, w_skel=args.w_skel,
@@ -325,18 +350,12 @@ def run_retarget(args: argparse.Namespace) -> int:
 
 
 def run_retarget_user(args: argparse.Namespace) -> int:
-    from flowcore.evaluation.evaluate import (
-        RETARGET_DEFAULTS,
-        USER_RETARGET_TAUS,
-        UserRetargetSettings,
-        evaluate_retarget_user,
-        retarget_user_markdown,
-    )
+    from flowcore.evaluation.retargeting import evaluate_retarget_user, retarget_user_markdown
 
     t0 = time.time()
     s = UserRetargetSettings(pairs=_limit(args.pairs), baseline_pairs=_limit(args.baseline_pairs),
                              val_pairs=_limit(args.val_pairs), taus=tuple(args.taus or USER_RETARGET_TAUS),
-                             steps=args.steps or RETARGET_DEFAULTS.steps, w_skel=args.w_skel, seed=args.seed,
+                             steps=args.steps or U.steps, w_skel=args.w_skel, seed=args.seed,
                              ours=not args.no_ours,
                              post=not args.no_post, max_seconds=args.max_seconds, worst=args.worst)
     res = evaluate_retarget_user(_data_root(args.data_root), args.checkpoint, s, split=args.split,
@@ -349,12 +368,12 @@ def run_retarget_user(args: argparse.Namespace) -> int:
 
 def run_retarget_cache(args: argparse.Namespace) -> int:
     from flowcore.base.errors import InputError
-    from flowcore.evaluation.evaluate import RETARGET_TAUS, RetargetSettings, evaluate_retarget, retarget_markdown
+    from flowcore.evaluation.retargeting import evaluate_retarget, retarget_markdown
 
     if not args.data:
         raise InputError("--protocol cache needs --data (a data cache from `flowreel data build`)")
     t0 = time.time()
-    s = RetargetSettings(taus=tuple(args.taus or RETARGET_TAUS), steps=args.steps or 40, w_skel=args.w_skel,
+    s = RetargetSettings(taus=tuple(args.taus or RETARGET_TAUS), steps=args.steps or R.steps, w_skel=args.w_skel,
                          batch=args.batch, limit=_limit(args.limit), val_limit=_limit(args.val_limit),
                          presets=tuple(args.presets), preset_sources=args.preset_sources, frames=args.frames,
                          seed=args.seed)
@@ -366,12 +385,7 @@ def run_retarget_cache(args: argparse.Namespace) -> int:
 
 def run_edit(args: argparse.Namespace) -> int:
     _setup(args)
-    from flowcore.evaluation.evaluate import (
-        EditSettings,
-        edit_markdown,
-        evaluate_edit,
-        plot_edit_tradeoff,
-    )
+    from flowcore.evaluation.editing import edit_markdown, evaluate_edit, plot_edit_tradeoff
 
     t0 = time.time()
     s = EditSettings(taus=tuple(args.taus), steps=args.steps, gen_steps=args.gen_steps, batch=args.batch,

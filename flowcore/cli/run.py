@@ -40,7 +40,8 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from flowcore.batch.jobs import load_job
-    from flowcore.batch.runner import Runner, default_executor, parse_shard
+    from flowcore.batch.planning import parse_shard
+    from flowcore.batch.runner import Runner, default_executor
 
     check_number("--threads", args.threads, lo=1, hi=256)
     check_number("--batch", args.batch, lo=1, hi=1024)

@@ -77,7 +77,7 @@ def run_build(args: argparse.Namespace) -> int:
     from flowcore.batch import study as S
     from flowcore.base.errors import InputError
     from flowcore.batch.jobs import load_job
-    from flowcore.batch.runner import Layout
+    from flowcore.batch.layout import Layout
 
     job = load_job(args.job, data_root=args.data_root)
     layout = Layout(job.output_dir(args.out_root))

@@ -25,7 +25,7 @@ Files (never pickled): `evaluator.safetensors` (weights + the x_gen normalisatio
 on the train/val/test splits, the sha256 of the weights file, checked on load).
 
 `CacheView` (reading a data cache's clips, skeletons and labels without windows) lives here because
-both the evaluator and flowcore.evaluation.evaluate need it.
+both the evaluator and the evaluations (flowcore.evaluation.generation, .retargeting, .editing) need it.
 """
 
 from __future__ import annotations
@@ -168,8 +168,10 @@ def pooled_text(encoder: Any, prompts: Sequence[str], batch: int = 64) -> torch.
     return torch.cat(out) if out else torch.zeros(0, dim)
 
 
-class TextTable:
-    """Pooled text embeddings by prompt, computed once per distinct prompt."""
+class PooledTextTable:
+    """Pooled (one vector per prompt, `pooled_text`) text embeddings by prompt, computed once per
+    distinct prompt. Not flowcore.training.train.TextTable, which holds the per-token states the
+    flow model is conditioned on."""
 
     def __init__(self, encoder: Any):
         self.encoder = encoder
@@ -313,7 +315,7 @@ class Evaluator:
         self.sidecar = sidecar
         self.path = path
         self._encoder = text_encoder
-        self._table: TextTable | None = None
+        self._table: PooledTextTable | None = None
 
     @property
     def cfg(self) -> EvaluatorConfig:
@@ -328,7 +330,7 @@ class Evaluator:
 
     def _pooled(self, prompts: Sequence[str]) -> torch.Tensor:
         if self._table is None or self._table.encoder is not self.text_encoder:
-            self._table = TextTable(self.text_encoder)
+            self._table = PooledTextTable(self.text_encoder)
         return self._table(list(prompts))
 
     @torch.no_grad()
@@ -502,7 +504,7 @@ def train_evaluator(data: str | Path, out: str | Path | None = None, training: E
         cache_file = Path(data) / "text_cache" / "minilm-l6-v2.safetensors"
         text_encoder = open_text_encoder("minilm-l6-v2", cache_file=cache_file if cache_file.parent.is_dir() else None)
     train_prompts = sorted({p for c in ds.clips for p in view.prompts[c]})
-    table = TextTable(text_encoder)
+    table = PooledTextTable(text_encoder)
     table(train_prompts)  # embed every training phrasing once
 
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "cls" not in n]

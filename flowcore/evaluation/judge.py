@@ -36,7 +36,7 @@ degrees, left > 0).
 `evaluate_judge` (the `flowreel eval judge` command) fits the judge on the train-split Bandai takes of
 a data cache and scores real held-out takes, the model's generations (`flowcore.model.api.generate` at
 `flowreel generate`'s defaults, one clip per content x style label with the label's canonical
-phrasing) and nearest-neighbour retrieval of training clips (flowcore.evaluation.evaluate's rule).
+phrasing) and nearest-neighbour retrieval of training clips (flowcore.evaluation.generation's rule).
 """
 
 from __future__ import annotations
@@ -214,10 +214,6 @@ def turn_degrees(positions: np.ndarray, skeleton: Skeleton, fps: float) -> float
     return _turn_from_yaw(yaw, fps)
 
 
-def _foot_idx(skeleton: Skeleton) -> list[int]:
-    return skeleton.contact_joints()
-
-
 def _clean_contacts(c: np.ndarray, n: int = CONTACT_SMOOTH) -> np.ndarray:
     """Majority filter of a bool series [T] over n frames (removes one- or two-frame flicker)."""
     if len(c) < n:
@@ -258,7 +254,7 @@ def motion_features(positions: np.ndarray, skeleton: Skeleton, fps: float) -> np
     pel = P[:, ix("pelvis")]
     head = P[:, ix("head")]
     neck = P[:, ix("neck")] if skeleton.has("neck") else head
-    feet = _foot_idx(skeleton)
+    feet = skeleton.contact_joints()
     foot_level = float(np.median(P[:, feet, 1].min(axis=1)))  # the clip's own foot level (heights only)
     f: dict[str, float] = {}
 
@@ -360,7 +356,7 @@ def standing_level(positions: np.ndarray, skeleton: Skeleton) -> float:
     from flowcore.motion.contacts import FLOOR_PERCENTILE, rest_lift
 
     P = np.asarray(positions, np.float64)
-    rel = P[:, _foot_idx(skeleton), 1] - rest_lift(skeleton)[None]
+    rel = P[:, skeleton.contact_joints(), 1] - rest_lift(skeleton)[None]
     return float(np.percentile(rel, FLOOR_PERCENTILE))
 
 
@@ -386,7 +382,7 @@ def plausibility(positions: np.ndarray, skeleton: Skeleton, fps: float, real_lev
     from flowcore.motion.contacts import foot_contacts
 
     P = np.asarray(positions, np.float64)
-    feet = _foot_idx(skeleton)
+    feet = skeleton.contact_joints()
     hspeed = np.linalg.norm(_velocity(P[:, feet][..., [0, 2]], fps), axis=-1)  # [T, 4]
     c_own = foot_contacts(P, skeleton, fps)
     skate_real = hspeed[foot_contacts(P, skeleton, fps, floor=real_level)] if real_level is not None else np.zeros(0)
@@ -671,7 +667,7 @@ def bandai_label_order() -> tuple[list[str], list[str]]:
 def cache_real_clips(view: Any, split: str, frames: int | None = None) -> list[Clip]:
     """Non-mirrored Bandai clips of a split from a data cache (exact FK decode; the cache's clips keep
     the world floor and are canonicalised only in the floor plane and facing, which no feature sees)."""
-    from flowcore.evaluation.evaluate import clip_motion
+    from flowcore.evaluation.common import clip_motion
 
     out = []
     for c in view.clips(split, ["bandai"]):
@@ -690,7 +686,7 @@ def _generated(engine: Any, labels: Sequence[tuple[str, str]], s: dict[str, Any]
     import json
 
     from flowcore.model import api
-    from flowcore.evaluation.evaluate import label_prompt
+    from flowcore.evaluation.editing import label_prompt
 
     key = json.dumps({"ck": engine.checkpoint_hash, **{k: s[k] for k in ("seconds", "solver", "steps", "w_text",
                                                                            "w_skel", "postprocess")}}, sort_keys=True)
@@ -729,9 +725,10 @@ def _generated(engine: Any, labels: Sequence[tuple[str, str]], s: dict[str, Any]
 
 
 def _nn_clips(view: Any, engine: Any, gen: Sequence[Clip], frames: int) -> list[Clip]:
-    """flowcore.evaluation.evaluate.nearest_neighbour_features' rule: per prompt the TRAIN clip of the cache whose
-    phrasing is closest (MiniLM cosine), its first `frames` frames, labelled with the ASKED label."""
-    from flowcore.evaluation.evaluate import clip_motion, nearest_neighbour_features
+    """flowcore.evaluation.generation.nearest_neighbour_features' rule: per prompt the TRAIN clip of the cache
+    whose phrasing is closest (MiniLM cosine), its first `frames` frames, labelled with the ASKED label."""
+    from flowcore.evaluation.common import clip_motion
+    from flowcore.evaluation.generation import nearest_neighbour_features
 
     _, chosen = nearest_neighbour_features(view, engine.text, [c.prompt for c in gen], [frames] * len(gen))
     out = []
@@ -746,7 +743,7 @@ def evaluate_judge(data: str | Path, checkpoint: str | Path | None = None, setti
                    out_dir: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
     """Fit the judge on the cache's train-split Bandai takes; score real test takes, our generations
     and nearest-neighbour retrieval (module doc). Returns a JSON-able dict."""
-    from flowcore.evaluation.evaluate import load_engine
+    from flowcore.evaluation.common import load_engine
     from flowcore.evaluation.evaluator import CacheView
 
     s = (settings or JudgeSettings()).resolved()
@@ -797,7 +794,7 @@ def evaluate_judge(data: str | Path, checkpoint: str | Path | None = None, setti
         "real_first": f"the same takes, first {frames} frames (the generated length)",
         "ours": f"generated, one clip per label x {s['seeds']} seed(s), the label's canonical phrasing",
         "nn": "the train clip of the cache whose phrasing is closest to the prompt (MiniLM cosine, "
-              "flowcore.evaluation.evaluate's rule), its first frames; the judge was fitted on these takes",
+              "flowcore.evaluation.generation's rule), its first frames; the judge was fitted on these takes",
     }
     res["checkpoint"] = str(engine.checkpoint)
     res["checkpoint_hash"] = engine.checkpoint_hash

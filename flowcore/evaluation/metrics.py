@@ -36,12 +36,25 @@ class Estimate:
         return {"mean": self.mean, "ci95": self.ci95, "n": self.n}
 
 
+def _mean_ci(values: np.ndarray) -> Estimate:
+    """Mean ± 1.96 σ/√n of float64 draws (the CI rule of every repeated metric)."""
+    ci = 1.96 * values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0
+    return Estimate(float(values.mean()), float(ci), len(values))
+
+
 def repeated(fn: Callable[[np.random.Generator], float], repeats: int = 20, seed: int = 0) -> Estimate:
     """Run `fn(rng)` `repeats` times with independent generators; mean ± 1.96 σ/√n."""
     rngs = np.random.default_rng(seed).spawn(repeats)
-    values = np.array([fn(r) for r in rngs], dtype=np.float64)
-    ci = 1.96 * values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0
-    return Estimate(float(values.mean()), float(ci), len(values))
+    return _mean_ci(np.array([fn(r) for r in rngs], dtype=np.float64))
+
+
+def estimate(values: Sequence[float]) -> Estimate:
+    """`repeated`'s mean ± 1.96 σ/√n of draws made elsewhere; non-finite draws are left out (NaN, n = 0
+    when none is left)."""
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return Estimate(float("nan"), float("nan"), 0)
+    return _mean_ci(v)
 
 
 # ----------------------------------------------------------------------------- generation

@@ -36,7 +36,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from flowcore.base.defaults import EDIT, GENERATE, RETARGET
+from flowcore.base.defaults import (EDIT, GENERATE, RETARGET, SEED, EditParams, EditRetargetParams, GenerateParams,
+                                    RetargetParams)
 from flowcore.base.errors import InputError
 from flowcore.motion.motion import Motion
 from flowcore.motion.skeleton import Skeleton
@@ -55,6 +56,23 @@ def file_digest(paths: Sequence[Path]) -> str:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     return h.hexdigest()[:16]
+
+
+def checkpoint_id(checkpoint: str | Path | None = None) -> str:
+    """The content id of a checkpoint (default: the shipped model): `file_digest` of its weights and
+    sidecar, the checkpoint's part of every cache key and of `Engine.checkpoint_hash`."""
+    from flowcore.model.checkpoint import MODEL_SIDECAR, MODEL_WEIGHTS, resolve_checkpoint_dir
+
+    d = resolve_checkpoint_dir(DEFAULT_CHECKPOINT if checkpoint is None else checkpoint)
+    return file_digest([d / MODEL_WEIGHTS, d / MODEL_SIDECAR])
+
+
+def checkpoint_skeleton(checkpoint: str | Path | None = None) -> Skeleton:
+    """A checkpoint's default skeleton from its sidecar, without loading the weights (what
+    `Engine.load(checkpoint).skeleton` is)."""
+    from flowcore.model.checkpoint import read_sidecar
+
+    return read_sidecar(DEFAULT_CHECKPOINT if checkpoint is None else checkpoint).skeleton()
 
 
 # ----------------------------------------------------------------------------- skeletons
@@ -99,9 +117,8 @@ class Engine:
     @classmethod
     def load(cls, checkpoint: str | Path | None = None, device: str = "cpu") -> "Engine":
         """Load a checkpoint directory (default: the shipped default model)."""
-        from flowcore.model.checkpoint import MODEL_SIDECAR, MODEL_WEIGHTS, load_model, resolve_checkpoint_dir
+        from flowcore.model.checkpoint import MODEL_WEIGHTS, load_model, resolve_checkpoint_dir
         from flowcore.model.textenc import user_text_encoder
-        from flowcore.motion.topology import default_skeleton
 
         path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
         if checkpoint is None and not (path / MODEL_WEIGHTS).is_file():
@@ -117,10 +134,7 @@ class Engine:
                              "(`flowreel data build`), or convert a cm-v1 model with scripts/convert_model_v2.py", d)
         enc_info = sidecar.text_encoder
         text = user_text_encoder(enc_info["id"], int(enc_info["dim"]), int(enc_info.get("max_tokens", 128)))
-        skel = (Skeleton.from_dict(sidecar.default_skeleton) if sidecar.default_skeleton
-                else default_skeleton(sidecar.topology or "flowreel22"))
-        digest = file_digest([d / MODEL_WEIGHTS, d / MODEL_SIDECAR])
-        return cls(model, sidecar, text, skel, d, digest)
+        return cls(model, sidecar, text, sidecar.skeleton(), d, checkpoint_id(d))
 
     # -- normalisation -------------------------------------------------------------------------
     def _stat(self, key: str):
@@ -357,7 +371,7 @@ def _at_source_frames(m: Motion, fps: float, T: int) -> Motion:
 
 def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, target_skeleton: Skeleton | None,
               tau_min: float, steps: int, w_src: tuple[float, float], w_tgt: tuple[float, float], n_avg: int = 1,
-              tail_steps: int = 0, seed: int = 0, variant: str = RETARGET.variant, postprocess: bool = False,
+              tail_steps: int = 0, seed: int = SEED, variant: str = RETARGET.variant, postprocess: bool = False,
               task: str = "edit", progress: Progress = None, batch_windows: int = 32) -> Motion:
     """FlowEdit from (source_prompt, source skeleton) to (prompt, target skeleton): the one rule behind
     text edit (skeleton kept), retarget (prompts empty, skeleton changed) and both at once.
@@ -432,7 +446,7 @@ def edit(engine: Engine, source: Motion, source_prompt: str, prompt: str, tau_mi
          w_tgt: tuple[float, float] = (EDIT.w_skel, EDIT.w_tgt), variant: str = EDIT.variant,
          postprocess: bool = EDIT.postprocess, target_skeleton: Skeleton | None = None, **kw: Any) -> Motion:
     """Text edit: c_s = (P, S) -> c_t = (P', S) (or (P', S') with `target_skeleton`: edit and
-    retarget at once). Weights are (w_skel, w_text); paper: 1.5 / 3.5 text, defaults in flowcore.base.defaults."""
+    retarget at once). Weights are (w_skel, w_text), the paper's by default (flowcore.base.defaults.EDIT)."""
     task = "edit" if target_skeleton is None else "edit_retarget"
     return transport(engine, source, source_prompt, prompt, target_skeleton, tau_min, steps, w_src, w_tgt,
                      variant=variant, postprocess=postprocess, task=task, **kw)
@@ -441,7 +455,7 @@ def edit(engine: Engine, source: Motion, source_prompt: str, prompt: str, tau_mi
 def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, tau_min: float = RETARGET.tau_min,
              steps: int = RETARGET.steps, w_skel: float = RETARGET.w_skel, variant: str = RETARGET.variant,
              postprocess: bool = RETARGET.postprocess, method: str = RETARGET.method, **kw: Any) -> Motion:
-    """Retarget: c_s = (null, S) -> c_t = (null, S'), w_skel on both sides (paper 0.8), no text
+    """Retarget: c_s = (null, S) -> c_t = (null, S'), w_skel on both sides (defaults.RETARGET), no text
     guidance. `method` "copy" / "copy_ik" returns the model-free baselines (flowcore.motion.baselines;
     `engine` may then be None)."""
     if method != "flow":
@@ -452,6 +466,40 @@ def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, t
         raise InputError("retarget method 'flow' needs a loaded model (Engine)")
     return transport(engine, source, "", "", target_skeleton, tau_min, steps, (w_skel, 0.0), (w_skel, 0.0),
                      variant=variant, postprocess=postprocess, task="retarget", **kw)
+
+
+# ----------------------------------------------------------------------------- typed task parameters
+# The job runner's entry points: one typed parameter object per task (flowcore.base.defaults, the
+# classes a job task's `params` are resolved with), so that no parameter name is spelled again here.
+
+def run_task(engine: Engine, params: GenerateParams | EditParams | RetargetParams, source: Motion | None = None,
+             skeleton: Skeleton | None = None, progress: Progress = None) -> Motion:
+    """One task: generate (one sample on `skeleton`, default the model's), edit (`source`, its own
+    skeleton), retarget or edit_retarget (`source` onto `skeleton`)."""
+    if isinstance(params, GenerateParams):
+        return generate(engine, params.prompt, skeleton, frames=params.frames, seconds=params.seconds, samples=1,
+                        seed=params.seed, solver=params.solver, steps=params.steps, w_text=params.w_text,
+                        w_skel=params.w_skel, postprocess=params.postprocess, progress=progress)[0]
+    if source is None:
+        raise InputError(f"a {type(params).__name__} task needs a source motion")
+    p = params
+    if isinstance(p, RetargetParams):
+        w = (p.w_skel, p.w_text)
+        return transport(engine, source, p.prompt, p.prompt, skeleton, p.tau_min, p.steps, w, w, seed=p.seed,
+                         postprocess=p.postprocess, task="retarget", progress=progress)
+    both = isinstance(p, EditRetargetParams)
+    return transport(engine, source, p.source_prompt, p.prompt, skeleton if both else None, p.tau_min, p.steps,
+                     (p.w_skel, p.w_src), (p.w_skel, p.w_tgt), n_avg=p.n_avg, seed=p.seed, postprocess=p.postprocess,
+                     task="edit_retarget" if both else "edit", progress=progress)
+
+
+def run_generate_batch(engine: Engine, params: Sequence[GenerateParams], skeletons: Sequence[Skeleton],
+                       progress: Progress = None) -> list[Motion]:
+    """Generate tasks that differ only in prompt, skeleton and seed in one solver run (`generate_batch`)."""
+    p = params[0]
+    return generate_batch(engine, [q.prompt for q in params], skeletons, [q.seed for q in params], frames=p.frames,
+                          seconds=p.seconds, solver=p.solver, steps=p.steps, w_text=p.w_text, w_skel=p.w_skel,
+                          postprocess=p.postprocess, progress=progress)
 
 
 def _post(m: Motion) -> Motion:

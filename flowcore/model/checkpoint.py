@@ -67,6 +67,16 @@ class Sidecar:
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1, allow_nan=False)
 
+    def skeleton(self):
+        """The checkpoint's default skeleton (flowcore.motion.skeleton.Skeleton): the stored one, else
+        the default skeleton of its topology."""
+        from flowcore.motion.skeleton import Skeleton
+        from flowcore.motion.topology import default_skeleton
+
+        if self.default_skeleton:
+            return Skeleton.from_dict(self.default_skeleton)
+        return default_skeleton(self.topology or "flowreel22")
+
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], path: str | Path | None = None) -> "Sidecar":
         """Validate a parsed `model.json`; unknown or missing keys raise InputError naming the file."""
@@ -253,6 +263,8 @@ def optimizer_from_flat(opt: "torch.optim.Optimizer", tensors: Mapping[str, "tor
 
 
 def read_sidecar(path: str | Path) -> Sidecar:
+    """The sidecar (`model.json`) of a checkpoint (`path` as for `load_model`), without the weights:
+    the one place a sidecar is read (load_model reads it here too)."""
     d = resolve_checkpoint_dir(path)
     return Sidecar.from_dict(read_json(d / MODEL_SIDECAR), d / MODEL_SIDECAR)
 
@@ -279,7 +291,7 @@ def load_model(path: str | Path, device: str | "torch.device" = "cpu", weights: 
     the non-EMA weights from train_state.safetensors when present (for comparisons). Keys must match exactly.
     """
     d = resolve_checkpoint_dir(path)
-    sidecar = Sidecar.from_dict(read_json(d / MODEL_SIDECAR), d / MODEL_SIDECAR)
+    sidecar = read_sidecar(d)
     model = build_model(sidecar, d / MODEL_SIDECAR)
     if weights == "ema":
         src = d / MODEL_WEIGHTS

@@ -52,7 +52,8 @@ from flowcore.model.flow import (
 
 def flowedit(model: torch.nn.Module, x_src: torch.Tensor, cond_src: Condition, cond_tgt: Condition,
              w_src: tuple[float, float] = (EDIT.w_skel, EDIT.w_src), w_tgt: tuple[float, float] = (EDIT.w_skel, EDIT.w_tgt),
-             tau_min: float = 0.1, steps: int = 100, n_avg: int = 1, tail_steps: int = 0, seed: int = 0,
+             tau_min: float = EDIT.tau_min, steps: int = EDIT.steps, n_avg: int = EDIT.n_avg,
+             tail_steps: int = EDIT.tail_steps, seed: int = EDIT.seed,
              variant: str = "velocity", frame_mask: torch.Tensor | None = None,
              progress: Callable[[int, int], None] | None = None, window_overlap: int | None = None,
              generator: torch.Generator | None = None) -> torch.Tensor:

@@ -16,13 +16,13 @@ import functools
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import torch
 
+from flowcore.base.atomic import atomic_output
 from flowcore.base.errors import InputError
 
 MINILM_ID = "minilm-l6-v2"
@@ -180,7 +180,7 @@ class CachedTextEncoder:
     """Wraps an encoder and caches per-prompt token states in a safetensors file (no pickle).
 
     Key = sha256 of (encoder id, max_tokens, prompt). The file is read lazily (memory-mapped), new
-    entries are written with `save()` (atomic: temp file + os.replace), automatically after each
+    entries are written with `save()` (atomically, flowcore.base.atomic), automatically after each
     `encode` that added entries unless autosave=False. Prompts that were truncated are remembered in
     the file's metadata, so cache hits warn as well."""
 
@@ -299,15 +299,8 @@ class CachedTextEncoder:
         tensors.update(self._new)
         meta = {"format": "flowreel-text-cache-1", "encoder_id": self.id, "dim": str(self.dim),
                 "truncated": json.dumps(sorted(self._truncated & set(tensors)))}
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", suffix=".tmp", dir=self.path.parent)
-        os.close(fd)
-        try:
-            save_file(tensors, tmp, metadata=meta)
-            os.replace(tmp, self.path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_output(self.path) as tmp:
+            save_file(tensors, str(tmp), metadata=meta)
         self._new.clear()
         self._open()
 

@@ -44,8 +44,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from torch import nn
 
-from flowcore.model import checkpoint as ckpt
+from flowcore.base.atomic import atomic_write_text
 from flowcore.base.errors import InputError
+from flowcore.model import checkpoint as ckpt
 
 # ==============================================================================================
 # config
@@ -360,7 +361,8 @@ class DrawDataset(torch.utils.data.Dataset):
 
 @dataclasses.dataclass
 class TextTable:
-    """Per-token embeddings of every prompt the data can yield, computed once.
+    """Per-token embeddings of every prompt the data can yield, computed once (the flow model's text
+    condition; flowcore.evaluation.evaluator.PooledTextTable holds pooled sentence vectors instead).
 
     states [N, L, d_text] float32, mask [N, L] bool (True = real token); row 0 is the null text ("":
     all padding, zero states). `index(prompts) -> LongTensor [B]`.
@@ -842,9 +844,208 @@ def _truncate_log(path: Path, step: int) -> None:
                 keep.append(line)
         except (ValueError, AttributeError):
             continue
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(s + "\n" for s in keep), encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(s + "\n" for s in keep))
+
+
+# the phases of `train`, in the order it runs them
+
+LOG_FILE = "log.jsonl"  # OUT/log.jsonl: one JSON record per log interval
+
+
+def _resume_target(out: Path, resume: bool | str | Path, dist: Dist) -> Path | None:
+    """The checkpoint to continue, or None to start fresh (see `train`'s `resume`)."""
+    if resume is True:  # OUT's own checkpoint; none yet (first session of a resumable job) -> start fresh
+        try:
+            return ckpt.resolve_checkpoint_dir(out)
+        except InputError:
+            if dist.is_main:
+                print(f"flowreel train: no checkpoint in {out} yet, starting at step 0", file=sys.stderr)
+            return None
+    if resume:
+        return ckpt.resolve_checkpoint_dir(Path(resume))
+    try:
+        existing = ckpt.resolve_checkpoint_dir(out)
+    except InputError:
+        existing = None
+    if existing is not None:
+        raise InputError(f"{existing} already holds a checkpoint; pass --resume to continue it or choose "
+                         "another --out")
+    return None
+
+
+@dataclasses.dataclass
+class _Run:
+    """The state the loop advances: raw weights, their EMA, the optimiser, the noise generator (the
+    model's dropout draws from the global torch RNG) and the step."""
+
+    model: nn.Module
+    ema: nn.Module
+    opt: torch.optim.AdamW
+    gen: torch.Generator
+    step: int = 0
+    wall_before: float = 0.0  # training wall time of earlier sessions (resume), s
+
+
+def _build_run(cfg: TrainConfig, comp: Components, dist: Dist, resume_path: Path | None) -> _Run:
+    """Model, EMA, optimiser and RNG streams, seeded; then the init_from weights (fresh runs) or the
+    checkpoint's weights, moments and RNG states (resume)."""
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+    model = comp.make_model().to(dist.device)
+    ema = copy.deepcopy(model).eval().requires_grad_(False)
+    opt = make_optimizer(model, cfg)
+    gen = torch.Generator().manual_seed(_mix(cfg.seed, dist.rank, 1))
+    torch.manual_seed(_mix(cfg.seed, dist.rank, 2))  # model dropout stream, per rank
+    run = _Run(model, ema, opt, gen)
+    if resume_path is None and cfg.init_from:
+        _load_init_weights(cfg.init_from, model, ema)
+    if resume_path is not None:
+        meta = load_training_checkpoint(resume_path, model, ema, opt, gen, cfg, dist)
+        run.step = int(meta["step"])
+        run.wall_before = float(meta.get("wall_s", 0.0))
+    return run
+
+
+def _parallel(model: nn.Module, dist: Dist) -> nn.Module:
+    """The module the loss runs through: DistributedDataParallel over `model` when multi-process."""
+    if not dist.enabled:
+        return model
+    return torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
+
+
+def _make_loader(comp: Components, cfg: TrainConfig, dist: Dist, step: int) -> torch.utils.data.DataLoader:
+    """This rank's batches from `step` on (the order is a function of seed, step and rank: StepSampler)."""
+    per_rank = cfg.batch_size // dist.world
+    sampler = StepSampler(len(comp.dataset), cfg.seed, dist.rank, dist.world, start=step * per_rank)
+    return torch.utils.data.DataLoader(DrawDataset(comp.dataset), batch_size=per_rank, sampler=sampler,
+                                       collate_fn=_collate, num_workers=cfg.num_workers, drop_last=True,
+                                       persistent_workers=cfg.num_workers > 0,
+                                       pin_memory=dist.device.type == "cuda",
+                                       # its own generator: worker seeding must not consume the global RNG
+                                       generator=torch.Generator().manual_seed(_mix(cfg.seed, dist.rank, 3)))
+
+
+def _open_outputs(cfg: TrainConfig, out: Path, comp: Components, run: _Run, dist: Dist,
+                  resumed: bool) -> Any:
+    """Rank 0: OUT/config.yaml, the log (cut back to the resumed step) opened for appending, the start
+    line on stderr. Returns the log's file object (None on other ranks)."""
+    if not dist.is_main:
+        return None
+    n_params = sum(p.numel() for p in run.model.parameters())
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    log_path = out / LOG_FILE
+    if resumed:
+        _truncate_log(log_path, run.step)
+    log_fh = open(log_path, "a", encoding="utf-8", buffering=1)
+    print(f"flowreel train: {n_params / 1e6:.2f}M parameters, {len(comp.dataset)} windows, "
+          f"{dist.world} process(es) on {dist.device}, batch {cfg.batch_size}, steps {run.step}->{cfg.steps}, "
+          f"out {out}", file=sys.stderr)
+    return log_fh
+
+
+def _progress_bar(cfg: TrainConfig, step: int, dist: Dist, progress: bool) -> Any:
+    if not (dist.is_main and progress):
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=cfg.steps, initial=step, desc="train", unit="step", dynamic_ncols=True,
+                mininterval=1.0 if sys.stderr.isatty() else 30.0, file=sys.stderr)
+
+
+def _optimisation_step(net: nn.Module, run: _Run, batch: Mapping[str, Any], comp: Components, cfg: TrainConfig,
+                       dist: Dist, out: Path) -> tuple[torch.Tensor, float]:
+    """One step: the batch's randomness, the loss, backward, clipping, AdamW, EMA; run.step += 1.
+    Returns ([loss, loss_gen, loss_ret, grad norm] float64 on CPU, the step's learning rate)."""
+    model, opt = run.model, run.opt
+    t = _prepare_batch(batch, comp, run.gen, cfg, dist.device)
+    lr = lr_at(run.step, cfg)
+    for g in opt.param_groups:
+        g["lr"] = lr
+    loss, l_gen, l_ret = rf_loss(net, t["x1"], t["frame_mask"], t["text"], t["text_mask"], t["skel"],
+                                 t["x0"], t["tau"], comp.blocks, cfg.lambda_gen, cfg.lambda_ret)
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"training loss is {loss.item()} at step {run.step} (lr {lr:.3g}); "
+                                 f"the last good checkpoint is in {out / 'checkpoint'}")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.grad_clip > 0:
+        gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    else:
+        gnorm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in model.parameters()
+                                                      if p.grad is not None]))
+    opt.step()
+    ema_update(run.ema, model, ema_decay_at(run.step, cfg))
+    run.step += 1
+    return torch.stack([loss.detach(), l_gen.detach(), l_ret.detach(), gnorm.detach()]).double().cpu(), lr
+
+
+def _stop_requested(flag: _StopFlag, stop_after: int | None, step: int, dist: Dist) -> int:
+    """The signal number (or 1 for stop_after) when any rank must stop after this step, else 0."""
+    stop = flag.signum or (1 if stop_after is not None and step >= stop_after else 0)
+    if dist.enabled:
+        stop = int(_all_reduce(torch.tensor([stop], dtype=torch.int64), dist, "max").item())
+    return stop
+
+
+class _LogWindow:
+    """Sums of [loss, loss_gen, loss_ret, grad norm] over the steps since the last log record, and when
+    that window started."""
+
+    def __init__(self) -> None:
+        self.acc = torch.zeros(4, dtype=torch.float64)
+        self.n = 0
+        self.t = time.perf_counter()
+
+    def add(self, values: torch.Tensor) -> None:
+        self.acc += values
+        self.n += 1
+
+    def reset(self) -> None:
+        self.acc.zero_()
+        self.n = 0
+        self.t = time.perf_counter()
+
+
+def _log_and_validate(window: _LogWindow, run: _Run, lr: float, t0: float, cfg: TrainConfig, comp: Components,
+                      dist: Dist, log_fh: Any, bar: Any) -> dict[str, Any]:
+    """The log record of the window (means over ranks; + the EMA's validation loss when due), written
+    to the log and the progress bar; the window restarts. Returns the record."""
+    step = run.step
+    tot = _all_reduce(window.acc.clone(), dist) / (window.n * dist.world)
+    now = time.perf_counter()
+    sps = window.n / max(now - window.t, 1e-9)
+    last = {"step": step, "loss": float(tot[0]), "loss_gen": float(tot[1]), "loss_ret": float(tot[2]),
+            "grad_norm": float(tot[3]), "lr": lr, "ema_decay": ema_decay_at(step - 1, cfg),
+            "steps_per_s": sps, "samples_per_s": sps * cfg.batch_size, "wall_s": run.wall_before + now - t0}
+    if cfg.eval_every and comp.val_dataset is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+        last.update(validation_loss(run.ema, comp, cfg, dist))
+    if log_fh is not None:
+        log_fh.write(json.dumps(last) + "\n")
+    if bar is not None:
+        bar.set_postfix(gen=f"{last['loss_gen']:.4f}", ret=f"{last['loss_ret']:.4f}", lr=f"{lr:.2e}",
+                        samples_s=f"{last['samples_per_s']:.1f}", refresh=False)
+    window.reset()
+    return last
+
+
+def _checkpoint(out: Path, run: _Run, t0: float, cfg: TrainConfig, comp: Components, dist: Dist) -> Path | None:
+    """Collective: the training checkpoint at run.step (its path on rank 0, None elsewhere)."""
+    return save_training_checkpoint(out, run.step, run.model, run.ema, run.opt, run.gen, cfg, comp, dist,
+                                    {"wall_s": run.wall_before + time.perf_counter() - t0})
+
+
+def _write_debug_dump(folder: Path, run: _Run, dist: Dist) -> None:
+    """This rank's raw weights and the digests of weights and EMA (tests compare ranks and resumes)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    from safetensors.torch import save_file
+
+    save_file({k: v.detach().cpu().contiguous().clone() for k, v in run.model.state_dict().items()},
+              str(folder / f"rank{dist.rank}.safetensors"))
+    (folder / f"rank{dist.rank}.json").write_text(json.dumps({"rank": dist.rank, "world": dist.world,
+                                                              "step": run.step,
+                                                              "sha256": weights_digest(run.model),
+                                                              "ema_sha256": weights_digest(run.ema)}))
 
 
 def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Components | None = None,
@@ -862,139 +1063,33 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
         torch.set_num_threads(cfg.threads)
     if cfg.batch_size % dist.world:
         raise InputError(f"key 'batch_size': {cfg.batch_size} is not divisible by the {dist.world} processes")
-    per_rank = cfg.batch_size // dist.world
     out = Path(cfg.out)
-
-    resume_path: Path | None = None
-    if resume is True:  # OUT's own checkpoint; none yet (first session of a resumable job) -> start fresh
-        try:
-            resume_path = ckpt.resolve_checkpoint_dir(out)
-        except InputError:
-            if dist.is_main:
-                print(f"flowreel train: no checkpoint in {out} yet, starting at step 0", file=sys.stderr)
-    elif resume:
-        resume_path = ckpt.resolve_checkpoint_dir(Path(resume))
-    else:
-        try:
-            existing = ckpt.resolve_checkpoint_dir(out)
-        except InputError:
-            existing = None
-        if existing is not None:
-            raise InputError(f"{existing} already holds a checkpoint; pass --resume to continue it or choose "
-                             "another --out")
-
+    resume_path = _resume_target(out, resume, dist)
     comp = components if components is not None else build_components(cfg, dist)
-    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
-    model = comp.make_model().to(dist.device)
-    ema = copy.deepcopy(model).eval().requires_grad_(False)
-    opt = make_optimizer(model, cfg)
-    gen = torch.Generator().manual_seed(_mix(cfg.seed, dist.rank, 1))
-    torch.manual_seed(_mix(cfg.seed, dist.rank, 2))  # model dropout stream, per rank
-    step = 0
-    wall_before = 0.0  # training wall time of earlier sessions (resume), s
-    if resume_path is None and cfg.init_from:
-        _load_init_weights(cfg.init_from, model, ema)
-    if resume_path is not None:
-        meta = load_training_checkpoint(resume_path, model, ema, opt, gen, cfg, dist)
-        step = int(meta["step"])
-        wall_before = float(meta.get("wall_s", 0.0))
-    n_params = sum(p.numel() for p in model.parameters())
+    run = _build_run(cfg, comp, dist, resume_path)
+    net = _parallel(run.model, dist)
+    loader = _make_loader(comp, cfg, dist, run.step)
+    log_fh = _open_outputs(cfg, out, comp, run, dist, resumed=resume_path is not None)
+    bar = _progress_bar(cfg, run.step, dist, progress)
 
-    net: nn.Module = model
-    if dist.enabled:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
-
-    sampler = StepSampler(len(comp.dataset), cfg.seed, dist.rank, dist.world, start=step * per_rank)
-    loader = torch.utils.data.DataLoader(DrawDataset(comp.dataset), batch_size=per_rank, sampler=sampler, collate_fn=_collate,
-                                         num_workers=cfg.num_workers, drop_last=True,
-                                         persistent_workers=cfg.num_workers > 0,
-                                         pin_memory=dist.device.type == "cuda",
-                                         # its own generator: worker seeding must not consume the global RNG
-                                         generator=torch.Generator().manual_seed(_mix(cfg.seed, dist.rank, 3)))
-
-    log_path = out / "log.jsonl"
-    log_fh = None
-    if dist.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = out / "config.yaml.tmp"
-        tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), encoding="utf-8")
-        os.replace(tmp, out / "config.yaml")
-        if resume_path is not None:
-            _truncate_log(log_path, step)
-        log_fh = open(log_path, "a", encoding="utf-8", buffering=1)
-        print(f"flowreel train: {n_params / 1e6:.2f}M parameters, {len(comp.dataset)} windows, "
-              f"{dist.world} process(es) on {dist.device}, batch {cfg.batch_size}, steps {step}->{cfg.steps}, "
-              f"out {out}", file=sys.stderr)
-
-    bar = None
-    if dist.is_main and progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", dynamic_ncols=True,
-                   mininterval=1.0 if sys.stderr.isatty() else 30.0, file=sys.stderr)
-
-    acc = torch.zeros(4, dtype=torch.float64)  # loss, gen, ret, grad norm (sums over the log interval)
-    acc_n = 0
-    t_log = time.perf_counter()
-    t0 = t_log
+    window = _LogWindow()
+    t0 = window.t
     last: dict[str, Any] = {}
     saved: Path | None = resume_path
     stop = 0
     net.train()
     it = iter(loader)
     with _StopFlag() as flag:
-        while step < cfg.steps:
-            batch = next(it)
-            t = _prepare_batch(batch, comp, gen, cfg, dist.device)
-            lr = lr_at(step, cfg)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            loss, l_gen, l_ret = rf_loss(net, t["x1"], t["frame_mask"], t["text"], t["text_mask"], t["skel"],
-                                         t["x0"], t["tau"], comp.blocks, cfg.lambda_gen, cfg.lambda_ret)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"training loss is {loss.item()} at step {step} (lr {lr:.3g}); "
-                                         f"the last good checkpoint is in {out / 'checkpoint'}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            else:
-                gnorm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in model.parameters()
-                                                              if p.grad is not None]))
-            opt.step()
-            ema_update(ema, model, ema_decay_at(step, cfg))
-            step += 1
-            acc += torch.stack([loss.detach(), l_gen.detach(), l_ret.detach(), gnorm.detach()]).double().cpu()
-            acc_n += 1
+        while run.step < cfg.steps:
+            losses, lr = _optimisation_step(net, run, next(it), comp, cfg, dist, out)
+            window.add(losses)
             if bar is not None:
                 bar.update(1)
-
-            stop = flag.signum or (1 if stop_after is not None and step >= stop_after else 0)
-            if dist.enabled:
-                stop = int(_all_reduce(torch.tensor([stop], dtype=torch.int64), dist, "max").item())
-
-            if step % cfg.log_every == 0 or step == cfg.steps or stop:
-                tot = _all_reduce(acc.clone(), dist) / (acc_n * dist.world)
-                now = time.perf_counter()
-                sps = acc_n / max(now - t_log, 1e-9)
-                last = {"step": step, "loss": float(tot[0]), "loss_gen": float(tot[1]), "loss_ret": float(tot[2]),
-                        "grad_norm": float(tot[3]), "lr": lr, "ema_decay": ema_decay_at(step - 1, cfg),
-                        "steps_per_s": sps, "samples_per_s": sps * cfg.batch_size, "wall_s": wall_before + now - t0}
-                if cfg.eval_every and comp.val_dataset is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
-                    last.update(validation_loss(ema, comp, cfg, dist))
-                if log_fh is not None:
-                    log_fh.write(json.dumps(last) + "\n")
-                if bar is not None:
-                    bar.set_postfix(gen=f"{last['loss_gen']:.4f}", ret=f"{last['loss_ret']:.4f}", lr=f"{lr:.2e}",
-                                    samples_s=f"{last['samples_per_s']:.1f}", refresh=False)
-                acc.zero_()
-                acc_n = 0
-                t_log = time.perf_counter()
-
-            if step % cfg.checkpoint_every == 0 or step == cfg.steps or stop:
-                saved = save_training_checkpoint(out, step, model, ema, opt, gen, cfg, comp, dist,
-                                                 {"wall_s": wall_before + time.perf_counter() - t0}) or saved
+            stop = _stop_requested(flag, stop_after, run.step, dist)
+            if run.step % cfg.log_every == 0 or run.step == cfg.steps or stop:
+                last = _log_and_validate(window, run, lr, t0, cfg, comp, dist, log_fh, bar)
+            if run.step % cfg.checkpoint_every == 0 or run.step == cfg.steps or stop:
+                saved = _checkpoint(out, run, t0, cfg, comp, dist) or saved
             if stop:
                 break
     if bar is not None:
@@ -1002,19 +1097,12 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
     if log_fh is not None:
         log_fh.close()
     if debug_dump is not None:
-        dd = Path(debug_dump)
-        dd.mkdir(parents=True, exist_ok=True)
-        from safetensors.torch import save_file
-
-        save_file({k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()},
-                  str(dd / f"rank{dist.rank}.safetensors"))
-        (dd / f"rank{dist.rank}.json").write_text(json.dumps({"rank": dist.rank, "world": dist.world, "step": step,
-                                                              "sha256": weights_digest(model),
-                                                              "ema_sha256": weights_digest(ema)}))
+        _write_debug_dump(Path(debug_dump), run, dist)
     if dist.is_main:
         why = {0: "", signal.SIGINT: " (stopped by SIGINT)", signal.SIGTERM: " (stopped by SIGTERM)"}.get(stop, " (stopped)")
-        print(f"flowreel train: step {step}/{cfg.steps}{why}; checkpoint {saved}; log {log_path}", file=sys.stderr)
+        print(f"flowreel train: step {run.step}/{cfg.steps}{why}; checkpoint {saved}; log {out / LOG_FILE}",
+              file=sys.stderr)
     if dist.enabled:
         _barrier(dist)
         torch.distributed.destroy_process_group()
-    return TrainResult(step=step, out=out, checkpoint=saved, stopped_by_signal=int(flag.signum), last_log=last)
+    return TrainResult(step=run.step, out=out, checkpoint=saved, stopped_by_signal=int(flag.signum), last_log=last)

@@ -1,6 +1,6 @@
 """Drive headless Debian `chromium` over the DevTools protocol, in real time, to test pages.
 
-Why not renderer.browser.dump_dom: in virtual time (`--virtual-time-budget`) media playback and
+Why not devkit.browser.dump_dom: in virtual time (`--virtual-time-budget`) media playback and
 requestAnimationFrame do not advance evenly (measured: 4 frames and 0.31 s of video in 1.3 s of
 virtual time), so synchronised playback cannot be tested that way. Here chromium runs with
 `--remote-debugging-pipe` (NUL-separated JSON on file descriptors 3 and 4): no websocket client
@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from renderer.browser import BrowserError, find_chromium
+from devkit.browser import BrowserError, find_chromium
 
 FLAGS = (
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
