@@ -236,8 +236,10 @@ def test_cli_defaults_equal_job_defaults():
     assert (e.steps, e.postprocess, e.tau_min, e.w_src_text, e.w_tgt_text, e.n_avg) == (
         jd.edit.steps, jd.postprocess, jd.edit.tau_min, jd.edit.w_src, jd.edit.w_tgt, jd.edit.n_avg)
     g = _parse("generate", "--prompt", "p", "--out", "o")
-    assert (g.steps, g.solver, g.postprocess, g.w_text, g.w_skel) == (
-        jd.generate.steps, jd.generate.solver, jd.postprocess, jd.generate.w_text, jd.generate.w_skel)
+    assert (g.steps, g.solver, g.postprocess, g.w_text, g.w_skel, g.heading) == (
+        jd.generate.steps, jd.generate.solver, jd.postprocess, jd.generate.w_text, jd.generate.w_skel,
+        jd.generate.heading) == (D.GENERATE.steps, D.GENERATE.solver, D.GENERATE.postprocess, D.GENERATE.w_text,
+                                 D.GENERATE.w_skel, D.GENERATE.heading)
 
 
 def test_retarget_help_shows_defaults_and_imports_no_torch():

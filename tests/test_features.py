@@ -314,3 +314,31 @@ def test_contact_channels_match_flowcore_contacts(bandai_files):
         # without stored labels, encode computes the same ones itself
         bare = type(m)(skeleton=m.skeleton, local_rot=m.local_rot, root_pos=m.root_pos, fps=m.fps, meta={})
         assert np.array_equal(F.encode(bare)[:, lay.gen_contacts], got)
+
+
+def test_heading_from_x_gen_turns_where_x_ret_does_not():
+    """decode_ret_fk(heading="gen") integrates x_gen's yaw velocity: on encoded data it agrees with
+    the root row's facing, and on features whose root row never turns but whose yaw velocity does
+    (what the shipped model generates for turn prompts) it turns by the integrated amount."""
+    from flowcore.evaluation.judge import turn_degrees
+
+    m = _synthetic(T=200, turn_rate=0.6)
+    x = F.encode(m).astype(np.float64)
+    lay = F.FeatureLayout(m.skeleton.num_joints)
+    g, r = x[:, lay.gen], x[:, lay.ret]
+    a = F.decode_ret_fk(r, m.skeleton, x_gen=g)
+    b = F.decode_ret_fk(r, m.skeleton, x_gen=g, heading="gen")
+    assert _rms(a.positions(), b.positions()) < 1.0  # cm over 6.6 s of turning: the two agree on real data
+    # freeze the root row's facing at frame 0: "ret" no longer turns, "gen" still does
+    rows = r.reshape(len(r), -1, 12).copy()
+    rows[:, 0, 3:9] = rows[0, 0, 3:9]
+    frozen = rows.reshape(len(r), -1)
+    still = F.decode_ret_fk(frozen, m.skeleton, x_gen=g)
+    turned = F.decode_ret_fk(frozen, m.skeleton, x_gen=g, heading="gen")
+    want = turn_degrees(a.positions(), m.skeleton, m.fps)
+    assert abs(turn_degrees(still.positions(), m.skeleton, m.fps)) < 15 and abs(want) > 90
+    assert turn_degrees(turned.positions(), m.skeleton, m.fps) == pytest.approx(want, abs=5)
+    with pytest.raises(ValueError, match="heading"):
+        F.decode_ret_fk(r, m.skeleton, heading="gen")  # needs x_gen
+    with pytest.raises(ValueError, match="heading"):
+        F.decode_ret_fk(r, m.skeleton, x_gen=g, heading="sideways")

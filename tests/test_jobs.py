@@ -366,3 +366,26 @@ tasks:
         assert ap.parse_args(argv).steps == d.steps
     job = parse_job("defaults: {steps: 3}\n" + text, tmp_path / "j.yaml")
     assert {job.tasks[t].params["steps"] for t in ("g", "e", "r", "er")} == {3}
+
+
+def test_generate_heading_is_a_job_key_with_the_commands_default(tmp_path):
+    """`heading` (where a generated motion's facing is decoded from) is validated, defaults to
+    flowcore.base.defaults.GENERATE.heading, and only enters a task's params when it is not the
+    default (so default tasks keep their cache keys)."""
+    from flowcore.base import defaults as D
+
+    job = parse_job("""
+tasks:
+  - {id: a, kind: generate, prompt: a person walks}
+  - {id: b, kind: generate, prompt: a person walks, heading: ret}
+  - {id: c, kind: generate, prompt: a person walks, heading: gen}
+""", tmp_path / "j.yaml")
+    p = {t: job.tasks[t].params for t in job.tasks}
+    assert "heading" not in p["a"] and p["b"]["heading"] == "ret"
+    assert ("heading" in p["c"]) == (D.GENERATE.heading != "gen")
+    assert D.GenerateParams.from_params(p["a"]).heading == D.GENERATE.heading
+    with pytest.raises(JobError, match="heading"):
+        parse_job("tasks:\n  - {id: a, kind: generate, prompt: p, heading: sideways}\n", tmp_path / "k.yaml")
+    job = parse_job("defaults: {generate: {heading: ret}}\ntasks:\n  - {id: a, kind: generate, prompt: p}\n",
+                    tmp_path / "l.yaml")
+    assert job.tasks["a"].params.get("heading", D.GENERATE.heading) == "ret"

@@ -20,6 +20,9 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
 SOLVERS = ("euler", "heun", "rk4")
+# where a decoded motion takes its facing from: x_ret's root row ("ret", the paper) or x_gen's
+# integrated root yaw velocity ("gen"); flowcore.model.features.decode_ret_fk
+HEADINGS = ("ret", "gen")
 VARIANTS = ("velocity", "x1")  # FlowEdit: the paper's velocity-difference rule, or the x1-difference one
 RETARGET_METHODS = ("flow", "copy", "copy_ik")  # the model, then the model-free baselines (flowcore.motion.baselines)
 
@@ -75,6 +78,13 @@ class GenerateDefaults:
     w_skel: float = 1.0
     seed: int = SEED
     postprocess: bool = POSTPROCESS
+    # Facing from x_gen's integrated root yaw velocity: the shipped model puts turns there and not in
+    # x_ret's root row (the paper's decode). Independent judge, 70 clips: turn prompts turning the
+    # asked way 0% -> 100% (medians +78 / -98 deg; real +95 / -93), content 0.63 / 0.71 -> 0.81 / 0.89,
+    # style 0.87 / 0.81 -> 0.83 / 0.77; learned evaluator R@1 0.709 +- 0.007 -> 0.711 +- 0.007, FID
+    # 0.104 +- 0.005 -> 0.105 +- 0.005. Cost: straight walks drift (+22..+45 deg per 4 s).
+    # (`flowreel eval judge --heading ret|gen`, `flowreel eval generation --heading ...`; docs/RESULTS.md "Turns")
+    heading: str = "gen"
 
 
 @dataclass(frozen=True)
@@ -179,6 +189,7 @@ class GenerateParams(SamplerParams):
 
     w_text: float = GENERATE.w_text
     w_skel: float = GENERATE.w_skel
+    heading: str = field(default=GENERATE.heading, metadata=OMIT_DEFAULT)
     frames: int | None = field(default=None, metadata=OMIT_DEFAULT)
     seconds: float | None = field(default=None, metadata=OMIT_DEFAULT)
 

@@ -295,7 +295,8 @@ def _check_slug(value: str) -> str:
 
 
 Slug = Annotated[StrictStr, AfterValidator(_check_slug)]
-Solver = Literal["euler", "heun", "rk4"]
+Solver = Literal[D.SOLVERS]  # type: ignore[valid-type]  (the one list: flowcore.base.defaults)
+Heading = Literal[D.HEADINGS]  # type: ignore[valid-type]
 Scalar = Union[StrictBool, StrictInt, StrictFloat, StrictStr]
 Weight = Annotated[float, Field(ge=0.0, le=50.0)]
 #: What a torch generator takes, with room for the +k of samples and batch members.
@@ -441,6 +442,7 @@ class GenerateDefaults(_Model):
     w_skel: Weight = D.GENERATE.w_skel
     steps: Annotated[int, Field(ge=1, le=10_000)] = D.GENERATE.steps
     solver: Solver = D.GENERATE.solver  # type: ignore[assignment]
+    heading: Heading = D.GENERATE.heading  # type: ignore[assignment]
 
 
 class EditDefaults(_Model):
@@ -517,6 +519,7 @@ class GenerateTask(_ModelTask):
     skeleton: StrictStr | None = None
     w_text: Weight | None = None
     w_skel: Weight | None = None
+    heading: Heading | None = None
 
     @model_validator(mode="after")
     def _one_length(self):

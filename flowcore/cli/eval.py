@@ -38,6 +38,8 @@ from flowcore.evaluation.settings import (
     UserRetargetSettings,
 )
 
+HEADING_HELP = (f"where decoded motions take their facing from: ret (x_ret's root row, the paper) or gen "
+                f"(x_gen's integrated root yaw velocity); default {D.GENERATE.heading}, `flowreel generate`'s")
 HELP = "evaluation: train the retrieval evaluator; generation, retargeting and editing metrics; independent judge"
 # the flags' defaults are the settings' (flowcore.evaluation.settings, torch-free)
 G, U, R, E = GenerationSettings, UserRetargetSettings, RetargetSettings, EditSettings
@@ -117,6 +119,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--frames", type=int, default=None, help="feature frames per clip (default: the model window)")
     g.add_argument("--embed-from", default=G.embed_from, choices=("fk", "gen"),
                    help="embed motions as rendered (fk: FK decode re-encoded, default) or the raw x_gen output")
+    g.add_argument("--heading", choices=list(D.HEADINGS), default=D.GENERATE.heading,
+                   help=HEADING_HELP)
     g.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour retrieval baseline")
     g.set_defaults(func=run_generation)
 
@@ -145,6 +149,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"skeleton guidance (default {D.GENERATE.w_skel})")
     j.add_argument("--no-postprocess", dest="postprocess", action="store_false", default=D.GENERATE.postprocess,
                    help="score the raw model output (default: post-processed, as `flowreel generate`)")
+    j.add_argument("--heading", choices=list(D.HEADINGS), default=D.GENERATE.heading,
+                   help=HEADING_HELP)
     j.add_argument("--seeds", type=int, default=1,
                    help="generations per label, seeds --seed, --seed + 1, ... (default 1)")
     j.add_argument("--limit", type=int, default=None, help="at most N labels (deterministic subset; default all 70)")
@@ -315,7 +321,7 @@ def run_generation(args: argparse.Namespace) -> int:
     s = GenerationSettings(solver=args.solver, steps=args.steps, w_text=args.w_text, w_skel=args.w_skel,
                            batch=args.batch, repeats=args.repeats, gen_repeats=args.gen_repeats,
                            mm_prompts=args.mm_prompts, mm_samples=args.mm_samples, seed=args.seed,
-                           embed_from=args.embed_from, frames=args.frames)
+                           embed_from=args.embed_from, heading=args.heading, frames=args.frames)
     cks = [(args.label, args.checkpoint)] + ([(args.ablation_label, args.ablation)] if args.ablation else [])
     res = evaluate_generation(args.evaluator, args.data, cks, s, split=args.split, sources=args.sources,
                               limit=_limit(args.limit), nn_baseline=not args.no_nn, progress=not args.quiet)
@@ -328,7 +334,8 @@ def run_judge(args: argparse.Namespace) -> int:
 
     t0 = time.time()
     s = JudgeSettings(seconds=args.seconds, solver=args.solver, steps=args.steps, w_text=args.w_text,
-                      w_skel=args.w_skel, postprocess=args.postprocess, seeds=max(1, args.seeds), seed=args.seed,
+                      w_skel=args.w_skel, postprocess=args.postprocess, heading=args.heading,
+                      seeds=max(1, args.seeds), seed=args.seed,
                       limit=_limit(args.limit), nn=not args.no_nn, loo=not args.no_loo)
     res = evaluate_judge(args.data, args.checkpoint, s, out_dir=args.out, progress=not args.quiet)
     return _finish(args, "judge", res, judge_markdown(res), t0)

@@ -24,6 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"text guidance weight (default {D.GENERATE.w_text}, paper)")
     p.add_argument("--w-skel", type=float, default=D.GENERATE.w_skel,
                    help=f"skeleton guidance weight (default {D.GENERATE.w_skel}, paper)")
+    p.add_argument("--heading", choices=list(D.HEADINGS), default=D.GENERATE.heading,
+                   help="where the motion takes its facing from: gen (x_gen's integrated root yaw velocity, where "
+                        "this model puts turns) or ret (x_ret's root row, the paper's; never drifts, but this "
+                        f"model's turns do not show there) (default {D.GENERATE.heading}; docs/RESULTS.md, \"Turns\")")
     add_model_options(p, D.GENERATE)
     p.set_defaults(func=run)
 
@@ -56,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         motions = api.generate(engine, args.prompt, skel, frames=args.frames,
                                seconds=D.GENERATE.seconds if args.frames is None and args.seconds is None else args.seconds,
                                samples=args.samples, seed=args.seed, solver=args.solver, steps=args.steps,
-                               w_text=args.w_text, w_skel=args.w_skel, postprocess=args.postprocess, progress=prog)
+                               w_text=args.w_text, w_skel=args.w_skel, postprocess=args.postprocess, progress=prog,
+                               heading=args.heading)
     write_outputs(motions, args.out or default_out("generate", args.prompt), args.order, render=args.render)
     return 0

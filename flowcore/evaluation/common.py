@@ -86,19 +86,19 @@ def clip_motion(view: CacheView, c: int, feat: np.ndarray | None = None, frames:
                          meta={"source": f"cache clip {c}: {view.character[c]} {view.name[c]}"})
 
 
-def rendered_x_gen(feat: np.ndarray, skeleton, fps: float) -> np.ndarray:
+def rendered_x_gen(feat: np.ndarray, skeleton, fps: float, heading: str = "ret") -> np.ndarray:
     """x_gen [L-1, D_gen] of features [L, D] as rendered: FK decode of x_ret (leaves and contacts from
-    x_gen) on `skeleton`, re-encoded."""
+    x_gen; facing per `heading`, features.decode_ret_fk) on `skeleton`, re-encoded."""
     from flowcore.model.features import FeatureLayout, decode_ret_fk, encode_gen
 
     lay = FeatureLayout(skeleton.num_joints)
-    m = decode_ret_fk(feat[:, lay.ret], skeleton, fps=fps, x_gen=feat[:, lay.gen])
+    m = decode_ret_fk(feat[:, lay.ret], skeleton, fps=fps, x_gen=feat[:, lay.gen], heading=heading)
     return encode_gen(m).astype(np.float64)
 
 
-def motion_x_gen(feat: np.ndarray, skeleton, fps: float, embed_from: str) -> np.ndarray:
+def motion_x_gen(feat: np.ndarray, skeleton, fps: float, embed_from: str, heading: str = "ret") -> np.ndarray:
     if embed_from == "fk":
-        return rendered_x_gen(feat, skeleton, fps)
+        return rendered_x_gen(feat, skeleton, fps, heading)
     if embed_from == "gen":
         from flowcore.model.features import FeatureLayout
 

@@ -179,7 +179,7 @@ def evaluate_generation(evaluator: Evaluator | str | Path, data: str | Path,
     keys = [it.key for it in items]
 
     def embed(feats: Sequence[np.ndarray], sks: Sequence[Any]) -> np.ndarray:
-        return ev.embed_motion([motion_x_gen(f, sk, view.fps, s.embed_from) for f, sk in zip(feats, sks)])
+        return ev.embed_motion([motion_x_gen(f, sk, view.fps, s.embed_from, s.heading) for f, sk in zip(feats, sks)])
 
     rows: list[dict[str, Any]] = []
     # ---- real held-out motions

@@ -639,6 +639,7 @@ class JudgeSettings:
     w_text: float | None = None
     w_skel: float | None = None
     postprocess: bool | None = None
+    heading: str | None = None  # None: defaults.GENERATE.heading
     seeds: int = 1  # generations per label (seed, seed + 1, ...)
     seed: int = 0
     limit: int | None = None  # at most N labels (deterministic order)
@@ -653,6 +654,7 @@ class JudgeSettings:
                 "w_text": G.w_text if self.w_text is None else self.w_text,
                 "w_skel": G.w_skel if self.w_skel is None else self.w_skel,
                 "postprocess": G.postprocess if self.postprocess is None else self.postprocess,
+                "heading": self.heading or G.heading,
                 "seeds": self.seeds, "seed": self.seed, "limit": self.limit, "nn": self.nn, "loo": self.loo}
 
 
@@ -689,7 +691,7 @@ def _generated(engine: Any, labels: Sequence[tuple[str, str]], s: dict[str, Any]
     from flowcore.evaluation.editing import label_prompt
 
     key = json.dumps({"ck": engine.checkpoint_hash, **{k: s[k] for k in ("seconds", "solver", "steps", "w_text",
-                                                                           "w_skel", "postprocess")}}, sort_keys=True)
+                                                                           "w_skel", "postprocess", "heading")}}, sort_keys=True)
     store: dict[str, np.ndarray] = {}
     if cache is not None and cache.is_file():
         with np.load(cache, allow_pickle=False) as z:
@@ -709,7 +711,7 @@ def _generated(engine: Any, labels: Sequence[tuple[str, str]], s: dict[str, Any]
             t0 = time.time()
             m = api.generate(engine, prompt, engine.skeleton, seconds=s["seconds"], samples=1, seed=seed,
                              solver=s["solver"], steps=s["steps"], w_text=s["w_text"], w_skel=s["w_skel"],
-                             postprocess=s["postprocess"])[0]
+                             postprocess=s["postprocess"], heading=s["heading"])[0]
             times.append(time.time() - t0)
             pos = m.positions()
             store[name] = pos

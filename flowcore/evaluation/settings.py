@@ -35,6 +35,7 @@ class GenerationSettings:
     mm_pairs: int = 10
     seed: int = 0
     embed_from: str = "fk"
+    heading: str = _defaults.GENERATE.heading  # where the FK decode takes the facing from
     frames: int | None = None  # feature frames per clip (default: min of the models' windows)
 
 

@@ -215,16 +215,17 @@ class Engine:
         x, frame = encode_with_frame(motion)
         return self.normalise(x)[None], frame
 
-    def decode(self, x, skeleton: Skeleton, meta: dict) -> Motion:
+    def decode(self, x, skeleton: Skeleton, meta: dict, heading: str = "ret") -> Motion:
         """Normalised features [T, D] -> Motion on `skeleton` (canonical frame, model fps) by FK of
         the predicted x_ret rotations (paper), leaf rotations and contacts from x_gen; lengths are
-        scaled by the skeleton's hip height (flowcore.model.features)."""
+        scaled by the skeleton's hip height (flowcore.model.features). `heading`: where the facing
+        comes from (features.decode_ret_fk)."""
         from flowcore.model.features import FeatureLayout, contacts_from_gen, decode_ret_fk, decode_ret_positions
 
         feat = self.denormalise(x)
         lay = FeatureLayout(len(skeleton.joint_names))
         x_gen, x_ret = feat[..., lay.gen], feat[..., lay.ret]
-        m = decode_ret_fk(x_ret, skeleton, fps=self.fps, x_gen=x_gen, meta=meta)
+        m = decode_ret_fk(x_ret, skeleton, fps=self.fps, x_gen=x_gen, meta=meta, heading=heading)
         m.contacts = contacts_from_gen(x_gen)
         direct = decode_ret_positions(x_ret, skeleton.hip_height())
         rms = float(np.sqrt(((direct - m.positions()) ** 2).sum(-1).mean()))
@@ -261,7 +262,8 @@ def window_overlap(engine: Engine) -> int:
 def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, frames: int | None = None,
              seconds: float | None = None, samples: int = 1, seed: int = GENERATE.seed, solver: str = GENERATE.solver,
              steps: int = GENERATE.steps, w_text: float = GENERATE.w_text, w_skel: float = GENERATE.w_skel,
-             postprocess: bool = GENERATE.postprocess, progress: Progress = None) -> list[Motion]:
+             postprocess: bool = GENERATE.postprocess, progress: Progress = None,
+             heading: str = GENERATE.heading) -> list[Motion]:
     """Text-to-motion on `skeleton` (default: the model's): `samples` motions of `frames` frames
     (one feature frame decodes to one pose). Longer than the model window: the model runs on
     overlapping windows blended at every solver stage (flowcore.model.flow)."""
@@ -273,14 +275,16 @@ def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, fram
     overlap = window_overlap(engine) if n > engine.max_frames else None
     x = sample(engine.model, cond, n, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, seed=seed,
                progress=progress, window_overlap=overlap)  # [samples, T, D]
-    sampler = {"solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}
+    sampler = {"solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess,
+               "heading": heading}
     return [_generated(engine, x[i], prompt, skel, n, seed, i, sampler) for i in range(samples)]
 
 
 def generate_batch(engine: Engine, prompts: Sequence[str], skeletons: Sequence[Skeleton], seeds: Sequence[int],
                    frames: int | None = None, seconds: float | None = None, solver: str = GENERATE.solver,
                    steps: int = GENERATE.steps, w_text: float = GENERATE.w_text, w_skel: float = GENERATE.w_skel,
-                   postprocess: bool = GENERATE.postprocess, progress: Progress = None) -> list[Motion]:
+                   postprocess: bool = GENERATE.postprocess, progress: Progress = None,
+                   heading: str = GENERATE.heading) -> list[Motion]:
     """Many one-sample generations of one length and one sampler setting in one solver run (the job
     runner's batches). Row i starts from the noise of seeds[i] that `generate(..., samples=1,
     seed=seeds[i])` starts from, so each motion is the one its own run makes (up to the float
@@ -298,7 +302,8 @@ def generate_batch(engine: Engine, prompts: Sequence[str], skeletons: Sequence[S
     overlap = window_overlap(engine) if n > engine.max_frames else None
     x = sample(engine.model, cond, n, solver=solver, steps=steps, w_text=w_text, w_skel=w_skel, x0=x0,
                progress=progress, window_overlap=overlap)  # [B, n, D]
-    sampler = {"solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess}
+    sampler = {"solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess,
+               "heading": heading}
     return [_generated(engine, x[i], p, sk, n, int(sd), 0, sampler)
             for i, (p, sk, sd) in enumerate(zip(prompts, skeletons, seeds))]
 
@@ -309,7 +314,7 @@ def _generated(engine: Engine, x, prompt: str, skeleton: Skeleton, frames: int, 
     (post-processed when sampler["postprocess"])."""
     meta = engine.base_meta() | {"task": "generate", "prompt": prompt, "skeleton": skeleton.name, "frames": frames,
                                  "sample": sample, "seed": seed, **sampler}
-    m = engine.decode(x, skeleton, meta)
+    m = engine.decode(x, skeleton, meta, heading=sampler.get("heading", GENERATE.heading))
     return _post(m) if sampler["postprocess"] else m
 
 
@@ -479,7 +484,8 @@ def run_task(engine: Engine, params: GenerateParams | EditParams | RetargetParam
     if isinstance(params, GenerateParams):
         return generate(engine, params.prompt, skeleton, frames=params.frames, seconds=params.seconds, samples=1,
                         seed=params.seed, solver=params.solver, steps=params.steps, w_text=params.w_text,
-                        w_skel=params.w_skel, postprocess=params.postprocess, progress=progress)[0]
+                        w_skel=params.w_skel, postprocess=params.postprocess, progress=progress,
+                        heading=params.heading)[0]
     if source is None:
         raise InputError(f"a {type(params).__name__} task needs a source motion")
     p = params
@@ -499,7 +505,7 @@ def run_generate_batch(engine: Engine, params: Sequence[GenerateParams], skeleto
     p = params[0]
     return generate_batch(engine, [q.prompt for q in params], skeletons, [q.seed for q in params], frames=p.frames,
                           seconds=p.seconds, solver=p.solver, steps=p.steps, w_text=p.w_text, w_skel=p.w_skel,
-                          postprocess=p.postprocess, progress=progress)
+                          postprocess=p.postprocess, progress=progress, heading=p.heading)
 
 
 def _post(m: Motion) -> Motion:

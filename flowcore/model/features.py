@@ -494,14 +494,14 @@ def decode_gen_positions(x_gen: Any, scale: float) -> np.ndarray:
     return pos
 
 
-def decode_ret_root(x_ret: Any, scale: float) -> tuple[np.ndarray, np.ndarray]:
+def decode_ret_root(x_ret: Any, scale: float, phi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """x_ret [..., T, 12J] (hip heights) -> (root_pos [..., T, 3] cm, heading phi [..., T]): heading
-    read directly from the root row's 6D, x/z integrated from the root row's heading-frame
-    velocity, y = p_y; `scale` = hip height (cm) of the skeleton decoded onto."""
+    read directly from the root row's 6D (or the given `phi`, rad), x/z integrated from the root
+    row's heading-frame velocity, y = p_y; `scale` = hip height (cm) of the skeleton decoded onto."""
     x = _scale_lengths(x_ret, scale, "ret")
     J = x.shape[-1] // 12
     rows = x.reshape(*x.shape[:-1], J, 12)
-    phi = heading_from_ret(x)
+    phi = heading_from_ret(x) if phi is None else np.asarray(phi, np.float64)
     xz = _integrate_root(rows[..., 0, [9, 11]], -phi)
     return np.stack([xz[..., 0], rows[..., 0, 1], xz[..., 1]], axis=-1), phi
 
@@ -530,8 +530,8 @@ def decode_ret_positions(x_ret: Any, scale: float, root_xz_from: str | np.ndarra
     return pos
 
 
-def ret_local_rotations(x_ret: Any, parents: Sequence[int], x_gen: Any | None = None
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def ret_local_rotations(x_ret: Any, parents: Sequence[int], x_gen: Any | None = None,
+                        phi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Local rotations [..., T, J, 3, 3] (T-pose relative, root = global) and heading phi [..., T]
     from x_ret's parent-rotation slots (see module doc). Leaves get identity, or their rotation
     from x_gen's heading-removed global rotations when `x_gen` is given."""
@@ -540,7 +540,7 @@ def ret_local_rotations(x_ret: Any, parents: Sequence[int], x_gen: Any | None = 
     if len(parents) != J:
         raise ValueError(f"x_ret has {J} joints but the skeleton has {len(parents)}")
     rows = x.reshape(*x.shape[:-1], J, 12)
-    phi = heading_from_ret(x)
+    phi = heading_from_ret(x) if phi is None else np.asarray(phi, np.float64)
     Rh_T = _yaw_matrix(phi)
     ch = _children(parents)
     lead = x.shape[:-1]
@@ -565,22 +565,40 @@ def ret_local_rotations(x_ret: Any, parents: Sequence[int], x_gen: Any | None = 
     return local, phi
 
 
+from flowcore.base.defaults import HEADINGS  # noqa: E402  where a decode takes the facing from
+
+
+def integrated_heading(x_gen: Any, x_ret: Any) -> np.ndarray:
+    """Facing angle phi [..., T] (rad) integrated from x_gen's root yaw velocity, starting at the
+    facing that x_ret's root row gives the first frame."""
+    start = heading_from_ret(x_ret)[..., :1]
+    return start + decode_gen_root(x_gen, 1.0)[1]
+
+
 def decode_ret_fk(x_ret: Any, skeleton: "Skeleton", fps: float = 30.0, x_gen: Any | None = None,
-                  meta: dict | None = None) -> "Motion":
+                  meta: dict | None = None, heading: str = "ret") -> "Motion":
     """x_ret [T, 12J] (hip heights) -> Motion on `skeleton` (the paper's rendering path): the
     predicted rotations are applied to the fixed skeleton by FK; the root translation comes from the
     root row (x, z integrated from its velocity, y = predicted root height), times the skeleton's
     hip height, so decoding another skeleton's features here is the Copy baseline. Bone lengths are the
     skeleton's by construction. Exact (to float32 precision) for encoded motions. With `x_gen`
     ([T, 8+12J], denormalised) the end-effector rotations and the foot contacts come from it;
-    without, end effectors keep the T-pose and contacts are None."""
+    without, end effectors keep the T-pose and contacts are None. `heading`: "ret" reads the facing
+    from x_ret's root row (the paper's choice: never integrated, so it cannot drift); "gen" integrates
+    x_gen's root yaw velocity from the first frame's facing (needs `x_gen`), which is where this
+    model puts a turn (docs/RESULTS.md, "Turns")."""
     from flowcore.motion.motion import Motion
 
     x = _as_np(x_ret)
     if x.ndim != 2:
         raise ValueError(f"decode_ret_fk expects [T, 12J], got shape {x.shape}")
-    local, _ = ret_local_rotations(x, skeleton.parents, x_gen)
-    root, _ = decode_ret_root(x, skeleton.hip_height())
+    if heading not in HEADINGS:
+        raise ValueError(f"heading must be one of {HEADINGS}, got {heading!r}")
+    if heading == "gen" and x_gen is None:
+        raise ValueError("heading='gen' needs x_gen")
+    phi = integrated_heading(x_gen, x) if heading == "gen" else None
+    local, _ = ret_local_rotations(x, skeleton.parents, x_gen, phi)
+    root, _ = decode_ret_root(x, skeleton.hip_height(), phi)
     contacts = None if x_gen is None else contacts_from_gen(x_gen)
     return Motion(skeleton=skeleton, local_rot=local, root_pos=root, fps=float(fps),
                   meta=dict(meta or {}), contacts=contacts)
