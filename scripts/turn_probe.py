@@ -1,8 +1,8 @@
 """Do turn prompts turn at any text-guidance weight or phrasing? (issue 12, "find out why turns are lost")
 
-    python scripts/turn_probe.py            # ~2 min on 2 cores
+    python scripts/turn_probe.py [--heading gen|ret]   # ~2 min on 2 cores
 
-For w_text 2 / 4 / 6 it generates the two Bandai turn labels in all 7 styles (the label's canonical
+First the drift of a straight walk at w_text 0 / 1 / 2 (6 seeds). Then, for w_text 2 / 4 / 6, it generates the two Bandai turn labels in all 7 styles (the label's canonical
 phrasing, seed = style index, `flowreel generate` defaults otherwise) and three free phrasings
 (5 seeds each), and prints the facing change over the clip in degrees (flowcore.evaluation.judge.turn_degrees:
 left = counter-clockwise seen from above, > 0) and the share that turns the asked way by >= 45.
@@ -17,13 +17,12 @@ import torch
 import yaml
 
 from flowcore.model import api
-from flowcore.training.data import bandai_prompts
+from flowcore.training.data import PROMPT_DIR, bandai_prompts
 from flowcore.evaluation.judge import turn_degrees
-from pathlib import Path
 
 
-def degrees(e: api.Engine, prompt: str, seed: int, w_text: float) -> float:
-    m = api.generate(e, prompt, seconds=4.0, seed=seed, w_text=w_text)[0]
+def degrees(e: api.Engine, prompt: str, seed: int, w_text: float, heading: str = "gen") -> float:
+    m = api.generate(e, prompt, seconds=4.0, seed=seed, w_text=w_text, heading=heading)[0]
     return turn_degrees(m.positions(), m.skeleton, m.fps)
 
 
@@ -53,20 +52,26 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--crops", metavar="DATA", default=None, help="data cache to check the training windows of")
+    ap.add_argument("--heading", choices=("ret", "gen"), default="gen",
+                    help="decode the facing from x_ret's root row or x_gen's yaw velocity (default gen)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.crops:
         crops(args.crops)
     e = api.Engine.load()
-    styles = list(yaml.safe_load((Path(api.__file__).parent / "prompts" / "bandai.yaml").read_text())["styles"])
+    styles = list(yaml.safe_load((PROMPT_DIR / "bandai.yaml").read_text())["styles"])
+    for w in (0.0, 1.0, 2.0):  # straight walks: does the facing drift, and with which guidance?
+        d = [degrees(e, "a person walks forward", k, w, args.heading) for k in range(6)]
+        print(f"w_text {w:g}  'a person walks forward' (6 seeds): median {np.median(d):+.0f}  "
+              f"{np.round(d).astype(int).tolist()}", flush=True)
     for w in (2.0, 4.0, 6.0):
         for content, sign in (("walk-turn-left", 1), ("walk-turn-right", -1)):
-            d = np.array([degrees(e, bandai_prompts(content, st)[0], k, w) for k, st in enumerate(styles)])
+            d = np.array([degrees(e, bandai_prompts(content, st)[0], k, w, args.heading) for k, st in enumerate(styles)])
             print(f"w_text {w:g}  {content:16s} median {np.median(d):+5.0f}  right way >= 45: {np.mean(sign * d >= 45):.2f}"
                   f"  {np.round(d).astype(int).tolist()}", flush=True)
     for p in ("a person turns left", "a person walks and turns around to the left",
               "a person walks in a circle to the left"):
-        d = [degrees(e, p, k, 2.0) for k in range(5)]
+        d = [degrees(e, p, k, 2.0, args.heading) for k in range(5)]
         print(f"w_text 2  {p!r}: {np.round(d).astype(int).tolist()}", flush=True)
 
 
