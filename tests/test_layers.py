@@ -56,7 +56,21 @@ def test_every_flowcore_module_sits_in_a_layer():
         assert doc and "import" in doc, f"flowcore/{name}/__init__.py must say what it owns and may import"
 
 
+def layer_map() -> str:
+    """The layers bottom up, each with its modules and the layers it imports from (what it uses)."""
+    lines = []
+    for k, name in enumerate(LAYERS):
+        mods = sorted(m.split(".", 2)[2] for m in MODULES if m.startswith(f"flowcore.{name}.") and m.count(".") == 2)
+        uses = sorted({LAYERS[_layer(d)] for m in MODULES if _layer(m) == k for d in GRAPH[m]
+                       if _layer(d) is not None and _layer(d) < k}
+                      | ({"renderer"} if any(d.startswith("renderer") for m in MODULES if _layer(m) == k
+                                               for d in GRAPH[m]) else set()))
+        lines.append(f"{k} {name:<11} uses {', '.join(uses) or '-':<40} modules: {', '.join(mods)}")
+    return "\n".join(lines)
+
+
 def test_layers_import_downwards_only():
+    print("\n" + layer_map())  # `pytest -s tests/test_layers.py` shows the map
     upward = []
     for mod, deps in GRAPH.items():
         lm = _layer(mod)

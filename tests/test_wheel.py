@@ -154,3 +154,45 @@ def test_shipped_packages_never_import_devkit():
                 if any(m == "devkit" or m.startswith("devkit.") for m in mods):
                     bad.append(f"{path.relative_to(REPO)}:{node.lineno}")
     assert not bad, f"shipped code imports devkit: {bad}"
+
+
+TINY_JOB = """version: 1
+name: wheel-job
+title: a job run by the installed wheel
+defaults:
+  render: {width: 160, height: 160, filmstrip: 0}
+tasks:
+  - {id: walk, kind: generate, prompt: a person walks forward, seconds: 1}
+comparisons:
+  - {id: one, title: one walk, rows: [[walk]]}
+"""
+
+
+@pytest.mark.slow
+def test_a_fresh_venv_with_the_wheel_runs_a_job_outside_the_repository(wheel, tmp_path):
+    """The wheel installed non-editable into a fresh venv (its dependencies reached through a .pth
+    to this venv's site-packages, which holds no flowreel except an editable finder that a .pth path
+    does not activate) runs a one-task job with the shipped model and writes its video and pages."""
+    import site as site_mod
+    import sysconfig
+
+    fresh = tmp_path / "venv"
+    _run([sys.executable, "-m", "venv", "--without-pip", str(fresh)])
+    py = fresh / "bin" / "python"
+    fresh_site = Path(_run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"]).stdout.strip())
+    deps = [p for p in site_mod.getsitepackages() + [sysconfig.get_paths()["purelib"]] if Path(p).is_dir()]
+    (fresh_site / "flowreel_deps.pth").write_text("\n".join(dict.fromkeys(deps)) + "\n", encoding="utf-8")
+    _run([sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "--no-index", "--no-cache-dir",
+          "--disable-pip-version-check", str(wheel)])
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    (work / "job.yaml").write_text(TINY_JOB, encoding="utf-8")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "PYTHONSTARTUP")}
+    where = _run([str(py), "-c", "import flowcore, renderer; print(flowcore.__file__); print(renderer.__file__)"],
+                 cwd=work, env=env).stdout.split()
+    assert all(Path(w).resolve().is_relative_to(fresh_site) for w in where), where
+    res = _run([str(fresh / "bin" / "flowreel"), "run", "job.yaml", "--out", "out"], cwd=work, env=env)
+    root = work / "out" / "wheel-job"
+    assert (root / "tasks" / "walk" / "video.mp4").stat().st_size > 1000, res.stdout + res.stderr
+    assert (root / "tasks" / "walk" / "motion.npz").is_file() and (root / "compare" / "one.html").is_file()
+    assert "a job run by the installed wheel" in (root / "index.html").read_text(encoding="utf-8")
