@@ -9,6 +9,11 @@ from typing import Any, Iterator
 from contextlib import contextmanager
 
 
+#: --heading on `flowreel generate`, `eval generation` and `eval judge` (flowcore.base.defaults.HEADINGS)
+HEADING_HELP = ("where a generated motion takes its facing from: gen (x_gen's integrated root yaw velocity, where "
+                "this model puts turns) or ret (x_ret's root row, the paper's; never drifts, but this model's turns "
+                "do not show there; docs/RESULTS.md, \"Turns\")")
+
 def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
     """--checkpoint/--steps/--seed/--postprocess/--out/--order. `defaults`: flowcore.base.defaults.GENERATE,
     EDIT or RETARGET, the values job files use too (steps, seed, postprocess)."""

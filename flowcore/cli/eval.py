@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from flowcore.base import defaults as D
+from flowcore.cli.common import HEADING_HELP
 from flowcore.cli.common import seed_value as _seed
 from flowcore.evaluation.settings import (
-    ALL_PRESETS,
     EDIT_TAUS,
     RETARGET_TAUS,
     USER_RETARGET_TAUS,
@@ -38,8 +38,6 @@ from flowcore.evaluation.settings import (
     UserRetargetSettings,
 )
 
-HEADING_HELP = (f"where decoded motions take their facing from: ret (x_ret's root row, the paper) or gen "
-                f"(x_gen's integrated root yaw velocity); default {D.GENERATE.heading}, `flowreel generate`'s")
 HELP = "evaluation: train the retrieval evaluator; generation, retargeting and editing metrics; independent judge"
 # the flags' defaults are the settings' (flowcore.evaluation.settings, torch-free)
 G, U, R, E = GenerationSettings, UserRetargetSettings, RetargetSettings, EditSettings
@@ -120,7 +118,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--embed-from", default=G.embed_from, choices=("fk", "gen"),
                    help="embed motions as rendered (fk: FK decode re-encoded, default) or the raw x_gen output")
     g.add_argument("--heading", choices=list(D.HEADINGS), default=D.GENERATE.heading,
-                   help=HEADING_HELP)
+                   help=f"{HEADING_HELP} (default {D.GENERATE.heading})")
     g.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour retrieval baseline")
     g.set_defaults(func=run_generation)
 
@@ -150,7 +148,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     j.add_argument("--no-postprocess", dest="postprocess", action="store_false", default=D.GENERATE.postprocess,
                    help="score the raw model output (default: post-processed, as `flowreel generate`)")
     j.add_argument("--heading", choices=list(D.HEADINGS), default=D.GENERATE.heading,
-                   help=HEADING_HELP)
+                   help=f"{HEADING_HELP} (default {D.GENERATE.heading})")
     j.add_argument("--seeds", type=int, default=1,
                    help="generations per label, seeds --seed, --seed + 1, ... (default 1)")
     j.add_argument("--limit", type=int, default=None, help="at most N labels (deterministic subset; default all 70)")
@@ -199,7 +197,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--w-skel", type=float, default=U.w_skel,
                    help=f"skeleton guidance, both sides (default {U.w_skel:g}, paper and `flowreel retarget`)")
     r.add_argument("--batch", type=int, default=R.batch, help=f"cache: pairs per batch (default {R.batch})")
-    r.add_argument("--presets", type=_csv, default=ALL_PRESETS,
+    r.add_argument("--presets", type=_csv, default=None,
                    help="cache: unseen skeleton presets (comma list; empty string = none; default: every "
                         "preset of flowcore/motion/topologies/presets.yaml)")
     r.add_argument("--preset-sources", type=int, default=R.preset_sources,
@@ -382,7 +380,7 @@ def run_retarget_cache(args: argparse.Namespace) -> int:
     t0 = time.time()
     s = RetargetSettings(taus=tuple(args.taus or RETARGET_TAUS), steps=args.steps or R.steps, w_skel=args.w_skel,
                          batch=args.batch, limit=_limit(args.limit), val_limit=_limit(args.val_limit),
-                         presets=tuple(args.presets), preset_sources=args.preset_sources, frames=args.frames,
+                         presets=None if args.presets is None else tuple(args.presets), preset_sources=args.preset_sources, frames=args.frames,
                          seed=args.seed)
     res = evaluate_retarget(args.data, args.checkpoint, s, split=args.split, val_split=args.val_split,
                             progress=not args.quiet)

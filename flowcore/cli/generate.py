@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from flowcore.base import defaults as D
-from flowcore.cli.common import (add_model_options, check_model_options, check_number, default_out, progress_bar,
-                                     set_threads, write_outputs)
+from flowcore.cli.common import (HEADING_HELP, add_model_options, check_model_options, check_number, default_out,
+                                 progress_bar, set_threads, write_outputs)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,9 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--w-skel", type=float, default=D.GENERATE.w_skel,
                    help=f"skeleton guidance weight (default {D.GENERATE.w_skel}, paper)")
     p.add_argument("--heading", choices=list(D.HEADINGS), default=D.GENERATE.heading,
-                   help="where the motion takes its facing from: gen (x_gen's integrated root yaw velocity, where "
-                        "this model puts turns) or ret (x_ret's root row, the paper's; never drifts, but this "
-                        f"model's turns do not show there) (default {D.GENERATE.heading}; docs/RESULTS.md, \"Turns\")")
+                   help=f"{HEADING_HELP} (default {D.GENERATE.heading})")
     add_model_options(p, D.GENERATE)
     p.set_defaults(func=run)
 

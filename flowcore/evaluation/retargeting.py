@@ -33,7 +33,7 @@ from flowcore.evaluation.common import (
 )
 from flowcore.evaluation.evaluator import CacheView
 from flowcore.evaluation.metrics import bone_length_error, contact_accuracy, mse_height_normalised
-from flowcore.evaluation.settings import ALL_PRESETS, RetargetSettings, UserRetargetSettings
+from flowcore.evaluation.settings import RetargetSettings, UserRetargetSettings
 from flowcore.motion.baselines import copy_retarget
 
 
@@ -163,7 +163,7 @@ def evaluate_retarget(data: str | Path, checkpoint: str | Path | None = None, se
     """Paper Table retargeting on Mixamo pairs of the cache + unseen presets (docs/RESULTS.md, "Old protocol")."""
 
     s = settings or RetargetSettings()
-    if s.presets == ALL_PRESETS:
+    if s.presets is None:
         from flowcore.motion.presets import list_presets
 
         s = dataclasses.replace(s, presets=tuple(list_presets()))

@@ -41,7 +41,6 @@ class GenerationSettings:
 
 # ============================================================================== retargeting
 
-ALL_PRESETS = ("*",)  # every preset of flowcore/motion/topologies/presets.yaml (resolved where used)
 RETARGET_TAUS = (0.05, 0.10, 0.20, 0.30, 0.40)
 USER_RETARGET_TAUS = (0.5, 0.7, 0.8, 0.9)
 RETARGET_DEFAULTS = _defaults.RETARGET  # the user's defaults (steps, w_skel, postprocess)
@@ -75,7 +74,7 @@ class RetargetSettings:
     batch: int = 8
     limit: int | None = 40  # test pairs
     val_limit: int | None = 20  # validation pairs (choose tau)
-    presets: tuple[str, ...] = ALL_PRESETS
+    presets: tuple[str, ...] | None = None  # None: every preset of flowcore/motion/topologies/presets.yaml
     preset_sources: int = 6
     default_tau: float = 0.2  # used when there are no validation pairs
     frames: int | None = None

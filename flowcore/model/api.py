@@ -314,7 +314,7 @@ def _generated(engine: Engine, x, prompt: str, skeleton: Skeleton, frames: int, 
     (post-processed when sampler["postprocess"])."""
     meta = engine.base_meta() | {"task": "generate", "prompt": prompt, "skeleton": skeleton.name, "frames": frames,
                                  "sample": sample, "seed": seed, **sampler}
-    m = engine.decode(x, skeleton, meta, heading=sampler.get("heading", GENERATE.heading))
+    m = engine.decode(x, skeleton, meta, heading=sampler["heading"])
     return _post(m) if sampler["postprocess"] else m
 
 

@@ -94,6 +94,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 import torch
 
+from flowcore.base.defaults import HEADINGS  # where a decode takes the facing from
 from flowcore.motion.kinematics import fk_numpy
 from flowcore.motion.rotations import matrix_to_rot6d, rot6d_to_matrix
 from flowcore.motion.skeleton import CONTACT_ROLES  # order of the 4 contacts
@@ -565,14 +566,15 @@ def ret_local_rotations(x_ret: Any, parents: Sequence[int], x_gen: Any | None = 
     return local, phi
 
 
-from flowcore.base.defaults import HEADINGS  # noqa: E402  where a decode takes the facing from
 
 
 def integrated_heading(x_gen: Any, x_ret: Any) -> np.ndarray:
     """Facing angle phi [..., T] (rad) integrated from x_gen's root yaw velocity, starting at the
     facing that x_ret's root row gives the first frame."""
-    start = heading_from_ret(x_ret)[..., :1]
-    return start + decode_gen_root(x_gen, 1.0)[1]
+    yaw_vel = _as_np(x_gen)[..., 0]  # rad/frame (an angle: no length scaling), -d(phi)/frame
+    phi = np.repeat(heading_from_ret(x_ret)[..., :1], yaw_vel.shape[-1], axis=-1)
+    phi[..., 1:] -= np.cumsum(yaw_vel[..., :-1], axis=-1)
+    return phi
 
 
 def decode_ret_fk(x_ret: Any, skeleton: "Skeleton", fps: float = 30.0, x_gen: Any | None = None,
