@@ -3,8 +3,8 @@
     python scripts/retarget_groups.py NAME=runs/eval_a/retarget.json [NAME=...] [--out docs/results/x.md]
 
 Issue 11 asks for the result on the held-out character (pairs whose target is Goblin_m, the
-character no training clip is on: strata "unseen character" and "both") and on held-out motions
-(strata "unseen motion" and "both"), each against Copy on the same pairs. Rows: every method of
+character no training clip is on: strata "unseen character" and "unseen motion + character") and on held-out motions
+(strata "unseen motion" and "unseen motion + character"), each against Copy on the same pairs. Rows: every method of
 each file on the pairs where ours ran (`ours_subset`). MSE x 10^3 of the user protocol.
 """
 
@@ -17,10 +17,12 @@ from pathlib import Path
 
 GROUPS = {
     "all": lambda r: True,
-    "held-out character": lambda r: r["stratum"] in ("unseen character", "both"),
-    "held-out motion": lambda r: r["stratum"] in ("unseen motion", "both"),
+    "held-out character": lambda r: r["stratum"] in ("unseen character", "unseen motion + character"),
+    "held-out motion": lambda r: r["stratum"] in ("unseen motion", "unseen motion + character"),
 }
-METHODS = (("copy", "Copy"), ("copy_ik", "Copy + IK"), ("fk", "ours via FK"), ("post", "ours + post"))
+METHODS = (("copy", "Copy"), ("copy_ik", "Copy + IK"), ("copy_floor", "Copy + floor"), ("fk", "ours via FK"),
+           ("post", "ours + post"))
+BASELINE_KEYS = ("copy", "copy_ik", "copy_floor")
 
 
 def table(named: list[tuple[str, dict]]) -> str:
@@ -33,7 +35,7 @@ def table(named: list[tuple[str, dict]]) -> str:
             if not sel:
                 continue
             for key, label in METHODS:
-                if name != named[0][0] and key in ("copy", "copy_ik"):
+                if name != named[0][0] and key in BASELINE_KEYS:
                     continue  # the baselines are the same pairs in every file: list them once
                 vals = [r[key]["mse"] for r in sel if key in r]
                 if not vals:

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from flowcore.model import api
-from flowcore.motion.baselines import copy_retarget
+from flowcore.motion.baselines import copy_floor_retarget, copy_retarget
 from flowcore.model.features import facing_directions
 from flowcore.motion.motion import Motion, load_motion
 from flowcore.motion.rotations import axis_angle_to_matrix
@@ -58,7 +58,7 @@ def _placed(m: Motion, start_xz: tuple[float, float], facing_deg: float) -> Moti
 def test_zero_transport_is_copy_on_real_pairs(engine, data_root):
     for a, b, motion in PAIRS:
         src, gt = _mixamo(data_root, a, motion), _mixamo(data_root, b, motion)
-        zero = api.retarget(engine, src, gt.skeleton, steps=0, postprocess=False)
+        zero = api.retarget(engine, src, gt.skeleton, steps=0, postprocess=False, floor=False)
         cp = copy_retarget(src, gt.skeleton)
         assert zero.n_frames == src.n_frames and zero.fps == src.fps
         H = gt.skeleton.height()
@@ -69,6 +69,9 @@ def test_zero_transport_is_copy_on_real_pairs(engine, data_root):
         # on the floor: the lowest foot joint sits where Copy puts it (not at the source's height)
         feet = [gt.skeleton.index(r) for r in CONTACT_ROLES]
         assert abs(np.median(zero.positions()[:, feet, 1].min(1)) - np.median(cp.positions()[:, feet, 1].min(1))) < 0.5
+        # with the floor step (the default) zero transport is Copy + floor
+        zf = api.retarget(engine, src, gt.skeleton, steps=0, postprocess=False)
+        assert _mse(zf.positions(), copy_floor_retarget(src, gt.skeleton).positions(), H) < 0.01, (a, b, motion)
 
 
 @pytest.mark.data
@@ -76,10 +79,10 @@ def test_flowedit_fades_out_to_the_zero_transport_decode(engine, data_root):
     """tau_min 0.9 and 0.99 on the real model: the output converges to the zero-transport decode."""
     for a, b, motion in PAIRS[:2]:
         src, gt = _mixamo(data_root, a, motion), _mixamo(data_root, b, motion)
-        zero = api.retarget(engine, src, gt.skeleton, steps=0, postprocess=False).positions()
+        zero = api.retarget(engine, src, gt.skeleton, steps=0, postprocess=False, floor=False).positions()
         dev = {}
         for tau in (0.9, 0.99):
-            out = api.retarget(engine, src, gt.skeleton, tau_min=tau, steps=10, postprocess=False)
+            out = api.retarget(engine, src, gt.skeleton, tau_min=tau, steps=10, postprocess=False, floor=False)
             assert out.n_frames == src.n_frames
             dev[tau] = float(np.abs(out.positions() - zero).mean())
         assert dev[0.99] < 0.5, (motion, dev)

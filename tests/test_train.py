@@ -243,6 +243,20 @@ def test_resume_is_bitwise_exact(tiny_cache, tmp_path):
     assert side.train_config["steps"] == 20 and model.cfg.max_frames == 60
 
 
+def test_wall_budget_stops_with_a_checkpoint_and_a_validation_loss(tiny_cache, tmp_path):
+    """wall_budget_s: the loop stops once its wall time (over resumed stretches) reaches the budget,
+    with a checkpoint and the EMA validation loss in the last log record; resuming with a larger
+    budget continues from there."""
+    out = tmp_path / "budget"
+    common = ["steps=100000", "log_every=1000", "checkpoint_every=100000", "eval_every=100000", "eval_batches=1"]
+    r = T.train(_cfg(tiny_cache, out, *common, "wall_budget_s=1.5"), progress=False)
+    assert 0 < r.step < 100000 and r.checkpoint is not None
+    last = _records(out)[-1]
+    assert last["step"] == r.step and last["wall_s"] >= 1.5 and "val_loss" in last
+    r2 = T.train(_cfg(tiny_cache, out, *common, "wall_budget_s=3.0"), resume=True, progress=False)
+    assert r2.step > r.step and _records(out)[-1]["wall_s"] >= 3.0
+
+
 def test_sigterm_saves_a_checkpoint_and_resume_matches(tiny_cache, tmp_path):
     """SIGTERM: the running step finishes, a checkpoint is written, exit 0; resuming continues exactly."""
     out = tmp_path / "sig"

@@ -24,7 +24,7 @@ SOLVERS = ("euler", "heun", "rk4")
 # integrated root yaw velocity ("gen"); flowcore.model.features.decode_ret_fk
 HEADINGS = ("ret", "gen")
 VARIANTS = ("velocity", "x1")  # FlowEdit: the paper's velocity-difference rule, or the x1-difference one
-RETARGET_METHODS = ("flow", "copy", "copy_ik")  # the model, then the model-free baselines (flowcore.motion.baselines)
+RETARGET_METHODS = ("flow", "copy", "copy_ik", "copy_floor")  # the model, then the model-free baselines (flowcore.motion.baselines)
 
 # Why FlowEdit defaults to the x1-difference rule: with an x1-predicting model the paper's velocity
 # rule is de/dtau = (dx1 - e) / (1 - tau) for the edit e = y - x, i.e. e relaxes toward the
@@ -132,6 +132,10 @@ class RetargetDefaults(TransportDefaults):
     # 5 Euler steps over [0.9, 1]: mean MSE 1.0062 against 1.0061 for 100 steps on 24 test pairs,
     # the same median and win rate, at a twelfth of the model time (benchmarks/sampling_quality.py)
     steps: int = 5
+    # the output's feet keep the source's height over the floor (flowcore.motion.baselines.keep_source_floor):
+    # Copy's mean / median world-frame MSE 1.381 / 0.676 -> 0.947 / 0.335 on the 200 test pairs; the
+    # variant (per frame on contacts, 0.5 s smoothing) chosen on 100 validation pairs (docs/RESULTS.md)
+    floor: bool = True
 
 
 GENERATE = GenerateDefaults()
@@ -232,6 +236,7 @@ class RetargetParams(SamplerParams):
     w_skel: float = RETARGET.w_skel
     w_text: float = RETARGET.w_text
     method: str = RETARGET.method
+    floor: bool = RETARGET.floor
     start: float = field(default=0.0, metadata=OMIT_DEFAULT)
     seconds: float | None = field(default=None, metadata=OMIT_DEFAULT)
 

@@ -297,6 +297,7 @@ def _check_slug(value: str) -> str:
 Slug = Annotated[StrictStr, AfterValidator(_check_slug)]
 Solver = Literal[D.SOLVERS]  # type: ignore[valid-type]  (the one list: flowcore.base.defaults)
 Heading = Literal[D.HEADINGS]  # type: ignore[valid-type]
+RetargetMethod = Literal[D.RETARGET_METHODS]  # type: ignore[valid-type]
 Scalar = Union[StrictBool, StrictInt, StrictFloat, StrictStr]
 Weight = Annotated[float, Field(ge=0.0, le=50.0)]
 #: What a torch generator takes, with room for the +k of samples and batch members.
@@ -465,6 +466,7 @@ class RetargetDefaults(_Model):
     w_skel: Weight = D.RETARGET.w_skel
     w_text: Weight = D.RETARGET.w_text
     steps: Annotated[int, Field(ge=1, le=10_000)] = D.RETARGET.steps
+    floor: StrictBool = D.RETARGET.floor  # keep the source's foot heights over the floor
 
 
 class Defaults(_Model):
@@ -543,14 +545,15 @@ class EditTask(_ModelTask, _SourceCrop):
 class RetargetTask(_ModelTask, _SourceCrop):
     kind: Literal["retarget"]
     #: `flow` (the model) or a model-free baseline (flowcore.motion.baselines); shown as `ours` / `copy` /
-    #: `copy_ik` on pages and in studies.
-    method: Literal["flow", "copy", "copy_ik"] = D.RETARGET.method  # type: ignore[assignment]
+    #: `copy_ik` / `copy_floor` on pages and in studies.
+    method: RetargetMethod = D.RETARGET.method  # type: ignore[assignment]
     source: StrictStr
     target_skeleton: StrictStr
     prompt: StrictStr = ""  # text on both FlowEdit branches (paper default: empty)
     tau_min: Annotated[float, Field(ge=0.0, lt=1.0)] | None = None
     w_skel: Weight | None = None
     w_text: Weight | None = None
+    floor: StrictBool | None = None  # the feet keep the source's height over the floor (flow only)
 
 
 class EditRetargetTask(_ModelTask, _SourceCrop):
@@ -591,7 +594,7 @@ _UNSWEEPABLE = {"id", "kind", "source", "sweep", "samples", "render", "label", "
 
 def _sweepable(kind: str, key: str) -> bool:
     """Whether `key` may be swept for a task of `kind`: parameters yes, structure no. A retarget
-    task's `method` (flow / copy / copy_ik) is a parameter: sweep it to put baselines beside the model."""
+    task's `method` (flow / copy / copy_ik / copy_floor) is a parameter: sweep it to put baselines beside the model."""
     model = _TASK_MODELS.get(kind) if isinstance(kind, str) else None
     if model is None or key not in model.model_fields:
         return False
@@ -1633,7 +1636,7 @@ class _Resolver:
 
 def _display_method(t: Any) -> str:
     """The method name pages and studies show: the task's `method`, else `ours` (`reference` for
-    imports); a retarget task's `flow` is `ours`, its baselines keep their names (copy, copy_ik)."""
+    imports); a retarget task's `flow` is `ours`, its baselines keep their names (copy, copy_ik, copy_floor)."""
     if t.kind == "retarget":
         return "ours" if t.method == "flow" else t.method
     return t.method or ("reference" if t.kind == "import" else "ours")

@@ -183,6 +183,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="user: run ours only on pairs up to this length (development; default all)")
     r.add_argument("--no-ours", action="store_true", help="user: baselines only (no model)")
     r.add_argument("--no-post", action="store_true", help="user: do not score ours + post-processing")
+    r.add_argument("--floor", action=argparse.BooleanOptionalAction, default=U.floor,
+                   help=f"user: ours keeps the source's foot heights over the floor, as `flowreel retarget` does "
+                   f"(default {U.floor}; --no-floor scores the model's own root height)")
     r.add_argument("--worst", type=int, default=U.worst,
                    help=f"user: worst pairs listed per method (default {U.worst})")
     r.add_argument("--limit", type=int, default=R.limit, help=f"cache: test pairs (default {R.limit}; 0 = all)")
@@ -360,7 +363,7 @@ def run_retarget_user(args: argparse.Namespace) -> int:
     t0 = time.time()
     s = UserRetargetSettings(pairs=_limit(args.pairs), baseline_pairs=_limit(args.baseline_pairs),
                              val_pairs=_limit(args.val_pairs), taus=tuple(args.taus or USER_RETARGET_TAUS),
-                             steps=args.steps or U.steps, w_skel=args.w_skel, seed=args.seed,
+                             steps=args.steps or U.steps, w_skel=args.w_skel, floor=args.floor, seed=args.seed,
                              ours=not args.no_ours,
                              post=not args.no_post, max_seconds=args.max_seconds, worst=args.worst)
     res = evaluate_retarget_user(_data_root(args.data_root), args.checkpoint, s, split=args.split,

@@ -23,8 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--target-skeleton", required=True, help="preset name, T-pose BVH file or Mixamo character folder")
     p.add_argument("--method", choices=list(D.RETARGET_METHODS), default=D.RETARGET.method,
                    help=f"flow = the model (FlowEdit); copy = the source's rotations on the target, root scaled "
-                   f"by hip height; copy_ik = copy + foot locking/leg IK/smoothing. copy and copy_ik load no "
-                   f"model and ignore the sampling options (default {D.RETARGET.method})")
+                   f"by hip height; copy_ik = copy + foot locking/leg IK/smoothing; copy_floor = copy with the feet "
+                   f"kept at the source's height over the floor. The baselines load no model and ignore the "
+                   f"sampling options (default {D.RETARGET.method})")
+    p.add_argument("--floor", action=argparse.BooleanOptionalAction, default=D.RETARGET.floor,
+                   help="flow: correct the root height so that the feet keep the source's height over the "
+                   "floor on its contact frames (times the hip-height ratio), as Mixamo's retargeter does; "
+                   f"--no-floor keeps the model's own root height (default {D.RETARGET.floor})")
     p.add_argument("--w-skel", type=float, default=D.RETARGET.w_skel,
                    help=f"skeleton guidance, both sides (default {D.RETARGET.w_skel}, paper)")
     add_transport_options(p, D.RETARGET)
@@ -61,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         with progress_bar("retarget") as prog:
             m = api.retarget(engine, src, tgt, tau_min=args.tau_min, steps=args.steps, w_skel=args.w_skel,
                              n_avg=args.n_avg, tail_steps=args.tail_steps, seed=args.seed, variant=args.variant,
-                             postprocess=args.postprocess, progress=prog)
+                             postprocess=args.postprocess, progress=prog, floor=args.floor)
     m.meta["source"] = str(args.source)
     m.meta["method"] = args.method
     if "crop" in src.meta:  # --start/--seconds, in seconds and frames

@@ -299,7 +299,9 @@ def retarget_markdown(res: dict[str, Any]) -> str:
 # is kept for the labelled secondary column "old protocol (own floor, canonical)".
 
 OLD_PROTOCOL_FPS, OLD_PROTOCOL_FRAMES = 30.0, 120  # the cache protocol's clock and window
-METHOD_LABELS = {"copy": "Copy", "copy_ik": "Copy + IK", "fk": "Ours, via FK (postprocess=False)",
+BASELINES = ("copy", "copy_ik", "copy_floor")  # flowcore.motion.baselines, scored on every selected pair
+METHOD_LABELS = {"copy": "Copy", "copy_ik": "Copy + IK", "copy_floor": "Copy + floor",
+                 "fk": "Ours, via FK (postprocess=False)",
                  "post": "Ours + post-processing (postprocess=True)"}
 STRATA = ("unseen motion", "unseen character", "unseen motion + character", "seen")
 
@@ -536,13 +538,13 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
 
 
 def _baseline_row(store: _Store, p: UserPair, s: UserRetargetSettings, cost: dict[str, float]) -> dict[str, Any]:
-    from flowcore.motion.baselines import copy_ik_retarget
+    from flowcore.motion.baselines import baseline_retarget
 
     src, gt = store.motion(p.source_path), store.motion(p.target_path)
     tpose = store.skeleton(p.target, src.skeleton)
     out = {}
-    for name, fn in (("copy", copy_retarget), ("copy_ik", copy_ik_retarget)):
-        m, dt = _timed(lambda: fn(src, tpose))
+    for name in BASELINES:
+        m, dt = _timed(lambda: baseline_retarget(name, src, tpose))
         cost[name] = cost.get(name, 0.0) + dt
         out[name] = score_user(m, gt, tpose, s.old_protocol)
     return out
@@ -558,7 +560,7 @@ def _ours(engine: Any, store: _Store, p: UserPair, tau: float, s: UserRetargetSe
     tpose = store.skeleton(p.target, src.skeleton)
     try:
         m, dt = _timed(lambda: api.retarget(engine, src, tpose, tau_min=tau, steps=s.steps, w_skel=s.w_skel,
-                                            seed=s.seed, postprocess=False))
+                                            seed=s.seed, postprocess=False, floor=s.floor))
         rows = {"fk": score_user(m, gt, tpose, old)}
         if cost is not None:
             cost["fk"] = cost.get("fk", 0.0) + dt
@@ -640,7 +642,7 @@ def _worst(rows: Sequence[dict[str, Any]], methods: Sequence[str], k: int) -> di
 def evaluate_retarget_user(data_root: str | Path, checkpoint: str | Path | None = None,
                            settings: UserRetargetSettings | None = None, split: str = "test",
                            val_split: str = "val", progress: bool = True) -> dict[str, Any]:
-    """Retargeting as a user sees it (docs/RESULTS.md, "Retargeting"): Copy and Copy + IK on the test
+    """Retargeting as a user sees it (docs/RESULTS.md, "Retargeting"): the BASELINES on the test
     pairs (all by default), ours (api.retarget with tau_min chosen on `val_split` pairs) on a
     stratified subset; per-pair rows, summaries, win rates against Copy, worst pairs, costs."""
     from flowcore.training.data import find_mixamo
@@ -660,7 +662,7 @@ def evaluate_retarget_user(data_root: str | Path, checkpoint: str | Path | None 
     pairs = [p for p in test if p.key in base]
     store, cost = _Store(root), {}
     rows = []
-    bar = progress_bar(len(pairs), "retarget Copy, Copy + IK", progress)
+    bar = progress_bar(len(pairs), "retarget baselines", progress)
     for p in pairs:
         rows.append(_row(p, p.key in ours_keys) | _baseline_row(store, p, s, cost))
         bar.update(1)
@@ -682,7 +684,7 @@ def evaluate_retarget_user(data_root: str | Path, checkpoint: str | Path | None 
             bar.update(1)
         bar.close()
 
-    methods = ("copy", "copy_ik", "fk", "post")
+    methods = BASELINES + ("fk", "post")
     sub = [r for r in rows if r["ours_subset"]]
     secs = {m: sum(r["seconds"] for r in rows if m in r) for m in methods}
     n_m = {m: sum(1 for r in rows if m in r) for m in methods}
@@ -692,7 +694,7 @@ def evaluate_retarget_user(data_root: str | Path, checkpoint: str | Path | None 
         "ours_failed": [{"pair": f"{r['motion']} | {r['source']} -> {r['target']}", "error": r["error"]}
                         for r in rows if "error" in r],
         "skipped_length_mismatch": skipped, "clip_stats": _clip_stats(specs, split, test),
-        "all_pairs": _summaries(rows, ("copy", "copy_ik")), "ours_subset": _summaries(sub, methods),
+        "all_pairs": _summaries(rows, BASELINES), "ours_subset": _summaries(sub, methods),
         "worst": _worst(rows, methods, s.worst),
         "cost": {m: {"pairs": n_m[m], "s_per_pair": cost[m] / n_m[m], "s_per_motion_s": cost[m] / secs[m]}
                  for m in methods if n_m[m] and m in cost},

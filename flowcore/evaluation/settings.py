@@ -51,11 +51,12 @@ class UserRetargetSettings:
     """Sizes and model settings of `evaluate_retarget_user` (every field is recorded in the result)."""
 
     pairs: int | None = 200  # test pairs for ours (stratified hash subset); None = all
-    baseline_pairs: int | None = None  # test pairs for Copy / Copy + IK (stratified subset); None = all
+    baseline_pairs: int | None = None  # test pairs for the baselines (stratified subset); None = all
     val_pairs: int | None = 30  # validation pairs of the tau_min sweep (hash order); None = all
     taus: tuple[float, ...] = USER_RETARGET_TAUS  # tau_min candidates, chosen on val (lowest mean FK MSE)
     steps: int = RETARGET_DEFAULTS.steps  # what `flowreel retarget` uses (flowcore.base.defaults.RETARGET)
     w_skel: float = RETARGET_DEFAULTS.w_skel
+    floor: bool = RETARGET_DEFAULTS.floor  # ours: the feet keep the source's height over the floor
     seed: int = 0
     ours: bool = True  # False: baselines only (no model needed)
     post: bool = True  # also score ours + post-processing (flowcore.motion.postprocess, = api's postprocess=True)

@@ -377,12 +377,14 @@ def _at_source_frames(m: Motion, fps: float, T: int) -> Motion:
 def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, target_skeleton: Skeleton | None,
               tau_min: float, steps: int, w_src: tuple[float, float], w_tgt: tuple[float, float], n_avg: int = 1,
               tail_steps: int = 0, seed: int = SEED, variant: str = RETARGET.variant, postprocess: bool = False,
-              task: str = "edit", progress: Progress = None, batch_windows: int = 32) -> Motion:
+              task: str = "edit", progress: Progress = None, batch_windows: int = 32, floor: bool = False) -> Motion:
     """FlowEdit from (source_prompt, source skeleton) to (prompt, target skeleton): the one rule behind
     text edit (skeleton kept), retarget (prompts empty, skeleton changed) and both at once.
 
     Returns a motion of the source's frame count and fps in the source's world frame (module doc);
-    sources of any length (windows of the model's length, `batch_windows` per forward batch)."""
+    sources of any length (windows of the model's length, `batch_windows` per forward batch).
+    `floor`: the output's feet keep the source's height over the floor (baselines.keep_source_floor;
+    for retargets, where the motion's content, and so its floor contacts, stays the source's)."""
     import torch
 
     from flowcore.model.flow import window_starts
@@ -423,10 +425,14 @@ def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, t
         "source_prompt": source_prompt, "prompt": prompt, "source_skeleton": src_skel.name,
         "skeleton": tgt_skel.name, "tau_min": tau_min, "steps": steps, "w_src": list(w_src), "w_tgt": list(w_tgt),
         "n_avg": n_avg, "tail_steps": tail_steps, "seed": seed, "variant": variant, "postprocess": postprocess,
-        "frame": "world", "root_scale": scale, "windows": len(starts), "frames": source.n_frames,
+        "floor": "source" if floor else "model", "frame": "world", "root_scale": scale, "windows": len(starts), "frames": source.n_frames,
         "direct_positions_rms_cm": parts[0].meta.get("direct_positions_rms_cm")}
     m.meta = meta
     m = _restore_detail(_at_source_frames(m, source.fps, source.n_frames), source, base, scale)
+    if floor:
+        from flowcore.motion.baselines import keep_source_floor
+
+        m = keep_source_floor(m, source)
     return _post(m) if postprocess else m
 
 
@@ -459,10 +465,12 @@ def edit(engine: Engine, source: Motion, source_prompt: str, prompt: str, tau_mi
 
 def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, tau_min: float = RETARGET.tau_min,
              steps: int = RETARGET.steps, w_skel: float = RETARGET.w_skel, variant: str = RETARGET.variant,
-             postprocess: bool = RETARGET.postprocess, method: str = RETARGET.method, **kw: Any) -> Motion:
+             postprocess: bool = RETARGET.postprocess, method: str = RETARGET.method, floor: bool = RETARGET.floor,
+             **kw: Any) -> Motion:
     """Retarget: c_s = (null, S) -> c_t = (null, S'), w_skel on both sides (defaults.RETARGET), no text
-    guidance. `method` "copy" / "copy_ik" returns the model-free baselines (flowcore.motion.baselines;
-    `engine` may then be None)."""
+    guidance; `floor`: then the feet keep the source's height over the floor. `method` "copy" /
+    "copy_ik" / "copy_floor" returns the model-free baselines (flowcore.motion.baselines; `engine` may
+    then be None)."""
     if method != "flow":
         from flowcore.motion.baselines import baseline_retarget
 
@@ -470,7 +478,7 @@ def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, t
     if engine is None:
         raise InputError("retarget method 'flow' needs a loaded model (Engine)")
     return transport(engine, source, "", "", target_skeleton, tau_min, steps, (w_skel, 0.0), (w_skel, 0.0),
-                     variant=variant, postprocess=postprocess, task="retarget", **kw)
+                     variant=variant, postprocess=postprocess, task="retarget", floor=floor, **kw)
 
 
 # ----------------------------------------------------------------------------- typed task parameters
@@ -492,7 +500,7 @@ def run_task(engine: Engine, params: GenerateParams | EditParams | RetargetParam
     if isinstance(p, RetargetParams):
         w = (p.w_skel, p.w_text)
         return transport(engine, source, p.prompt, p.prompt, skeleton, p.tau_min, p.steps, w, w, seed=p.seed,
-                         postprocess=p.postprocess, task="retarget", progress=progress)
+                         postprocess=p.postprocess, task="retarget", progress=progress, floor=p.floor)
     both = isinstance(p, EditRetargetParams)
     return transport(engine, source, p.source_prompt, p.prompt, skeleton if both else None, p.tau_min, p.steps,
                      (p.w_skel, p.w_src), (p.w_skel, p.w_tgt), n_avg=p.n_avg, seed=p.seed, postprocess=p.postprocess,

@@ -44,3 +44,34 @@ def floor_check(positions: np.ndarray, contacts: np.ndarray | None = None,
         warning = f"feet {offset:.1f} cm above the floor (median lowest foot joint on {on}: {offset:.1f} cm)"
     return {"offset_cm": round(offset, 2), "frames": int(len(lowest)), "on": on, "status": status,
             "warning": warning, "tolerance_cm": [FLOOR_BELOW_CM, FLOOR_ABOVE_CM]}
+
+
+#: how much the floor correction of `keep_source_floor` is smoothed (s): about one step, so that it
+#: follows a crouch or a stair but never jitters the root on a single frame
+FLOOR_SMOOTH_S = 0.5
+
+
+def lowest_foot(positions: np.ndarray, foot_joints: Sequence[int]) -> np.ndarray:
+    """[T] height (cm) of the lowest of `foot_joints` per frame of positions [T, J, 3] (Y up)."""
+    return np.asarray(positions, np.float64)[:, list(foot_joints), 1].min(axis=1)
+
+
+def floor_correction(source_low: np.ndarray, out_low: np.ndarray, contacts: np.ndarray | None, scale: float,
+                     fps: float, smooth_s: float = FLOOR_SMOOTH_S) -> np.ndarray:
+    """[T] vertical root shift (cm) that puts the output's lowest foot joint where the source's is,
+    times `scale` (the hip-height ratio that Copy scales the root by), on the source's contact frames
+    ([T] or [T, C] bool; every frame when there are none); linearly interpolated across the frames
+    between contacts (flight, a swing), then a centred moving average of `smooth_s` seconds.
+
+    Why: copying rotations onto other legs moves the feet off the floor (Mixamo's Goblin_m: +5 cm,
+    BigVegas: -5 cm), while Mixamo's own retargeter keeps them where the source's feet are."""
+    from flowcore.motion.postprocess import moving_average
+
+    d = scale * np.asarray(source_low, np.float64) - np.asarray(out_low, np.float64)  # [T] cm
+    c = np.zeros(len(d), bool) if contacts is None else np.asarray(contacts, bool).reshape(len(d), -1).any(axis=1)
+    if not c.any():
+        c[:] = True
+    t = np.arange(len(d))
+    d = np.interp(t, t[c], d[c])
+    window = 2 * int(round(smooth_s * fps / 2)) + 1
+    return moving_average(d[:, None], window)[:, 0]

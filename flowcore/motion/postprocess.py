@@ -89,7 +89,7 @@ def lock_correction(pos: np.ndarray, mask: np.ndarray, blend_frames: int, floor_
     return delta, weight
 
 
-def _moving_average(x: np.ndarray, window: int) -> np.ndarray:
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
     """Centred moving average along axis 0 (odd window). The ends are padded by point reflection
     (2 x[0] - x[k]), so straight-line motion, e.g. a walking root, passes unchanged, ends included."""
     if window <= 1 or len(x) < 2:
@@ -116,7 +116,7 @@ def smooth_rotations(local_rot: np.ndarray, window: int) -> np.ndarray:
     flip[flip == 0] = 1.0
     sign = np.concatenate([np.ones((1, q.shape[1])), np.cumprod(flip, axis=0)], axis=0)
     q = q * sign[..., None]
-    q = _moving_average(q, window)
+    q = moving_average(q, window)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return quat_to_matrix(torch.from_numpy(q)).numpy()
 
@@ -190,7 +190,7 @@ def postprocess(
             root = root + shift / np.maximum(wsum, 1.0)[:, None]
 
     if smooth and T > 2 and window > 1:
-        root = _moving_average(root, window)
+        root = moving_average(root, window)
         rot = smooth_rotations(rot, window)
         if targets and ik and repin:
             # smoothing moved the planted feet a little: pin them again (contact frames exactly,

@@ -96,6 +96,9 @@ class TrainConfig(BaseModel):
     # optimisation
     batch_size: int = Field(32, ge=1, description="global batch (split over DDP ranks)")
     steps: int = Field(1000, ge=1, description="total optimizer steps")
+    wall_budget_s: float | None = Field(
+        None, gt=0, description="stop (checkpoint + validation loss) once the training loop has run this many "
+                                "seconds over all stretches; for comparisons at equal CPU time; null = no limit")
     lr: float = Field(5e-4, gt=0)
     min_lr_ratio: float = Field(0.1, ge=0, le=1, description="cosine ends at lr * min_lr_ratio")
     weight_decay: float = Field(5e-3, ge=0, description="AdamW decoupled decay on matrices (ndim >= 2) only")
@@ -137,7 +140,7 @@ class TrainConfig(BaseModel):
 
 
 # keys that may differ between a checkpoint's config and the resuming config
-RESUME_MUTABLE = {"steps", "out", "checkpoint_every", "log_every", "eval_every", "eval_batches", "num_workers",
+RESUME_MUTABLE = {"steps", "wall_budget_s", "out", "checkpoint_every", "log_every", "eval_every", "eval_batches", "num_workers",
                   "threads", "text_cache", "device", "data"}
 
 
@@ -980,9 +983,14 @@ def _optimisation_step(net: nn.Module, run: _Run, batch: Mapping[str, Any], comp
     return torch.stack([loss.detach(), l_gen.detach(), l_ret.detach(), gnorm.detach()]).double().cpu(), lr
 
 
-def _stop_requested(flag: _StopFlag, stop_after: int | None, step: int, dist: Dist) -> int:
-    """The signal number (or 1 for stop_after) when any rank must stop after this step, else 0."""
-    stop = flag.signum or (1 if stop_after is not None and step >= stop_after else 0)
+#: `_stop_requested`'s code for a stop at `stop_after` and at the wall budget
+STOP_AFTER, STOP_BUDGET = 1, 100  # not signal numbers (SIGINT is 2)
+
+
+def _stop_requested(flag: _StopFlag, stop_after: int | None, step: int, dist: Dist, over_budget: bool = False) -> int:
+    """The signal number (or STOP_AFTER / STOP_BUDGET) when any rank must stop after this step, else 0."""
+    stop = flag.signum or (STOP_AFTER if stop_after is not None and step >= stop_after else 0) \
+        or (STOP_BUDGET if over_budget else 0)
     if dist.enabled:
         stop = int(_all_reduce(torch.tensor([stop], dtype=torch.int64), dist, "max").item())
     return stop
@@ -1008,7 +1016,7 @@ class _LogWindow:
 
 
 def _log_and_validate(window: _LogWindow, run: _Run, lr: float, t0: float, cfg: TrainConfig, comp: Components,
-                      dist: Dist, log_fh: Any, bar: Any) -> dict[str, Any]:
+                      dist: Dist, log_fh: Any, bar: Any, final: bool = False) -> dict[str, Any]:
     """The log record of the window (means over ranks; + the EMA's validation loss when due), written
     to the log and the progress bar; the window restarts. Returns the record."""
     step = run.step
@@ -1018,7 +1026,7 @@ def _log_and_validate(window: _LogWindow, run: _Run, lr: float, t0: float, cfg: 
     last = {"step": step, "loss": float(tot[0]), "loss_gen": float(tot[1]), "loss_ret": float(tot[2]),
             "grad_norm": float(tot[3]), "lr": lr, "ema_decay": ema_decay_at(step - 1, cfg),
             "steps_per_s": sps, "samples_per_s": sps * cfg.batch_size, "wall_s": run.wall_before + now - t0}
-    if cfg.eval_every and comp.val_dataset is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+    if cfg.eval_every and comp.val_dataset is not None and (step % cfg.eval_every == 0 or step == cfg.steps or final):
         last.update(validation_loss(run.ema, comp, cfg, dist))
     if log_fh is not None:
         log_fh.write(json.dumps(last) + "\n")
@@ -1085,9 +1093,10 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
             window.add(losses)
             if bar is not None:
                 bar.update(1)
-            stop = _stop_requested(flag, stop_after, run.step, dist)
+            over = cfg.wall_budget_s is not None and run.wall_before + time.perf_counter() - t0 >= cfg.wall_budget_s
+            stop = _stop_requested(flag, stop_after, run.step, dist, over)
             if run.step % cfg.log_every == 0 or run.step == cfg.steps or stop:
-                last = _log_and_validate(window, run, lr, t0, cfg, comp, dist, log_fh, bar)
+                last = _log_and_validate(window, run, lr, t0, cfg, comp, dist, log_fh, bar, final=stop == STOP_BUDGET)
             if run.step % cfg.checkpoint_every == 0 or run.step == cfg.steps or stop:
                 saved = _checkpoint(out, run, t0, cfg, comp, dist) or saved
             if stop:
@@ -1099,7 +1108,8 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
     if debug_dump is not None:
         _write_debug_dump(Path(debug_dump), run, dist)
     if dist.is_main:
-        why = {0: "", signal.SIGINT: " (stopped by SIGINT)", signal.SIGTERM: " (stopped by SIGTERM)"}.get(stop, " (stopped)")
+        why = {0: "", signal.SIGINT: " (stopped by SIGINT)", signal.SIGTERM: " (stopped by SIGTERM)",
+               STOP_BUDGET: f" (wall budget {cfg.wall_budget_s:g} s reached)"}.get(stop, " (stopped)")
         print(f"flowreel train: step {run.step}/{cfg.steps}{why}; checkpoint {saved}; log {out / LOG_FILE}",
               file=sys.stderr)
     if dist.enabled:
