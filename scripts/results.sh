@@ -15,8 +15,8 @@
 #               ABLATION_STEPS steps (default 3376, the step of the first shipped model, so the
 #               two compare at equal training; ~30 min on 2 idle cores; resumable)
 #   generation  paper Table gen: real / ours / ablation / nearest-neighbour rows
-#   retarget    paper Table retargeting, user protocol (Mixamo BVH pairs scored as delivered): Copy and
-#               Copy + IK on all 703 test pairs, ours on 200 (tau_min chosen on 30 validation pairs)
+#   retarget    paper Table retargeting, user protocol (Mixamo BVH pairs scored as delivered): Copy,
+#               Copy + IK and Copy + floor on all 703 test pairs, ours on 200 (tau_min chosen on 20 val pairs)
 #   edit        editing proxies: 24 edits, FlowEdit over tau_min vs regenerate vs inpainting
 #   ablation-retarget
 #               retargeting of the ablation and of the first shipped model (step 3,376, restored from
