@@ -1,6 +1,7 @@
 # Issue 11, capacity per CPU time: the shipped recipe (configs/default.yaml) from scratch with skeleton
-# augmentation, stopped by the training loop's wall clock instead of a step count, so that model sizes
-# are compared at equal CPU time (1 process x 1 thread each; two runs side by side use the two cores).
+# augmentation, stopped by the training loop's CPU time instead of a step count, so that model sizes
+# are compared at equal compute (1 process x 1 thread each; process CPU time, which other jobs on the
+# shared machine do not inflate as they inflate wall time).
 #   bash scripts/capacity_sweep.sh            (d = 4, 8, 16 channels per joint token; resumable)
 data: cache/data_v2
 split: train
@@ -17,8 +18,8 @@ model_overrides:
   n_heads: 4
 
 batch_size: 16
-steps: 1000000               # never reached: wall_budget_s ends the run
-wall_budget_s: 1800          # 30 CPU-minutes of training loop per size
+steps: 1000000               # never reached: cpu_budget_s ends the run
+cpu_budget_s: 1800           # 30 CPU-minutes of training loop per size
 lr: 3.0e-4
 min_lr_ratio: 0.1
 weight_decay: 5.0e-3

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Issue 11: model capacity at equal CPU time (configs/capacity.yaml: 30 minutes of training loop each,
+# Issue 11: model capacity at equal CPU time (configs/capacity.yaml: 30 CPU-minutes of training loop each,
 # from scratch, skeleton augmentation), then validation loss and retargeting per size.
 #   bash scripts/capacity_sweep.sh [train|eval|all]     (default all; training resumes where it stopped)
 # d = channels per joint token (d_hidden = 22 d): 4, 8 (the shipped size), 16. Two trainings run side
-# by side (one thread each), so each gets one of the machine's two cores.
+# by side (one thread each); the budget is process CPU time, so other jobs slow them but do not
+# change what each size gets.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FLOWREEL=${FLOWREEL:-.venv/bin/flowreel}

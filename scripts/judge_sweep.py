@@ -18,14 +18,16 @@ import subprocess
 import sys
 from pathlib import Path
 
-#: name -> (solver, steps, w_text); model evaluations per clip: euler 1, heun 2, rk4 4 per step
+#: name -> (solver, steps, w_text, checkpoint: None = the shipped model); model evaluations per clip:
+#: euler 1, heun 2, rk4 4 per step. runs/ft_v2*: the fine-tunes of scripts/ablation_v2.sh.
 SETTINGS = {
-    "euler20 (default)": ("euler", 20, 2.0),
-    "euler40": ("euler", 40, 2.0),
-    "heun20": ("heun", 20, 2.0),
-    "rk4x10": ("rk4", 10, 2.0),
-    "euler20 w_text 3": ("euler", 20, 3.0),
-    "euler40 w_text 3": ("euler", 40, 3.0),
+    "euler20 (default)": ("euler", 20, 2.0, None),
+    "euler40": ("euler", 40, 2.0, None),
+    "rk4x10": ("rk4", 10, 2.0, None),
+    "euler20 w_text 3": ("euler", 20, 3.0, None),
+    "euler20 w_text 4": ("euler", 20, 4.0, None),
+    "ft_v2, euler20": ("euler", 20, 2.0, "runs/ft_v2"),
+    "ft_v2_aug, euler20": ("euler", 20, 2.0, "runs/ft_v2_aug"),
 }
 EVALS_PER_STEP = {"euler": 1, "heun": 2, "rk4": 4}
 
@@ -35,18 +37,18 @@ def slug(name: str) -> str:
 
 
 def run(name: str, data: str, seeds: int, flowreel: str) -> dict:
-    solver, steps, w_text = SETTINGS[name]
+    solver, steps, w_text, checkpoint = SETTINGS[name]
     out = Path("runs/judge_sweep") / slug(name)
     cmd = [flowreel, "eval", "judge", "--data", data, "--out", str(out), "--threads", "1", "--quiet",
            "--solver", solver, "--steps", str(steps), "--w-text", str(w_text), "--seeds", str(seeds),
-           "--no-loo"]
+           "--no-loo"] + (["--checkpoint", checkpoint] if checkpoint else [])
     print(" ".join(cmd), file=sys.stderr, flush=True)
     subprocess.run(cmd, check=True)
     return json.loads((out / "judge.json").read_text(encoding="utf-8"))
 
 
 def row(name: str, r: dict) -> str:
-    solver, steps, w_text = SETTINGS[name]
+    solver, steps = SETTINGS[name][:2]
     o = r["rows"]["ours"]
     t, p = o["turn"], o["plausibility"]
     right = (t["walk-turn-left"]["share_right_way"] * t["walk-turn-left"]["n"]

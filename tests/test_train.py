@@ -203,7 +203,7 @@ def _state(out: Path) -> dict[str, torch.Tensor]:
     return ckpt.read_tensors(out / "checkpoint" / ckpt.STATE_TENSORS)
 
 
-TIMING = {"steps_per_s", "samples_per_s", "wall_s"}
+TIMING = {"steps_per_s", "samples_per_s", "wall_s", "cpu_s"}
 
 
 def test_resume_is_bitwise_exact(tiny_cache, tmp_path):
@@ -243,18 +243,19 @@ def test_resume_is_bitwise_exact(tiny_cache, tmp_path):
     assert side.train_config["steps"] == 20 and model.cfg.max_frames == 60
 
 
-def test_wall_budget_stops_with_a_checkpoint_and_a_validation_loss(tiny_cache, tmp_path):
-    """wall_budget_s: the loop stops once its wall time (over resumed stretches) reaches the budget,
+def test_cpu_budget_stops_with_a_checkpoint_and_a_validation_loss(tiny_cache, tmp_path):
+    """cpu_budget_s: the loop stops once its CPU time (over resumed stretches) reaches the budget,
     with a checkpoint and the EMA validation loss in the last log record; resuming with a larger
-    budget continues from there."""
+    budget continues from there, counting the first stretch's CPU time."""
     out = tmp_path / "budget"
     common = ["steps=100000", "log_every=1000", "checkpoint_every=100000", "eval_every=100000", "eval_batches=1"]
-    r = T.train(_cfg(tiny_cache, out, *common, "wall_budget_s=1.5"), progress=False)
+    r = T.train(_cfg(tiny_cache, out, *common, "cpu_budget_s=1.5"), progress=False)
     assert 0 < r.step < 100000 and r.checkpoint is not None
     last = _records(out)[-1]
-    assert last["step"] == r.step and last["wall_s"] >= 1.5 and "val_loss" in last
-    r2 = T.train(_cfg(tiny_cache, out, *common, "wall_budget_s=3.0"), resume=True, progress=False)
-    assert r2.step > r.step and _records(out)[-1]["wall_s"] >= 3.0
+    assert last["step"] == r.step and 1.5 <= last["cpu_s"] < 60 and "val_loss" in last
+    r2 = T.train(_cfg(tiny_cache, out, *common, "cpu_budget_s=3.0"), resume=True, progress=False)
+    recs = _records(out)
+    assert r2.step > r.step and recs[-1]["cpu_s"] >= 3.0 and recs[-1]["cpu_s"] > last["cpu_s"]
 
 
 def test_sigterm_saves_a_checkpoint_and_resume_matches(tiny_cache, tmp_path):

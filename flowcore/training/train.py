@@ -96,9 +96,10 @@ class TrainConfig(BaseModel):
     # optimisation
     batch_size: int = Field(32, ge=1, description="global batch (split over DDP ranks)")
     steps: int = Field(1000, ge=1, description="total optimizer steps")
-    wall_budget_s: float | None = Field(
-        None, gt=0, description="stop (checkpoint + validation loss) once the training loop has run this many "
-                                "seconds over all stretches; for comparisons at equal CPU time; null = no limit")
+    cpu_budget_s: float | None = Field(
+        None, gt=0, description="stop (checkpoint + validation loss) once the training loop has used this many "
+                                "seconds of process CPU time over all stretches (per process): comparisons at equal "
+                                "compute that other jobs on a shared machine do not skew; null = no limit")
     lr: float = Field(5e-4, gt=0)
     min_lr_ratio: float = Field(0.1, ge=0, le=1, description="cosine ends at lr * min_lr_ratio")
     weight_decay: float = Field(5e-3, ge=0, description="AdamW decoupled decay on matrices (ndim >= 2) only")
@@ -140,7 +141,7 @@ class TrainConfig(BaseModel):
 
 
 # keys that may differ between a checkpoint's config and the resuming config
-RESUME_MUTABLE = {"steps", "wall_budget_s", "out", "checkpoint_every", "log_every", "eval_every", "eval_batches", "num_workers",
+RESUME_MUTABLE = {"steps", "cpu_budget_s", "out", "checkpoint_every", "log_every", "eval_every", "eval_batches", "num_workers",
                   "threads", "text_cache", "device", "data"}
 
 
@@ -887,6 +888,12 @@ class _Run:
     gen: torch.Generator
     step: int = 0
     wall_before: float = 0.0  # training wall time of earlier sessions (resume), s
+    cpu_before: float = 0.0  # process CPU time of the training loop in earlier sessions, s
+    cpu0: float = 0.0  # time.process_time() when this session's loop started
+
+    def cpu_s(self) -> float:
+        """CPU seconds of the training loop over all sessions (this process)."""
+        return self.cpu_before + time.process_time() - self.cpu0
 
 
 def _build_run(cfg: TrainConfig, comp: Components, dist: Dist, resume_path: Path | None) -> _Run:
@@ -905,6 +912,7 @@ def _build_run(cfg: TrainConfig, comp: Components, dist: Dist, resume_path: Path
         meta = load_training_checkpoint(resume_path, model, ema, opt, gen, cfg, dist)
         run.step = int(meta["step"])
         run.wall_before = float(meta.get("wall_s", 0.0))
+        run.cpu_before = float(meta.get("cpu_s", 0.0))
     return run
 
 
@@ -1025,7 +1033,8 @@ def _log_and_validate(window: _LogWindow, run: _Run, lr: float, t0: float, cfg: 
     sps = window.n / max(now - window.t, 1e-9)
     last = {"step": step, "loss": float(tot[0]), "loss_gen": float(tot[1]), "loss_ret": float(tot[2]),
             "grad_norm": float(tot[3]), "lr": lr, "ema_decay": ema_decay_at(step - 1, cfg),
-            "steps_per_s": sps, "samples_per_s": sps * cfg.batch_size, "wall_s": run.wall_before + now - t0}
+            "steps_per_s": sps, "samples_per_s": sps * cfg.batch_size, "wall_s": run.wall_before + now - t0,
+            "cpu_s": run.cpu_s()}
     if cfg.eval_every and comp.val_dataset is not None and (step % cfg.eval_every == 0 or step == cfg.steps or final):
         last.update(validation_loss(run.ema, comp, cfg, dist))
     if log_fh is not None:
@@ -1040,7 +1049,7 @@ def _log_and_validate(window: _LogWindow, run: _Run, lr: float, t0: float, cfg: 
 def _checkpoint(out: Path, run: _Run, t0: float, cfg: TrainConfig, comp: Components, dist: Dist) -> Path | None:
     """Collective: the training checkpoint at run.step (its path on rank 0, None elsewhere)."""
     return save_training_checkpoint(out, run.step, run.model, run.ema, run.opt, run.gen, cfg, comp, dist,
-                                    {"wall_s": run.wall_before + time.perf_counter() - t0})
+                                    {"wall_s": run.wall_before + time.perf_counter() - t0, "cpu_s": run.cpu_s()})
 
 
 def _write_debug_dump(folder: Path, run: _Run, dist: Dist) -> None:
@@ -1082,6 +1091,7 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
 
     window = _LogWindow()
     t0 = window.t
+    run.cpu0 = time.process_time()
     last: dict[str, Any] = {}
     saved: Path | None = resume_path
     stop = 0
@@ -1093,7 +1103,7 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
             window.add(losses)
             if bar is not None:
                 bar.update(1)
-            over = cfg.wall_budget_s is not None and run.wall_before + time.perf_counter() - t0 >= cfg.wall_budget_s
+            over = cfg.cpu_budget_s is not None and run.cpu_s() >= cfg.cpu_budget_s
             stop = _stop_requested(flag, stop_after, run.step, dist, over)
             if run.step % cfg.log_every == 0 or run.step == cfg.steps or stop:
                 last = _log_and_validate(window, run, lr, t0, cfg, comp, dist, log_fh, bar, final=stop == STOP_BUDGET)
@@ -1109,7 +1119,7 @@ def train(cfg: TrainConfig, resume: bool | str | Path = False, *, components: Co
         _write_debug_dump(Path(debug_dump), run, dist)
     if dist.is_main:
         why = {0: "", signal.SIGINT: " (stopped by SIGINT)", signal.SIGTERM: " (stopped by SIGTERM)",
-               STOP_BUDGET: f" (wall budget {cfg.wall_budget_s:g} s reached)"}.get(stop, " (stopped)")
+               STOP_BUDGET: f" (CPU budget {cfg.cpu_budget_s} s reached)"}.get(stop, " (stopped)")
         print(f"flowreel train: step {run.step}/{cfg.steps}{why}; checkpoint {saved}; log {out / LOG_FILE}",
               file=sys.stderr)
     if dist.enabled:
