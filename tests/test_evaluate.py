@@ -359,3 +359,21 @@ def test_eval_retarget_user_baselines_cli(data_root, tmp_path, capsys):
     md = (out / "retarget.md").read_text()
     assert "Ours (pending" in md and "old protocol (own floor, canonical)" in md and "| Copy + IK | 6 |" in md
     capsys.readouterr()
+
+
+def test_retarget_text_terms_are_the_papers_c0_c1_c2():
+    """C0 = empty, C1 = the motion's own caption, C2 = another motion's caption of a close word count;
+    deterministic, and never the motion's own."""
+    from flowcore.evaluation.retargeting import UserPair, retarget_text
+    from flowcore.training.data import mixamo_prompts
+
+    p = UserPair(motion="Medium Hit To Head", source="Aj", target="Kaya", source_path="a", target_path="b",
+                 frames=10, fps=60.0, stratum="seen")
+    assert retarget_text(p, "none") == ""
+    own = retarget_text(p, "caption")
+    assert own == mixamo_prompts("Medium Hit To Head")[0] and own
+    cf = retarget_text(p, "counterfactual")
+    assert cf and cf != own and cf == retarget_text(p, "counterfactual")
+    assert abs(len(cf.split()) - len(own.split())) <= 2
+    with pytest.raises(ValueError, match="counterfactual"):
+        retarget_text(p, "other")

@@ -31,6 +31,7 @@ from flowcore.cli.common import seed_value as _seed
 from flowcore.evaluation.settings import (
     EDIT_TAUS,
     RETARGET_TAUS,
+    RETARGET_TEXTS,
     USER_RETARGET_TAUS,
     EditSettings,
     GenerationSettings,
@@ -183,6 +184,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="user: run ours only on pairs up to this length (development; default all)")
     r.add_argument("--no-ours", action="store_true", help="user: baselines only (no model)")
     r.add_argument("--no-post", action="store_true", help="user: do not score ours + post-processing")
+    r.add_argument("--n-avg", type=int, default=U.n_avg,
+                   help=f"user: noise draws averaged per FlowEdit step (default {U.n_avg}, `flowreel retarget`'s)")
+    r.add_argument("--text", choices=list(RETARGET_TEXTS), default=U.text,
+                   help="user: text on both FlowEdit branches (paper C0 / C1 / C2): none (empty, the default), "
+                        "caption (the motion's own), counterfactual (a length-matched caption of another motion)")
+    r.add_argument("--w-text", type=float, default=U.w_text,
+                   help=f"user: text guidance with --text caption / counterfactual (default {U.w_text:g}; the "
+                        "paper's calibrated term: 0.25)")
     r.add_argument("--floor", action=argparse.BooleanOptionalAction, default=U.floor,
                    help=f"user: ours keeps the source's foot heights over the floor, as `flowreel retarget` does "
                    f"(default {U.floor}; --no-floor scores the model's own root height)")
@@ -364,6 +373,7 @@ def run_retarget_user(args: argparse.Namespace) -> int:
     s = UserRetargetSettings(pairs=_limit(args.pairs), baseline_pairs=_limit(args.baseline_pairs),
                              val_pairs=_limit(args.val_pairs), taus=tuple(args.taus or USER_RETARGET_TAUS),
                              steps=args.steps or U.steps, w_skel=args.w_skel, floor=args.floor, seed=args.seed,
+                             n_avg=args.n_avg, text=args.text, w_text=args.w_text,
                              ours=not args.no_ours,
                              post=not args.no_post, max_seconds=args.max_seconds, worst=args.worst)
     res = evaluate_retarget_user(_data_root(args.data_root), args.checkpoint, s, split=args.split,

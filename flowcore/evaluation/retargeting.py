@@ -8,6 +8,7 @@ flowcore.evaluation.settings. Protocols: docs/RESULTS.md, "Retargeting".
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -33,7 +34,7 @@ from flowcore.evaluation.common import (
 )
 from flowcore.evaluation.evaluator import CacheView
 from flowcore.evaluation.metrics import bone_length_error, contact_accuracy, mse_height_normalised
-from flowcore.evaluation.settings import RetargetSettings, UserRetargetSettings
+from flowcore.evaluation.settings import RETARGET_TEXTS, RetargetSettings, UserRetargetSettings
 from flowcore.motion.baselines import copy_retarget
 
 
@@ -560,7 +561,8 @@ def _ours(engine: Any, store: _Store, p: UserPair, tau: float, s: UserRetargetSe
     tpose = store.skeleton(p.target, src.skeleton)
     try:
         m, dt = _timed(lambda: api.retarget(engine, src, tpose, tau_min=tau, steps=s.steps, w_skel=s.w_skel,
-                                            seed=s.seed, postprocess=False, floor=s.floor))
+                                            seed=s.seed, postprocess=False, floor=s.floor, n_avg=s.n_avg,
+                                            prompt=retarget_text(p, s.text), w_text=s.w_text))
         rows = {"fk": score_user(m, gt, tpose, old)}
         if cost is not None:
             cost["fk"] = cost.get("fk", 0.0) + dt
@@ -572,6 +574,30 @@ def _ours(engine: Any, store: _Store, p: UserPair, tau: float, s: UserRetargetSe
         return rows
     except InputError as exc:
         return {"error": str(exc)}
+
+
+def retarget_text(p: UserPair, text: str) -> str:
+    """The prompt of both FlowEdit branches for pair `p` (paper C0 / C1 / C2): "" (none), the
+    motion's first caption (caption; flowcore.training.data.mixamo_prompts), or a length-matched
+    counterfactual: the first caption of the other hand-described Mixamo motion (prompts/mixamo.yaml)
+    whose word count is closest to this caption's, ties broken by a hash of both names."""
+    from flowcore.training.data import mixamo_base_name, mixamo_prompts, mixamo_described
+
+    if text == "none":
+        return ""
+    own = mixamo_prompts(p.motion)[0]
+    if text == "caption":
+        return own
+    if text == "counterfactual":
+        base = mixamo_base_name(p.motion)
+        others = [m for m in mixamo_described() if m != base]
+
+        def rank(m: str) -> tuple[int, str]:
+            n = len(mixamo_prompts(m)[0].split())
+            return abs(n - len(own.split())), hashlib.sha256(f"{base}|{m}".encode("utf-8")).hexdigest()
+
+        return mixamo_prompts(min(others, key=rank))[0]
+    raise ValueError(f"unknown retarget text {text!r}; expected one of {RETARGET_TEXTS}")
 
 
 def _choose_tau(engine: Any, store: _Store, val: Sequence[UserPair], s: UserRetargetSettings, progress: bool

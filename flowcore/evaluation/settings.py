@@ -43,6 +43,7 @@ class GenerationSettings:
 
 RETARGET_TAUS = (0.05, 0.10, 0.20, 0.30, 0.40)
 USER_RETARGET_TAUS = (0.5, 0.7, 0.8, 0.9)
+RETARGET_TEXTS = ("none", "caption", "counterfactual")  # UserRetargetSettings.text
 RETARGET_DEFAULTS = _defaults.RETARGET  # the user's defaults (steps, w_skel, postprocess)
 
 
@@ -57,6 +58,11 @@ class UserRetargetSettings:
     steps: int = RETARGET_DEFAULTS.steps  # what `flowreel retarget` uses (flowcore.base.defaults.RETARGET)
     w_skel: float = RETARGET_DEFAULTS.w_skel
     floor: bool = RETARGET_DEFAULTS.floor  # ours: the feet keep the source's height over the floor
+    n_avg: int = RETARGET_DEFAULTS.n_avg  # noise draws averaged per FlowEdit step
+    # the text on both branches (paper C0 / C1 / C2): none = empty (the default), caption = the
+    # motion's own caption, counterfactual = the caption of another test motion; weighted by w_text
+    text: str = "none"
+    w_text: float = RETARGET_DEFAULTS.w_text
     seed: int = 0
     ours: bool = True  # False: baselines only (no model needed)
     post: bool = True  # also score ours + post-processing (flowcore.motion.postprocess, = api's postprocess=True)

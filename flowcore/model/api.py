@@ -466,19 +466,19 @@ def edit(engine: Engine, source: Motion, source_prompt: str, prompt: str, tau_mi
 def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, tau_min: float = RETARGET.tau_min,
              steps: int = RETARGET.steps, w_skel: float = RETARGET.w_skel, variant: str = RETARGET.variant,
              postprocess: bool = RETARGET.postprocess, method: str = RETARGET.method, floor: bool = RETARGET.floor,
-             **kw: Any) -> Motion:
-    """Retarget: c_s = (null, S) -> c_t = (null, S'), w_skel on both sides (defaults.RETARGET), no text
-    guidance; `floor`: then the feet keep the source's height over the floor. `method` "copy" /
-    "copy_ik" / "copy_floor" returns the model-free baselines (flowcore.motion.baselines; `engine` may
-    then be None)."""
+             prompt: str = "", w_text: float = RETARGET.w_text, **kw: Any) -> Motion:
+    """Retarget: c_s = (prompt, S) -> c_t = (prompt, S'), w_skel and w_text on both sides
+    (defaults.RETARGET: the paper's empty text, no text guidance); `floor`: then the feet keep the
+    source's height over the floor. `method` "copy" / "copy_ik" / "copy_floor" returns the model-free
+    baselines (flowcore.motion.baselines; `engine` may then be None)."""
     if method != "flow":
         from flowcore.motion.baselines import baseline_retarget
 
         return baseline_retarget(method, source, target_skeleton)
     if engine is None:
         raise InputError("retarget method 'flow' needs a loaded model (Engine)")
-    return transport(engine, source, "", "", target_skeleton, tau_min, steps, (w_skel, 0.0), (w_skel, 0.0),
-                     variant=variant, postprocess=postprocess, task="retarget", floor=floor, **kw)
+    return transport(engine, source, prompt, prompt, target_skeleton, tau_min, steps, (w_skel, w_text),
+                     (w_skel, w_text), variant=variant, postprocess=postprocess, task="retarget", floor=floor, **kw)
 
 
 # ----------------------------------------------------------------------------- typed task parameters
@@ -498,9 +498,10 @@ def run_task(engine: Engine, params: GenerateParams | EditParams | RetargetParam
         raise InputError(f"a {type(params).__name__} task needs a source motion")
     p = params
     if isinstance(p, RetargetParams):
-        w = (p.w_skel, p.w_text)
-        return transport(engine, source, p.prompt, p.prompt, skeleton, p.tau_min, p.steps, w, w, seed=p.seed,
-                         postprocess=p.postprocess, task="retarget", progress=progress, floor=p.floor)
+        if skeleton is None:
+            raise InputError("a retarget task needs a target skeleton")
+        return retarget(engine, source, skeleton, tau_min=p.tau_min, steps=p.steps, w_skel=p.w_skel, prompt=p.prompt,
+                        w_text=p.w_text, seed=p.seed, postprocess=p.postprocess, floor=p.floor, progress=progress)
     both = isinstance(p, EditRetargetParams)
     return transport(engine, source, p.source_prompt, p.prompt, skeleton if both else None, p.tau_min, p.steps,
                      (p.w_skel, p.w_src), (p.w_skel, p.w_tgt), n_avg=p.n_avg, seed=p.seed, postprocess=p.postprocess,

@@ -190,6 +190,11 @@ def clean_motion_name(stem: str) -> str:
     return _tidy(" ".join(words).lower())
 
 
+def mixamo_described() -> list[str]:
+    """Base names of the Mixamo motions with hand-written descriptions (prompts/mixamo.yaml), sorted."""
+    return sorted((_prompt_file("mixamo").get("descriptions") or {}).keys())
+
+
 def mixamo_prompts(stem: str, mirrored: bool = False) -> list[str]:
     """Prompts of a Mixamo motion file stem: hand-written descriptions (prompts/mixamo.yaml) plus
     the templates filled with the cleaned name."""
