@@ -19,7 +19,7 @@ model_overrides:
 
 batch_size: 16
 steps: 1000000               # never reached: cpu_budget_s ends the run
-cpu_budget_s: 1800           # 30 CPU-minutes of training loop per size
+cpu_budget_s: 1200           # 20 CPU-minutes of training loop per size
 lr: 3.0e-4
 min_lr_ratio: 0.1
 weight_decay: 5.0e-3

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 11: model capacity at equal CPU time (configs/capacity.yaml: 30 CPU-minutes of training loop each,
+# Issue 11: model capacity at equal CPU time (configs/capacity.yaml: 20 CPU-minutes of training loop each,
 # from scratch, skeleton augmentation), then validation loss and retargeting per size.
 #   bash scripts/capacity_sweep.sh [train|eval|all]     (default all; training resumes where it stopped)
 # d = channels per joint token (d_hidden = 22 d): 4, 8 (the shipped size), 16. Two trainings run side
@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 FLOWREEL=${FLOWREEL:-.venv/bin/flowreel}
 what=${1:-all}
 train() {  # d
-  nice -n 10 "$FLOWREEL" train --config configs/capacity.yaml --resume \
+  nice -n 5 "$FLOWREEL" train --config configs/capacity.yaml --resume \
     "model_overrides.d_hidden=$((22 * $1))" "out=runs/capacity/d$1" > "runs/capacity/d$1.log" 2>&1
 }
 if [[ $what == train || $what == all ]]; then
