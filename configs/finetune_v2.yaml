@@ -34,7 +34,7 @@ lambda_gen: 1.0
 lambda_ret: 1.0
 
 seed: 0
-init_from: flowcore/assets/default_model   # fine-tune the shipped weights (its normalisation)
+init_from: runs/base_9004   # the step-9,004 weights shipped before this fine-tune (scripts/ablation_v2.sh base)
 out: runs/ft_v2
 checkpoint_every: 250
 log_every: 10

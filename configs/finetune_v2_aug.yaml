@@ -38,7 +38,7 @@ skeleton_augment:            # flowcore/training/augment.py
   p: 0.5
   limb: [0.8, 1.25]
   global_scale: [0.5, 1.5]
-init_from: flowcore/assets/default_model   # fine-tune the shipped weights (its normalisation)
+init_from: runs/base_9004   # the step-9,004 weights shipped before this fine-tune (scripts/ablation_v2.sh base)
 out: runs/ft_v2_aug
 checkpoint_every: 250
 log_every: 10

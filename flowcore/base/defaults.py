@@ -65,21 +65,22 @@ class GenerateDefaults:
     count is given."""
 
     seconds: float = 4.0
-    # Euler x 20 (paper: RK4 x 100), the cheapest setting within the confidence intervals of
-    # RK4 x 100 for both judges: the learned evaluator (64 test clips: R@1 0.820 +- 0.014 vs
-    # 0.777 +- 0.015, FID 0.368 +- 0.019 vs 0.362 +- 0.019, CLIP-score 0.792 vs 0.785) and the
-    # independent one (flowcore.evaluation.judge, 70 clips: content 0.63 / 0.71 vs 0.70 / 0.76, style
-    # 0.87 / 0.81 vs 0.93 / 0.90), at 20 instead of 397 model evaluations. Euler x 10 stayed
-    # inside the evaluator's intervals but its style fell to 0.76 / 0.70 for the judge.
-    # (`python benchmarks/sampling_quality.py`, `flowreel eval judge`, docs/RESULTS.md "Speed")
-    solver: str = "euler"
-    steps: int = 20
+    # RK4 x 10 (40 model evaluations; paper: RK4 x 100) with the shipped model (the scaled-v2 fine-tune):
+    # independent judge (flowcore.evaluation.judge, 140 clips, seeds 2-3, not the seeds it was chosen
+    # on) content 0.87 / 0.93, style 0.96 / 0.90, 25 of 28 turn clips turning the asked way (medians
+    # +74 / -91 deg, real first 4 s +90 / -90); learned evaluator R@1 0.724 +- 0.007, FID 0.089 +- 0.005.
+    # Chosen among euler x 20 / 40, rk4 x 10, w_text 2 / 3 / 4 and three models on seeds 0-1
+    # (`python scripts/judge_sweep.py`, docs/RESULTS.md "Sampler and model, judged"); Euler x 20, the
+    # earlier default, scores content 0.82 / 0.91 and style 0.86 / 0.85 with this model at half the cost.
+    solver: str = "rk4"
+    steps: int = 10
     w_text: float = 2.0
     w_skel: float = 1.0
     seed: int = SEED
     postprocess: bool = POSTPROCESS
     # Facing from x_gen's integrated root yaw velocity: the shipped model puts turns there and not in
-    # x_ret's root row (the paper's decode). Independent judge, 70 clips: turn prompts turning the
+    # x_ret's root row (the paper's decode). Independent judge, 70 clips (the earlier shipped model, step
+    # 9,004, Euler x 20): turn prompts turning the
     # asked way 0% -> 100% (medians +78 / -98 deg; real +95 / -93), content 0.63 / 0.71 -> 0.81 / 0.89,
     # style 0.87 / 0.81 -> 0.83 / 0.77; learned evaluator R@1 0.709 +- 0.007 -> 0.711 +- 0.007, FID
     # 0.104 +- 0.005 -> 0.105 +- 0.005. Cost: straight walks drift (+22..+45 deg per 4 s).
