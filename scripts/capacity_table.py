@@ -4,8 +4,8 @@ equal CPU time and what it retargets.
     python scripts/capacity_table.py runs/capacity [--out docs/results/capacity.md]
 
 Per size d (runs/capacity/d<d>/log.jsonl and eval_d<d>/retarget.json): parameters, steps done and
-steps per CPU second in the budget, the EMA validation loss at 5, 10 and 20 CPU-minutes (the last
-record before each) and at the end, and the user-protocol retargeting MSE (x 10^3, mean / median, win rate
+steps per CPU second in the budget, the EMA validation loss at 5 and 10 CPU-minutes (the last
+record before each) and at the end of the budget, and the user-protocol retargeting MSE (x 10^3, mean / median, win rate
 against Copy) of ours via FK on the evaluation's pairs, with Copy and Copy + floor on the same pairs.
 """
 
@@ -40,7 +40,7 @@ def _retarget(path: Path) -> str:
 
 
 def table(root: Path) -> str:
-    lines = ["| d per joint | parameters | steps in budget | steps per CPU s | val loss @5 / 10 / 20 CPU-min | final val loss | "
+    lines = ["| d per joint | parameters | steps in budget | steps per CPU s | val loss @5 / 10 CPU-min | val loss at the budget | "
              "ours via FK mean / median (win vs Copy) | Copy + floor | Copy |",
              "|---|---|---|---|---|---|---|---|---|"]
     for run in sorted(root.glob("d*/log.jsonl"), key=lambda p: int(p.parent.name[1:])):
@@ -50,7 +50,7 @@ def table(root: Path) -> str:
         params = _parameters(run.parent / "checkpoint")
         final = next((r["val_loss"] for r in reversed(recs) if "val_loss" in r), float("nan"))
         lines.append(f"| {d} | {params} | {last['step']} | {last['step'] / last['cpu_s']:.2f} | "
-                     f"{_val_at(recs, 300)} / {_val_at(recs, 600)} / {_val_at(recs, 1200)} | {final:.3f} | "
+                     f"{_val_at(recs, 300)} / {_val_at(recs, 600)} | {final:.3f} | "
                      f"{_retarget(root / f'eval_d{d}' / 'retarget.json')} |")
     return "\n".join(lines) + "\n"
 
