@@ -358,6 +358,9 @@ tasks:
     assert p["e"]["steps"] == p["er"]["steps"] == D.EDIT.steps
     assert p["r"]["steps"] == D.RETARGET.steps
     assert p["g7"]["steps"] == 7
+    # transports record the integrator they use (Euler), not the generation solver
+    assert p["e"]["solver"] == p["r"]["solver"] == p["er"]["solver"] == D.TRANSPORT_SOLVER == "euler"
+    assert p["r"]["floor"] is D.RETARGET.floor
     for mod, d, argv in ((generate, D.GENERATE, ["generate", "--prompt", "x"]),
                          (edit, D.EDIT, ["edit", "--source", "s.bvh", "--prompt", "x"]),
                          (retarget, D.RETARGET, ["retarget", "--source", "s.bvh", "--target-skeleton", "child"])):

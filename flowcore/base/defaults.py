@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
 SOLVERS = ("euler", "heun", "rk4")
+TRANSPORT_SOLVER = "euler"  # FlowEdit (edit, retarget) always integrates with Euler steps (flowcore.model.flowedit)
 # where a decoded motion takes its facing from: x_ret's root row ("ret", the paper) or x_gen's
 # integrated root yaw velocity ("gen"); flowcore.model.features.decode_ret_fk
 HEADINGS = ("ret", "gen")
@@ -179,7 +180,7 @@ class TaskParams:
 
 @dataclass(frozen=True)
 class SamplerParams(TaskParams):
-    """What every model task has (`solver` is recorded for transports too, which always use Euler)."""
+    """What every model task has (`solver`: a transport records TRANSPORT_SOLVER, what it integrates with)."""
 
     prompt: str = ""
     seed: int = SEED

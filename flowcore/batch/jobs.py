@@ -1511,7 +1511,8 @@ class _Resolver:
         seed = pick("seed", d.seed) + sample
         kind_steps = {"generate": d.generate.steps, "retarget": d.retarget.steps}.get(t.kind, d.edit.steps)
         common = {"seed": seed, "steps": pick("steps", d.steps, kind_steps),
-                  "solver": pick("solver", d.solver, d.generate.solver),  # transport: Euler (recorded, unused)
+                  # a transport integrates with Euler whatever is asked, and records what it used
+                  "solver": pick("solver", d.solver, d.generate.solver) if t.kind == "generate" else D.TRANSPORT_SOLVER,
                   "postprocess": pick("postprocess", d.postprocess)}
         model = self._model_path(t.model, at("model")) if t.model else self._model_path(d.model, ("defaults", "model"))
         skel = None
