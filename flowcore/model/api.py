@@ -425,7 +425,8 @@ def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, t
         "source_prompt": source_prompt, "prompt": prompt, "source_skeleton": src_skel.name,
         "skeleton": tgt_skel.name, "tau_min": tau_min, "steps": steps, "w_src": list(w_src), "w_tgt": list(w_tgt),
         "n_avg": n_avg, "tail_steps": tail_steps, "seed": seed, "variant": variant, "postprocess": postprocess,
-        "floor": "source" if floor else "model", "frame": "world", "root_scale": scale, "windows": len(starts), "frames": source.n_frames,
+        "floor": "source" if floor else "model", "frame": "world", "root_scale": scale, "windows": len(starts),
+        "frames": source.n_frames,
         "direct_positions_rms_cm": parts[0].meta.get("direct_positions_rms_cm")}
     m.meta = meta
     m = _restore_detail(_at_source_frames(m, source.fps, source.n_frames), source, base, scale)
