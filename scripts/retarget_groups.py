@@ -15,14 +15,17 @@ import json
 import statistics
 from pathlib import Path
 
+from flowcore.evaluation.retargeting import BASELINES, STRATA
+
+UNSEEN_MOTION, UNSEEN_CHARACTER, BOTH, _SEEN = STRATA  # the evaluation's stratum names, never retyped
+
 GROUPS = {
     "all": lambda r: True,
-    "held-out character": lambda r: r["stratum"] in ("unseen character", "unseen motion + character"),
-    "held-out motion": lambda r: r["stratum"] in ("unseen motion", "unseen motion + character"),
+    "held-out character": lambda r: r["stratum"] in (UNSEEN_CHARACTER, BOTH),
+    "held-out motion": lambda r: r["stratum"] in (UNSEEN_MOTION, BOTH),
 }
 METHODS = (("copy", "Copy"), ("copy_ik", "Copy + IK"), ("copy_floor", "Copy + floor"), ("fk", "ours via FK"),
            ("post", "ours + post"))
-BASELINE_KEYS = ("copy", "copy_ik", "copy_floor")
 
 
 def table(named: list[tuple[str, dict]]) -> str:
@@ -35,7 +38,7 @@ def table(named: list[tuple[str, dict]]) -> str:
             if not sel:
                 continue
             for key, label in METHODS:
-                if name != named[0][0] and key in BASELINE_KEYS:
+                if name != named[0][0] and key in BASELINES:
                     continue  # the baselines are the same pairs in every file: list them once
                 vals = [r[key]["mse"] for r in sel if key in r]
                 if not vals:

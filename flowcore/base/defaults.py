@@ -80,9 +80,8 @@ class GenerateDefaults:
     seed: int = SEED
     postprocess: bool = POSTPROCESS
     # Facing from x_gen's integrated root yaw velocity: the shipped model puts turns there and not in
-    # x_ret's root row (the paper's decode). Independent judge, 70 clips (the earlier shipped model, step
-    # 9,004, Euler x 20): turn prompts turning the
-    # asked way 0% -> 100% (medians +78 / -98 deg; real +95 / -93), content 0.63 / 0.71 -> 0.81 / 0.89,
+    # x_ret's root row (the paper's decode). Independent judge, 70 clips (the step-9,004 model at
+    # Euler x 20): turn prompts turning the asked way 0% -> 100% (medians +78 / -98 deg; real +95 / -93), content 0.63 / 0.71 -> 0.81 / 0.89,
     # style 0.87 / 0.81 -> 0.83 / 0.77; learned evaluator R@1 0.709 +- 0.007 -> 0.711 +- 0.007, FID
     # 0.104 +- 0.005 -> 0.105 +- 0.005. Cost: straight walks drift (+22..+45 deg per 4 s).
     # (`flowreel eval judge --heading ret|gen`, `flowreel eval generation --heading ...`; docs/RESULTS.md "Turns")
@@ -135,8 +134,9 @@ class RetargetDefaults(TransportDefaults):
     # the same median and win rate, at a twelfth of the model time (benchmarks/sampling_quality.py)
     steps: int = 5
     # the output's feet keep the source's height over the floor (flowcore.motion.baselines.keep_source_floor):
-    # Copy's mean / median world-frame MSE 1.381 / 0.676 -> 0.947 / 0.335 on the 200 test pairs; the
-    # variant (per frame on contacts, 0.5 s smoothing) chosen on 100 validation pairs (docs/RESULTS.md)
+    # on Copy, world-frame MSE mean / median 1.381 / 0.676 -> 0.948 / 0.335 on the 200 test pairs; the
+    # variant (per frame on contacts, 0.5 s smoothing) chosen on the 1,709 training and 150 validation
+    # pairs (docs/RESULTS.md "Retargeting")
     floor: bool = True
 
 

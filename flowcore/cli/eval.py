@@ -159,10 +159,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     r = sub.add_parser("retarget", help="paper Table retargeting on Mixamo pairs, scored as a user sees the output",
                        description="--protocol user (default): ground-truth pairs straight from the Mixamo BVH files "
-                       "(whole clips, 60 fps, world frame, real floor), Copy and Copy + IK on all test pairs, ours "
+                       "(whole clips, 60 fps, world frame, real floor), Copy, Copy + IK and Copy + floor on all test pairs, ours "
                        "(api.retarget as a user calls it, + post-processing) on a stratified subset with tau_min "
                        "chosen on validation pairs; only the first-frame root x/z is aligned (no re-flooring, no "
-                       "canonicalisation). Writes retarget.json (every pair) + retarget.md. Copy and Copy + IK on all "
+                       "canonicalisation). Writes retarget.json (every pair) + retarget.md. The baselines on all "
                        "703 test pairs take about 2 minutes on 2 cores; ours costs model time per pair (printed). "
                        "--protocol cache: the older protocol on the data cache (first 120 frames at 30 fps, each "
                        "motion on its own floor, canonical frames; unseen presets); writes retarget_cache.*.")

@@ -60,7 +60,8 @@ class UserRetargetSettings:
     floor: bool = RETARGET_DEFAULTS.floor  # ours: the feet keep the source's height over the floor
     n_avg: int = RETARGET_DEFAULTS.n_avg  # noise draws averaged per FlowEdit step
     # the text on both branches (paper C0 / C1 / C2): none = empty (the default), caption = the
-    # motion's own caption, counterfactual = the caption of another test motion; weighted by w_text
+    # motion's own caption, counterfactual = a length-matched caption of another Mixamo motion
+    # (flowcore.evaluation.retargeting.retarget_text); weighted by w_text
     text: str = "none"
     w_text: float = RETARGET_DEFAULTS.w_text
     seed: int = 0

@@ -27,8 +27,7 @@ def floor_check(positions: np.ndarray, contacts: np.ndarray | None = None,
     """{"offset_cm", "frames" (how many were measured), "on": "contact frames" | "all frames",
     "status": "ok" | "below" | "above", "warning": text or None} for positions [T, J, 3] cm, Y up."""
     p = np.asarray(positions, dtype=np.float64)
-    feet = p[:, list(foot_joints), 1] if foot_joints is not None and len(foot_joints) else p[..., 1]
-    lowest = feet.min(axis=1)  # [T]
+    lowest = lowest_foot(p, foot_joints if foot_joints is not None and len(foot_joints) else range(p.shape[1]))  # [T]
     on = "all frames"
     if contacts is not None and len(contacts) == len(p):
         c = np.asarray(contacts, bool).reshape(len(p), -1).any(axis=1)

@@ -991,7 +991,7 @@ def _optimisation_step(net: nn.Module, run: _Run, batch: Mapping[str, Any], comp
     return torch.stack([loss.detach(), l_gen.detach(), l_ret.detach(), gnorm.detach()]).double().cpu(), lr
 
 
-#: `_stop_requested`'s code for a stop at `stop_after` and at the wall budget
+#: `_stop_requested`'s code for a stop at `stop_after` and at the CPU budget (`cpu_budget_s`)
 STOP_AFTER, STOP_BUDGET = 1, 100  # not signal numbers (SIGINT is 2)
 
 
