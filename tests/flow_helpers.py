@@ -44,3 +44,16 @@ class CountingModel(torch.nn.Module):
     def forward(self, x, *a, **k):
         self.calls.append(x.shape[0])
         return self.inner(x, *a, **k)
+
+
+def in_double(model, cond):
+    """The model and the condition in float64: batched and separate forwards then agree to ~1e-13, so
+    comparisons of different batch layouts test the formula, not float32 reduction order (which differs
+    by CPU: 4e-4 on some machines for the tiny model's random weights)."""
+    return model.double(), Condition(cond.text.double(), cond.text_mask, cond.skel.double())
+
+
+def f64_tol(ref):
+    """Tolerance for float64 results of a few hundred multiply-adds per element: 1e6 eps of the largest
+    magnitude involved (still ~1e-10 relative, six orders below float32's eps)."""
+    return 1e6 * torch.finfo(torch.float64).eps * max(1.0, float(ref.detach().abs().max()))

@@ -25,7 +25,7 @@ from flowcore.model.transformer import FlowTransformer, make_config
 
 torch.set_num_threads(1)
 
-from flow_helpers import CountingModel, NaNAfter, make_cond, randomise  # noqa: E402
+from flow_helpers import CountingModel, NaNAfter, f64_tol, in_double, make_cond, randomise  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -63,23 +63,22 @@ def test_velocity_clamps_tau():
 
 def test_cfg_unit_weights_equal_the_conditional_branch():
     cfg = make_config("tiny")
-    model = randomise(FlowTransformer(cfg))
-    cond = make_cond(cfg)
-    x, tau = torch.randn(2, 9, cfg.d_feature), torch.tensor([0.3, 0.8])
-    direct = model(x, tau, cond.text, cond.text_mask, cond.skel)
+    model, cond = in_double(randomise(FlowTransformer(cfg)), make_cond(cfg))
+    x, tau = torch.randn(2, 9, cfg.d_feature, dtype=torch.float64), torch.tensor([0.3, 0.8], dtype=torch.float64)
     with torch.no_grad():
+        direct = model(x, tau, cond.text, cond.text_mask, cond.skel)
         # All three branches evaluated (no skipping): the combination must reduce to v_ts.
         x1 = cfg_x1(model, x, tau, cond, w_text=1.0, w_skel=1.0, skip_zero_branches=False)
         v = cfg_velocity(model, x, tau, cond, w_text=1.0, w_skel=1.0, skip_zero_branches=False)
-    torch.testing.assert_close(x1, direct, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(v, velocity(direct, x, tau), atol=1e-4, rtol=1e-5)
+    want_v = velocity(direct, x, tau)
+    torch.testing.assert_close(x1, direct, atol=f64_tol(direct), rtol=0)
+    torch.testing.assert_close(v, want_v, atol=f64_tol(want_v), rtol=0)
 
 
 def test_cfg_formula_batched_equals_three_separate_forwards():
     cfg = make_config("tiny")
-    model = randomise(FlowTransformer(cfg))
-    cond = make_cond(cfg)
-    x, tau = torch.randn(2, 9, cfg.d_feature), torch.tensor([0.2, 0.6])
+    model, cond = in_double(randomise(FlowTransformer(cfg)), make_cond(cfg))
+    x, tau = torch.randn(2, 9, cfg.d_feature, dtype=torch.float64), torch.tensor([0.2, 0.6], dtype=torch.float64)
     w_text, w_skel = 2.0, 0.5
     with torch.no_grad():
         null_text = torch.zeros_like(cond.text_mask)
@@ -90,8 +89,9 @@ def test_cfg_formula_batched_equals_three_separate_forwards():
         expected = v0 + w_skel * (vs - v0) + w_text * (vts - vs)  # Eq. v_multi_cfg
         batched = cfg_velocity(model, x, tau, cond, w_text, w_skel)
         separate = cfg_velocity(model, x, tau, cond, w_text, w_skel, batched=False)
-    torch.testing.assert_close(batched, expected, atol=1e-4, rtol=1e-5)
-    torch.testing.assert_close(batched, separate, atol=1e-4, rtol=1e-5)
+    # Guidance amplifies the branch errors by |1 - w_skel| + |w_skel - w_text| + |w_text| = 4 (in f64_tol's margin).
+    torch.testing.assert_close(batched, expected, atol=f64_tol(expected), rtol=0)
+    torch.testing.assert_close(batched, separate, atol=f64_tol(expected), rtol=0)
     assert not torch.allclose(batched, vts, atol=1e-2)  # guidance really changes the field
 
 
@@ -163,7 +163,9 @@ def test_padded_frames_are_ignored_and_zeroed():
     fm[0, :8] = True
     padded = sample(model, cond, 12, frame_mask=fm, steps=3, solver="rk4", x0=x0)
     short = sample(model, cond, 8, steps=3, solver="rk4", x0=x0[:, :8])
-    torch.testing.assert_close(padded[:, :8], short, atol=1e-4, rtol=1e-4)
+    # sample() runs in float32: allow 1e3 eps of the output magnitude (measured 2.4e-7 at 0.5, 250x margin).
+    tol = 1e3 * torch.finfo(torch.float32).eps * float(short.abs().max())
+    torch.testing.assert_close(padded[:, :8], short, atol=tol, rtol=0)
     assert torch.count_nonzero(padded[:, 8:]) == 0
 
 

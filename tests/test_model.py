@@ -29,15 +29,21 @@ def randomise(model: FlowTransformer, std: float = 0.3, seed: int = 0) -> FlowTr
     return model.eval()
 
 
-def inputs(cfg, B=2, T=10, L=6, seed=0):
+def inputs(cfg, B=2, T=10, L=6, seed=0, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
-    x = torch.randn(B, T, cfg.d_feature, generator=g)
-    tau = torch.rand(B, generator=g)
-    text = torch.randn(B, L, cfg.d_text, generator=g)
+    x = torch.randn(B, T, cfg.d_feature, generator=g, dtype=dtype)
+    tau = torch.rand(B, generator=g, dtype=dtype)
+    text = torch.randn(B, L, cfg.d_text, generator=g, dtype=dtype)
     text_mask = torch.ones(B, L, dtype=torch.bool)
     text_mask[0, 4:] = False  # row 0 has 4 tokens
-    skel = torch.randn(B, cfg.d_skel, generator=g)
+    skel = torch.randn(B, cfg.d_skel, generator=g, dtype=dtype)
     return x, tau, text, text_mask, skel
+
+
+def f64_tol(ref):
+    """Comparisons of different batch/mask layouts run in float64 (float32 reduction order differs by
+    CPU and gave 4e-4 on some): 1e6 eps of the largest magnitude, still ~1e-10 relative."""
+    return dict(atol=1e6 * torch.finfo(torch.float64).eps * max(1.0, float(ref.detach().abs().max())), rtol=0)
 
 
 @pytest.mark.parametrize("adaln", ADALN_MODES)
@@ -60,30 +66,30 @@ def test_shapes_and_zero_init_head(adaln):
 
 def test_padded_frames_do_not_influence_valid_frames():
     cfg = make_config("tiny")
-    model = randomise(FlowTransformer(cfg))
-    x, tau, text, tm, skel = inputs(cfg, T=12)
+    model = randomise(FlowTransformer(cfg)).double()
+    x, tau, text, tm, skel = inputs(cfg, T=12, dtype=torch.float64)
     fm = torch.ones(2, 12, dtype=torch.bool)
     fm[0, 8:] = False
     fm[1, 10:] = False
     a = model(x, tau, text, tm, skel, fm)
     x2 = x.clone()
-    x2[~fm] = torch.randn(int((~fm).sum()), cfg.d_feature) * 10
+    x2[~fm] = torch.randn(int((~fm).sum()), cfg.d_feature, dtype=torch.float64) * 10
     b = model(x2, tau, text, tm, skel, fm)
-    torch.testing.assert_close(a[fm], b[fm], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(a[fm], b[fm], **f64_tol(a))
     # ...while the same change without the mask does change valid frames (the test can fail).
     assert not torch.allclose(model(x, tau, text, tm, skel)[fm], model(x2, tau, text, tm, skel)[fm], atol=1e-3)
 
 
 def test_text_padding_content_and_length_do_not_matter():
     cfg = make_config("tiny")
-    model = randomise(FlowTransformer(cfg))
-    x, tau, text, tm, skel = inputs(cfg)
+    model = randomise(FlowTransformer(cfg)).double()
+    x, tau, text, tm, skel = inputs(cfg, dtype=torch.float64)
     a = model(x, tau, text, tm, skel)
     text2 = text.clone()
-    text2[~tm] = 100 * torch.randn(int((~tm).sum()), cfg.d_text)  # garbage at padded positions
-    pad = torch.randn(2, 5, cfg.d_text)  # and 5 more padded columns
+    text2[~tm] = 100 * torch.randn(int((~tm).sum()), cfg.d_text, dtype=torch.float64)  # garbage at padded positions
+    pad = torch.randn(2, 5, cfg.d_text, dtype=torch.float64)  # and 5 more padded columns
     b = model(x, tau, torch.cat([text2, pad], 1), torch.cat([tm, torch.zeros(2, 5, dtype=torch.bool)], 1), skel)
-    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(a, b, **f64_tol(a))
     # The real tokens do matter.
     text3 = text.clone()
     text3[0, 0] += 1.0
@@ -92,13 +98,13 @@ def test_text_padding_content_and_length_do_not_matter():
 
 def test_null_text_is_finite_and_independent_of_padding():
     cfg = make_config("tiny")
-    model = randomise(FlowTransformer(cfg))
-    x, tau, text, tm, skel = inputs(cfg)
+    model = randomise(FlowTransformer(cfg)).double()
+    x, tau, text, tm, skel = inputs(cfg, dtype=torch.float64)
     null = torch.zeros_like(tm)
     a = model(x, tau, text, null, skel)
     assert torch.isfinite(a).all()
-    b = model(x, tau, torch.randn(2, 1, cfg.d_text), torch.zeros(2, 1, dtype=torch.bool), skel)
-    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    b = model(x, tau, torch.randn(2, 1, cfg.d_text, dtype=torch.float64), torch.zeros(2, 1, dtype=torch.bool), skel)
+    torch.testing.assert_close(a, b, **f64_tol(a))
     assert not torch.allclose(a, model(x, tau, text, tm, skel), atol=1e-3)
 
 
@@ -149,15 +155,15 @@ def test_rope_scores_depend_on_relative_position_only():
 
 def test_attention_implementations_agree():
     cfg = make_config("tiny")
-    ref = randomise(FlowTransformer(cfg))
-    x, tau, text, tm, skel = inputs(cfg, T=12)
+    ref = randomise(FlowTransformer(cfg)).double()
+    x, tau, text, tm, skel = inputs(cfg, T=12, dtype=torch.float64)
     fm = torch.ones(2, 12, dtype=torch.bool)
     fm[1, 9:] = False
     a = ref(x, tau, text, tm, skel, fm)
     for j, f in [("matmul", "matmul"), ("sdpa", "matmul"), ("matmul", "sdpa")]:
-        other = FlowTransformer(dataclasses.replace(cfg, joint_attn_impl=j, frame_attn_impl=f)).eval()
+        other = FlowTransformer(dataclasses.replace(cfg, joint_attn_impl=j, frame_attn_impl=f)).double().eval()
         other.load_state_dict(ref.state_dict())
-        torch.testing.assert_close(other(x, tau, text, tm, skel, fm)[fm], a[fm], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(other(x, tau, text, tm, skel, fm)[fm], a[fm], **f64_tol(a))
 
 
 def test_state_dict_holds_no_derived_buffers_and_round_trips():

@@ -149,7 +149,8 @@ class TimestepEmbedder(nn.Module):
         return emb
 
     def forward(self, tau: torch.Tensor) -> torch.Tensor:
-        return self.mlp(self.sinusoidal(tau, self.freq_dim))
+        # The embedding is computed in float32; cast to the weights' dtype so a model in double runs.
+        return self.mlp(self.sinusoidal(tau, self.freq_dim).to(self.mlp[0].weight.dtype))
 
 
 class SkeletonEmbedder(nn.Module):
