@@ -68,8 +68,8 @@ def _checkpoint(model: str) -> str | None:
 def api_executor(render: Callable[[dict], dict] | None = None) -> Executor:
     """Adapter from planned tasks to flowcore.model.api: one `Engine` (model + text encoder) per
     checkpoint, loaded on first use and reused by every task of the run; skeletons through
-    `api.resolve_skeleton`; sources resampled to the model's fps; parameters typed by
-    flowcore.base.defaults.params_class and run by `api.run_task` / `api.run_generate_batch`.
+    `api.resolve_skeleton`; sources at their own fps (the api resamples for the model and back);
+    parameters typed by flowcore.base.defaults.params_class and run by `api.run_task` / `api.run_generate_batch`.
     `render`: the render function (flowcore.batch.runner.default_executor passes
     flowcore.batch.rendering.render_task; this module does not import the renderer)."""
     from flowcore.model import api
@@ -88,10 +88,9 @@ def api_executor(render: Callable[[dict], dict] | None = None) -> Executor:
         return api.resolve_skeleton(ref.name if ref.kind == "preset" else ref.path, eng.skeleton)
 
     def source(req: TaskRequest, eng):
-        src = req.source
-        if src is None:
-            return None
-        return src.resampled(eng.fps) if abs(src.fps - eng.fps) > 1e-6 else src
+        # Passed at its own fps: api.transport runs the model at its rate in between and hands back the
+        # source's frame count and fps (resampling here made a 60-fps clip come back at 30 fps, issue 22).
+        return req.source
 
     def run(req: TaskRequest):
         e = engine(req.model)

@@ -91,7 +91,7 @@ def _convert_one(src: Path, dst: Path, args: argparse.Namespace) -> dict:
     motion = require_frames(load_motion(src, topology=args.topology, topology_map=args.topology_map,
                                         scale=args.scale, **up), src)
     if args.fps is not None:
-        motion = motion.resampled(args.fps)
+        motion = motion.resampled(args.fps, cover_end=True)  # an explicit rate keeps both ends of the clip
     save_motion(motion, dst, order=args.order)
     return {"input": str(src), "output": str(dst), "frames": motion.n_frames, "fps": motion.fps,
             "joints": motion.skeleton.num_joints, "skeleton": motion.skeleton.name,

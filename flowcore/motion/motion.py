@@ -128,9 +128,12 @@ class Motion:
         return Motion(self.skeleton, self.local_rot, self.root_pos, self.fps, dict(self.meta),
                       compute_contacts(self))
 
-    def resampled(self, fps: float) -> "Motion":
+    def resampled(self, fps: float, cover_end: bool = False) -> "Motion":
         """Resampled to `fps` (rotations by quaternion slerp, root linearly), same duration span:
-        frame k of the result is at time k / fps, up to the last source frame's time."""
+        frame k of the result is at time k / fps, up to the last source frame's time.
+        cover_end: where the duration is not a whole number of target frames, add one last frame at
+        the source's last frame time (both ends included: a user's explicit rate, e.g. `convert
+        --fps`, must not drop the end of the clip); the default keeps a uniform grid (the model's)."""
         fps = float(fps)
         if not (np.isfinite(fps) and fps > 0):
             raise ValueError(f"fps must be positive, got {fps}")
@@ -141,6 +144,8 @@ class Motion:
         t_end = (T - 1) / self.fps
         n = int(np.floor(t_end * fps + 1e-9)) + 1
         src = np.arange(n) * (self.fps / fps)  # fractional source frame per target frame
+        if cover_end and src[-1] < T - 1 - 1e-9:
+            src = np.append(src, T - 1.0)
         i0 = np.clip(np.floor(src).astype(int), 0, T - 1)
         i1 = np.minimum(i0 + 1, T - 1)
         w = (src - i0)[:, None]
