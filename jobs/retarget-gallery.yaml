@@ -28,7 +28,7 @@ tasks:
     sweep:
       target_skeleton: [tall, short, short_legs, long_legs, long_arms, short_arms, child, wide]
 
-  # Onto the other Mixamo characters (ids: to-char__target_skeleton-bigvegas, ...).
+  # Onto the other Mixamo characters (labelled by character; comparisons name one as "to-char[Kaya]").
   - id: to-char
     kind: retarget
     source: source
@@ -74,11 +74,11 @@ comparisons:
     title: Mixamo characters (ours vs Mixamo's retarget)
     columns: [Source (Aj), Ours, Mixamo]
     rows:
-      - {label: BigVegas, cells: [source, to-char__target_skeleton-bigvegas, gt-bigvegas]}
-      - {label: Goblin_m, cells: [source, to-char__target_skeleton-goblin-m, gt-goblin]}
-      - {label: Kaya, cells: [source, to-char__target_skeleton-kaya, gt-kaya]}
-      - {label: Mremireh_m, cells: [source, to-char__target_skeleton-mremireh-m, gt-mremireh]}
-      - {label: Vampire_m, cells: [source, to-char__target_skeleton-vampire-m, gt-vampire]}
+      - {label: BigVegas, cells: [source, "to-char[BigVegas]", gt-bigvegas]}
+      - {label: Goblin_m, cells: [source, "to-char[Goblin_m]", gt-goblin]}
+      - {label: Kaya, cells: [source, "to-char[Kaya]", gt-kaya]}
+      - {label: Mremireh_m, cells: [source, "to-char[Mremireh_m]", gt-mremireh]}
+      - {label: Vampire_m, cells: [source, "to-char[Vampire_m]", gt-vampire]}
   - id: baselines
     title: Ours vs the Copy baselines on Goblin_m
     description: >-
@@ -87,7 +87,7 @@ comparisons:
       (the feet stand where the source's stand); the last ours column has the floor step off.
     columns: [Source (Aj), Ours, Ours (floor step off), Copy, Copy + IK, Copy + floor, Mixamo]
     rows:
-      - [source, to-char__target_skeleton-goblin-m, goblin-no-floor, goblin-copy, goblin-copy-ik, goblin-copy-floor, gt-goblin]
+      - [source, "to-char[Goblin_m]", goblin-no-floor, goblin-copy, goblin-copy-ik, goblin-copy-floor, gt-goblin]
   - id: start-step
     title: Start step sweep on Kaya
     columns: ["tau_min 0.05", "0.1", "0.2", "0.3", "0.4", Mixamo]

@@ -196,12 +196,52 @@ def test_samples_sweeps_and_group_references_expand(tmp_path):
     assert tall.params["w_skel"] == 0.8 and tall.params["prompt"] == "" and tall.params["seed"] == 3
     assert job.groups["edit-sad"] == ids[2:6]
     (c,) = job.comparisons
-    assert c.rows[0] == ("edit-sad__tau_min-0.05__sample-0", ids[2:6])
+    # a row of a whole group reads as the group; members read by their swept value, ids stay stable
+    assert c.rows[0] == ("edit-sad", ids[2:6])
+    assert e.label == "tau_min 0.1 (sample 1)" and w1.label == "walk (sample 1)"
     assert c.rows[1] == ("Walks", ["walk__sample-0", "walk__sample-1", None, "tall"])
     assert c.columns == ["1", "2", "3", "4"] and c.plots == ["contacts", "trajectory", "speed"]
     # run order puts every source before its users
     pos = {t: k for k, t in enumerate(ids)}
     assert all(pos[d] < pos[t.id] for t in job.tasks.values() for d in t.deps)
+
+
+def test_members_are_named_by_value_in_references(tmp_path):
+    text = SWEEP_JOB.replace("source: edit-sad__tau_min-0.1__sample-1", "source: 'edit-sad[tau_min=0.1, sample=1]'")
+    text = text.replace("      - [edit-sad]\n", "      - [edit-sad]\n      - ['edit-sad[tau_min 0.05]', 'walk[sample 1]']\n")
+    job = parse_job(text, tmp_path / "j.yaml")
+    assert job.tasks["tall"].source.task == "edit-sad__tau_min-0.1__sample-1"
+    (c,) = job.comparisons
+    assert c.rows[1] == ("edit-sad[tau_min 0.05]", ["edit-sad__tau_min-0.05__sample-0",
+                                                    "edit-sad__tau_min-0.05__sample-1", "walk__sample-1"])
+    bad = text.replace("'walk[sample 1]'", "'walk[sample 7]'")
+    e = err(bad, tmp_path)
+    assert "no member of 'walk' has the value 'sample 7'" in str(e) and "walk[sample 1]" in str(e)
+    e = err(text.replace("'walk[sample 1]'", "'tall[x]'"), tmp_path)
+    assert "task 'tall' has no sweep or samples to pick from" in str(e)
+
+
+def test_path_sweeps_read_as_character_names(tmp_path):
+    data = tmp_path / "data"
+    for name in ("BigVegas", "Kaya"):
+        (data / "mixamo" / name).mkdir(parents=True)
+        (data / "mixamo" / "tpose").mkdir(exist_ok=True)
+        (data / "mixamo" / "tpose" / f"{name}.bvh.gz").write_bytes(b"\x1f\x8bx")
+    (tmp_path / "src.npz").write_bytes(b"PK\x03\x04")
+    (tmp_path / "j.yaml").write_text("""
+tasks:
+  - {id: source, kind: import, source: src.npz, prompt: p}
+  - id: to-char
+    kind: retarget
+    source: source
+    sweep:
+      target_skeleton: ['${data_root}/mixamo/BigVegas', '${data_root}/mixamo/Kaya']
+comparisons:
+  - {id: c, rows: [{label: K, cells: [source, 'to-char[Kaya]']}]}
+""")
+    job = load_job(tmp_path / "j.yaml", data_root=data)
+    assert job.tasks["to-char__target_skeleton-bigvegas"].label == "BigVegas"
+    assert job.comparisons[0].rows[0] == ("K", ["source", "to-char__target_skeleton-kaya"])
 
 
 def test_comparison_group_expands_in_place(tmp_path):
