@@ -65,6 +65,13 @@ STUDY_RENDER = {"width": 384, "height": 384, "fps": 30.0, "camera": "follow", "s
                 "caption": "none", "badges": True}
 CHECKER_CM = 50.0  # one floor tile size for every clip (the default scales with the figure)
 TOKEN_ALPHABET = "0123456789abcdefghijklmnopqrstuvwxyz"
+#: CSP of study pages: as renderer.report.CSP, but the pages may post answers to the server that
+#: hosts them (`flowreel study serve`) and submit MTurk's completion form; nothing else is loaded.
+STUDY_CSP = ("default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
+             "img-src 'self' data: blob:; media-src 'self' data: blob:; font-src 'self' data:; "
+             "connect-src 'self'; object-src 'none'; base-uri 'none'; "
+             "form-action https://www.mturk.com https://workersandbox.mturk.com")
+PAGE_ASSETS = ("report.css", "survey.js", "study_entry.js")
 
 
 def study_render_spec(job_render: Mapping[str, Any] | None, study_render: Mapping[str, Any] | None) -> dict:
@@ -221,7 +228,7 @@ def build_job_studies(job: Any, layout: Any, motion_files: Mapping[str, Mapping[
     from renderer.report import TEMPLATE_DIR
 
     study_code = tree_hash(Path(__file__).resolve().parent, ["study.py"]) + tree_hash(
-        TEMPLATE_DIR, ["study_*.html", "assets/survey.js"])
+        TEMPLATE_DIR, ["study_*.html", "assets/survey.js", "assets/study_entry.js"])
     for s in job.studies:
         tids = sorted({t for it in s.items for t in (it.a, it.b, it.source) if t})
         bad = [t for t in tids if "motion.npz" not in motion_files[t]]
@@ -324,6 +331,14 @@ def _plan_sets(study: PlannedStudy, rng: random.Random) -> list[list[dict]]:
                     t["of"] += 1
         sets.append(trials)
     return sets
+
+
+def _platform_dict(study: PlannedStudy) -> dict | None:
+    """The study's `platform:` entry (recruitment; read by `flowreel study serve`), if the job has one."""
+    p = getattr(study, "platform", None)
+    if p is None:
+        return None
+    return p if isinstance(p, dict) else p.model_dump()
 
 
 def _previous_key(out_dir: Path, study: PlannedStudy) -> dict | None:
@@ -461,7 +476,7 @@ def build_study(study: PlannedStudy, motions: Mapping[str, str | Path], out_dir:
                 shutil.copyfile(out, clips_dir / other)
 
         # Pages.
-        report.copy_assets(work / "assets", ("report.css", "survey.js"))
+        report.copy_assets(work / "assets", PAGE_ASSETS)
         env = report.make_environment()
         criteria = [{"id": c.id, "label": c.label, "question": c.question} for c in study.criteria]
         pages = []
@@ -471,11 +486,12 @@ def build_study(study: PlannedStudy, motions: Mapping[str, str | Path], out_dir:
             page = work / f"set-{s + 1}.html"
             report.render_template("study_survey.html", {
                 "title": study.title, "instructions": study.instructions, "set": s + 1, "sets": study.sets,
-                "data": data, "assets": "assets", "criteria": criteria, "n_trials": len(trials)}, page, env)
+                "data": data, "assets": "assets", "criteria": criteria, "n_trials": len(trials),
+                "CSP": STUDY_CSP}, page, env)
             pages.append(page)
         report.render_template("study_index.html", {
             "title": study.title, "instructions": study.instructions, "sets": list(range(1, study.sets + 1)),
-            "assets": "assets"}, work / "index.html", env)
+            "assets": "assets", "CSP": STUDY_CSP, "study_token": token}, work / "index.html", env)
 
         # Swap the new participant folder in.
         participant = out_dir / "participant"
@@ -499,6 +515,7 @@ def build_study(study: PlannedStudy, motions: Mapping[str, str | Path], out_dir:
                    "method_b": it.method_b, "source": it.source, "prompt": it.prompt,
                    "source_prompt": it.source_prompt} for k, it in enumerate(study.items)],
         "sets": key_sets,
+        "platform": _platform_dict(study),
         "tokens": {"shape": shape, "study": token, "trials": [[t["trial"] for t in s["trials"]] for s in key_sets],
                    "clips": names, "specs": [{"spec": list(k), "clips": v} for k, v in jobs.items()]},
     }
@@ -603,16 +620,51 @@ def _stats(wins: int, n: int) -> dict:
             "p_value": float(r.pvalue)}
 
 
-def analyze(responses: Sequence[Response], key: Mapping[str, Any]) -> dict:
-    """Attention-check filtering and preference statistics; returns the JSON-able summary."""
-    criteria = [c["id"] for c in key["criteria"]]
-    att = key.get("attention", {}).get("criteria") or criteria
+def key_trials(key: Mapping[str, Any]) -> tuple[dict[str, dict], dict[str, int]]:
+    """The key's trials by id, and the set (1-based) of each trial id."""
     trials: dict[str, dict] = {}
     set_of: dict[str, int] = {}
     for s in key["sets"]:
         for t in s["trials"]:
             trials[t["trial"]] = t
             set_of[t["trial"]] = s["set"]
+    return trials, set_of
+
+
+def attention_results(set_trials: Sequence[Mapping], trials: Mapping[str, Mapping],
+                      answers: Mapping[str, Mapping[str, str]], criteria: Sequence[str]) -> list[tuple[str, bool, str]]:
+    """Each attention check of a set, per checked criterion: (trial id, passed, reason if not).
+    Obvious pair: the moving clip must win; repeated pair (sides swapped): the same method must win
+    both times. An unanswered check fails."""
+    out = []
+    for t in set_trials:
+        ans = answers.get(t["trial"], {})
+        if t["kind"] == "obvious":
+            for c in criteria:
+                if ans.get(c) is None:
+                    out.append((t["trial"], False, f"obvious pair not answered ({c})"))
+                else:
+                    ok = ans[c] == t["expected"]
+                    out.append((t["trial"], ok, "" if ok else f"obvious pair: chose the frozen clip ({c})"))
+        elif t["kind"] == "repeat":
+            orig = trials[t["repeat_of"]]
+            o_ans = answers.get(orig["trial"], {})
+            for c in criteria:
+                if ans.get(c) is None or o_ans.get(c) is None:
+                    out.append((t["trial"], False, f"repeated pair not answered ({c})"))
+                    continue
+                m1 = (orig["left"] if o_ans[c] == "A" else orig["right"])["method"]
+                m2 = (t["left"] if ans[c] == "A" else t["right"])["method"]
+                out.append((t["trial"], m1 == m2,
+                            "" if m1 == m2 else f"repeated pair (sides swapped) answered inconsistently ({c})"))
+    return out
+
+
+def analyze(responses: Sequence[Response], key: Mapping[str, Any]) -> dict:
+    """Attention-check filtering and preference statistics; returns the JSON-able summary."""
+    criteria = [c["id"] for c in key["criteria"]]
+    att = key.get("attention", {}).get("criteria") or criteria
+    trials, set_of = key_trials(key)
     items = {it["item"]: it for it in key["items"]}
     participants = []
     seen: dict[tuple, str] = {}
@@ -640,28 +692,12 @@ def analyze(responses: Sequence[Response], key: Mapping[str, Any]) -> dict:
         else:
             seen[ident] = r.file
         set_trials = [t for t in trials.values() if set_of[t["trial"]] == r.set]
-        for t in set_trials:
-            ans = r.answers.get(t["trial"], {})
-            if t["kind"] == "obvious":
-                for c in att:
-                    if ans.get(c) is None:
-                        reasons.append(f"obvious pair not answered ({c})")
-                    elif ans[c] != t["expected"]:
-                        reasons.append(f"obvious pair: chose the frozen clip ({c})")
-            elif t["kind"] == "repeat":
-                orig = trials[t["repeat_of"]]
-                o_ans = r.answers.get(orig["trial"], {})
-                for c in att:
-                    if ans.get(c) is None or o_ans.get(c) is None:
-                        reasons.append(f"repeated pair not answered ({c})")
-                        continue
-                    m1 = (orig["left"] if o_ans[c] == "A" else orig["right"])["method"]
-                    m2 = (t["left"] if ans[c] == "A" else t["right"])["method"]
-                    if m1 != m2:
-                        reasons.append(f"repeated pair (sides swapped) answered inconsistently ({c})")
+        checks = attention_results(set_trials, trials, r.answers, att)
+        reasons += [why for _, ok, why in checks if not ok]
         answered = sum(1 for t in set_trials if t["kind"] == "item" and r.answers.get(t["trial"]))
         participants.append({"participant": r.participant, "set": r.set, "file": r.file,
-                             "answered_items": answered, "included": not reasons, "reasons": reasons})
+                             "answered_items": answered, "included": not reasons, "reasons": reasons,
+                             "attention": {"checks": len(checks), "passed": sum(ok for _, ok, _ in checks)}})
         if not reasons:
             included.append(r)
 

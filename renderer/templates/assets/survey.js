@@ -1,6 +1,11 @@
-/* flowreel A/B survey: plays each pair, records the answers with the participant id and offers
- * them as JSON and CSV downloads (Blob + download link; works offline from file://). Progress is
- * kept in localStorage so a reload does not lose answers. No data leaves the browser. */
+/* flowreel A/B survey: plays each pair and records the answers. Offline (file:// or a static host)
+ * the participant types an id and downloads the answers as JSON / CSV (Blob + download link);
+ * progress is kept in localStorage so a reload does not lose answers, and no data leaves the
+ * browser. Hosted by `flowreel study serve` (a session token in the URL fragment or localStorage)
+ * every answer is sent to the server as it is given (XMLHttpRequest, one request at a time, retried
+ * until acknowledged; the server stores each trial idempotently), a reload resumes from the
+ * server's copy, and the end page shows the completion code or link the server returns. The
+ * downloads stay as a fallback. */
 (function () {
   'use strict';
   var data = JSON.parse(document.getElementById('survey-data').textContent);
@@ -8,6 +13,11 @@
   var storeKey = 'flowreel-survey:' + data.study + ':' + data.set;
   var st = {participant: '', index: 0, answers: {}, started: null, finished: null};
   var shownAt = 0;
+  var sessionKey = 'flowreel-session:' + data.study;
+  var online = null;  // {session, outcome} when hosted
+  var queue = [];     // answers not yet acknowledged by the server: {trial, choices, time_ms}
+  var sending = false;
+  var finishing = false;
 
   function $(id) { return document.getElementById(id); }
   function show(el, on) { el.classList.toggle('hidden', !on); }
@@ -58,12 +68,115 @@
     window.scrollTo(0, 0);
   }
 
+  /* POST `body` as JSON to `path`; done(status, json-or-null). status 0: no connection. */
+  function post(path, body, done) {
+    var x = new XMLHttpRequest();
+    x.open('POST', path, true);
+    x.setRequestHeader('Content-Type', 'application/json');
+    x.timeout = 15000;
+    x.onload = function () {
+      var d = null;
+      if (/^application\/json/.test(x.getResponseHeader('Content-Type') || '')) {
+        try { d = JSON.parse(x.responseText); } catch (e) { d = null; }
+      }
+      done(x.status, d);
+    };
+    x.onerror = x.ontimeout = function () { done(0, null); };
+    x.send(JSON.stringify(body));
+  }
+  function transient(status) { return status === 0 || status === 429 || status >= 500; }
+  /* A reply that is not JSON and not a gateway/overload error: no study server (a static host). */
+  function notServer(status, d) { return status !== 0 && d === null && [429, 502, 503, 504].indexOf(status) < 0; }
+
+  function saveStatus(text) { $('save-status').textContent = text; }
+
+  function enqueue(trial) {
+    var a = st.answers[trial] || {};
+    var choices = {};
+    var ms = null;
+    crit.forEach(function (c) { if (a[c]) { choices[c] = a[c].choice; ms = a[c].time_ms; } });
+    if (!Object.keys(choices).length) { return; }
+    queue = queue.filter(function (q) { return q.trial !== trial || q.inflight; });
+    queue.push({trial: trial, choices: choices, time_ms: ms});
+    pump(0);
+  }
+
+  /* Send the queue, oldest first, one request at a time; retry with a growing delay. */
+  function pump(tries) {
+    if (!online || sending || !queue.length) {
+      if (online && !queue.length && finishing) { finishOnline(0); }
+      return;
+    }
+    sending = true;
+    var q = queue[0];
+    q.inflight = true;
+    post('api/answer', {study: data.study, session: online.session, trial: q.trial, choices: q.choices,
+                        time_ms: q.time_ms}, function (status, d) {
+      sending = false;
+      q.inflight = false;
+      if (transient(status)) {
+        saveStatus('Not saved yet (no connection); retrying…');
+        setTimeout(function () { pump(tries + 1); }, Math.min(10000, 500 * (tries + 1)));
+        return;
+      }
+      queue.shift();
+      if (status === 200) {
+        saveStatus(queue.length ? 'Saving…' : 'Saved');
+      } else if (d && d.status === 'finished') {
+        queue = [];
+        refresh();
+        return;
+      } else {
+        saveStatus((d && d.error) || 'The server refused this answer');
+      }
+      pump(0);
+    });
+  }
+
+  function finishOnline(tries) {
+    post('api/finish', {study: data.study, session: online.session}, function (status, d) {
+      if (transient(status)) {
+        $('dl-note').textContent = 'Cannot reach the study server; retrying…';
+        setTimeout(function () { finishOnline(tries + 1); }, Math.min(10000, 1000 * (tries + 1)));
+        return;
+      }
+      finishing = false;
+      if (status === 200 && d) { showOutcome(d); return; }
+      $('dl-note').textContent = (d && d.error) || 'The server did not accept the end of the survey.';
+    });
+  }
+
+  function showOutcome(d) {
+    var out = d.outcome || {};
+    show($('intro'), false);
+    show($('trial'), false);
+    show($('done'), true);
+    show($('done-online'), true);
+    show($('done-offline'), false);
+    $('dl-note').textContent = '';
+    $('done-message').textContent = d.status === 'screened_out'
+      ? 'Your answers have been saved. Unfortunately this survey has ended for you.'
+      : 'Your answers have been saved.';
+    show($('done-code-box'), !!out.code);
+    $('done-code').textContent = out.code || '';
+    show($('done-link-box'), !!out.redirect);
+    if (out.redirect) { $('done-link').setAttribute('href', out.redirect); }
+    st.finished = st.finished || new Date().toISOString();
+    save();
+    Array.prototype.forEach.call(document.querySelectorAll('video'), function (v) { v.pause(); });
+  }
+
   function finish() {
     st.finished = new Date().toISOString();
     save();
     show($('trial'), false);
     show($('done'), true);
     Array.prototype.forEach.call(document.querySelectorAll('video'), function (v) { v.pause(); });
+    if (online) {
+      $('dl-note').textContent = 'Saving your answers…';
+      finishing = true;
+      pump(0);
+    }
   }
 
   function payload() {
@@ -112,6 +225,12 @@
 
   $('pid').addEventListener('input', function () { $('start').disabled = !$('pid').value.trim(); });
   $('start').addEventListener('click', function () {
+    if (online) {
+      show($('intro'), false);
+      show($('trial'), true);
+      render();
+      return;
+    }
     var pid = $('pid').value.trim().slice(0, 64);
     if (!pid) { return; }
     if (!restore(pid)) {
@@ -128,6 +247,7 @@
       var a = st.answers[t.id] = st.answers[t.id] || {};
       a[r.name.slice(2)] = {choice: r.value, time_ms: Date.now() - shownAt};
       save();
+      if (online) { saveStatus('Saving…'); enqueue(t.id); }
       $('next').disabled = !answered(st.index);
     });
   });
@@ -158,4 +278,72 @@
   $('dl-csv').addEventListener('click', function () {
     download(toCsv(payload()), fileBase() + '.csv', 'text/csv');
   });
+
+  /* Hosted: the session from the URL fragment (set by the entry page) or localStorage. */
+  function sessionToken() {
+    var m = /(?:^#|&)session=([A-Za-z0-9_-]{20,64})(?:&|$)/.exec(location.hash);
+    if (m) { return m[1]; }
+    try {
+      var s = window.localStorage.getItem(sessionKey);
+      if (s && /^[A-Za-z0-9_-]{20,64}$/.test(s)) { return s; }
+    } catch (e) { /* ignore */ }
+    return null;
+  }
+
+  /* The server's copy of this participant: go to the right set, restore answers, resume. */
+  function applyState(d, session) {
+    if (d.set !== data.set) { location.replace(d.page + '#session=' + encodeURIComponent(session)); return; }
+    online = {session: session};
+    try { window.localStorage.setItem(sessionKey, session); } catch (e) { /* ignore */ }
+    var mine = JSON.parse(JSON.stringify(st.session === session ? st.answers : {}));
+    st = {participant: d.participant || 'anonymous', session: session, index: 0, answers: {},
+          started: st.started || new Date().toISOString(), finished: null};
+    Object.keys(d.answers || {}).forEach(function (tid) {
+      var a = st.answers[tid] = {};
+      Object.keys(d.answers[tid]).forEach(function (c) { a[c] = {choice: d.answers[tid][c], time_ms: null}; });
+    });
+    if (d.status !== 'active') { save(); showOutcome(d); return; }
+    // Answers given here but never acknowledged (connection lost, then a reload): send them now.
+    Object.keys(mine).forEach(function (tid) {
+      var a = st.answers[tid] = st.answers[tid] || {};
+      var differs = false;
+      crit.forEach(function (c) {
+        if (mine[tid][c] && (!a[c] || a[c].choice !== mine[tid][c].choice)) { a[c] = mine[tid][c]; differs = true; }
+      });
+      if (differs && data.trials.some(function (t) { return t.id === tid; })) { enqueue(tid); }
+    });
+    var first = 0;
+    while (first < data.trials.length - 1 && answered(first)) { first += 1; }
+    st.index = first;
+    save();
+    show($('pid-row'), false);
+    $('start').disabled = false;
+    $('start').textContent = first > 0 ? 'Continue' : 'Start';
+    $('online-note').textContent = first > 0 ? 'Welcome back: you continue where you left off.' : '';
+  }
+
+  function refresh() {
+    var session = online ? online.session : sessionToken();
+    post('api/state', {study: data.study, session: session}, function (status, d) {
+      if (notServer(status, d)) { return; }  // offline: the participant types an id
+      if (transient(status)) { setTimeout(refresh, 2000); return; }
+      if (status === 200 && d) { applyState(d, session); return; }
+      $('online-note').textContent = (d && d.error === 'unknown session')
+        ? 'This survey link has expired; please open the study link again.'
+        : ((d && d.error) || 'The study server refused this page.');
+      $('start').disabled = true;
+    });
+  }
+
+  if (/^https?:$/.test(location.protocol)) {
+    try { st = JSON.parse(window.localStorage.getItem(storeKey) || 'null') || st; } catch (e) { /* ignore */ }
+    if (sessionToken()) {
+      refresh();
+    } else {
+      // A set page opened directly: when the study is hosted, go through the entry page.
+      post('api/hello', {study: data.study}, function (status, d) {
+        if (status === 200 && d && d.hosted) { location.replace('index.html' + location.search); }
+      });
+    }
+  }
 }());
