@@ -25,7 +25,7 @@ TRANSPORT_SOLVER = "euler"  # FlowEdit (edit, retarget) always integrates with E
 # integrated root yaw velocity ("gen"); flowcore.model.features.decode_ret_fk
 HEADINGS = ("ret", "gen")
 VARIANTS = ("velocity", "x1")  # FlowEdit: the paper's velocity-difference rule, or the x1-difference one
-RETARGET_METHODS = ("flow", "copy", "copy_ik", "copy_floor")  # the model, then the model-free baselines (flowcore.motion.baselines)
+RETARGET_METHODS = ("flow", "copy", "copy_ik", "copy_floor", "rule")  # the model, then the model-free baselines (flowcore.motion.baselines)
 
 # Why FlowEdit defaults to the x1-difference rule: with an x1-predicting model the paper's velocity
 # rule is de/dtau = (dx1 - e) / (1 - tau) for the edit e = y - x, i.e. e relaxes toward the
@@ -138,6 +138,11 @@ class RetargetDefaults(TransportDefaults):
     # variant (per frame on contacts, 0.5 s smoothing) chosen on the 1,709 training and 150 validation
     # pairs (docs/RESULTS.md "Retargeting")
     floor: bool = True
+    # the floor step is the build rule (flowcore.motion.retarget_rule.place_by_rule: path x (hip width +
+    # leg length) ratio, height from ankle contact, legs re-solved) instead of keep_source_floor;
+    # chosen on leave-characters-out validation folds (scripts/retarget_folds.py, docs/RESULTS.md
+    # "Retargeting across builds")
+    floor_rule: bool = False
 
 
 GENERATE = GenerateDefaults()

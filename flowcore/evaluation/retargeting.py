@@ -300,8 +300,9 @@ def retarget_markdown(res: dict[str, Any]) -> str:
 # is kept for the labelled secondary column "old protocol (own floor, canonical)".
 
 OLD_PROTOCOL_FPS, OLD_PROTOCOL_FRAMES = 30.0, 120  # the cache protocol's clock and window
-BASELINES = ("copy", "copy_ik", "copy_floor")  # flowcore.motion.baselines, scored on every selected pair
+BASELINES = ("copy", "copy_ik", "copy_floor", "rule")  # flowcore.motion.baselines, scored on every selected pair
 METHOD_LABELS = {"copy": "Copy", "copy_ik": "Copy + IK", "copy_floor": "Copy + floor",
+                 "rule": "Rule (build: flowcore.motion.retarget_rule)",
                  "fk": "Ours, via FK (postprocess=False)",
                  "post": "Ours + post-processing (postprocess=True)"}
 STRATA = ("unseen motion", "unseen character", "unseen motion + character", "seen")
