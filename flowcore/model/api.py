@@ -377,14 +377,18 @@ def _at_source_frames(m: Motion, fps: float, T: int) -> Motion:
 def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, target_skeleton: Skeleton | None,
               tau_min: float, steps: int, w_src: tuple[float, float], w_tgt: tuple[float, float], n_avg: int = 1,
               tail_steps: int = 0, seed: int = SEED, variant: str = RETARGET.variant, postprocess: bool = False,
-              task: str = "edit", progress: Progress = None, batch_windows: int = 32, floor: bool = False) -> Motion:
+              task: str = "edit", progress: Progress = None, batch_windows: int = 32, floor: bool = False,
+              floor_rule: bool = False) -> Motion:
     """FlowEdit from (source_prompt, source skeleton) to (prompt, target skeleton): the one rule behind
     text edit (skeleton kept), retarget (prompts empty, skeleton changed) and both at once.
 
     Returns a motion of the source's frame count and fps in the source's world frame (module doc);
     sources of any length (windows of the model's length, `batch_windows` per forward batch).
     `floor`: the output's feet keep the source's height over the floor (baselines.keep_source_floor;
-    for retargets, where the motion's content, and so its floor contacts, stays the source's)."""
+    for retargets, where the motion's content, and so its floor contacts, stays the source's);
+    with `floor_rule` the floor step is the build rule instead (flowcore.motion.retarget_rule.place_by_rule:
+    the horizontal path x (hip width + leg length) ratio at the UpLeg midpoint, the height from the
+    ankles' ground contact, the legs re-solved)."""
     import torch
 
     from flowcore.model.flow import window_starts
@@ -425,12 +429,16 @@ def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, t
         "source_prompt": source_prompt, "prompt": prompt, "source_skeleton": src_skel.name,
         "skeleton": tgt_skel.name, "tau_min": tau_min, "steps": steps, "w_src": list(w_src), "w_tgt": list(w_tgt),
         "n_avg": n_avg, "tail_steps": tail_steps, "seed": seed, "variant": variant, "postprocess": postprocess,
-        "floor": "source" if floor else "model", "frame": "world", "root_scale": scale, "windows": len(starts),
+        "floor": ("rule" if floor_rule else "source") if floor else "model", "frame": "world", "root_scale": scale, "windows": len(starts),
         "frames": source.n_frames,
         "direct_positions_rms_cm": parts[0].meta.get("direct_positions_rms_cm")}
     m.meta = meta
     m = _restore_detail(_at_source_frames(m, source.fps, source.n_frames), source, base, scale)
-    if floor:
+    if floor and floor_rule:
+        from flowcore.motion.retarget_rule import place_by_rule
+
+        m = place_by_rule(m, source)
+    elif floor:
         from flowcore.motion.baselines import keep_source_floor
 
         m = keep_source_floor(m, source)
@@ -467,10 +475,12 @@ def edit(engine: Engine, source: Motion, source_prompt: str, prompt: str, tau_mi
 def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, tau_min: float = RETARGET.tau_min,
              steps: int = RETARGET.steps, w_skel: float = RETARGET.w_skel, variant: str = RETARGET.variant,
              postprocess: bool = RETARGET.postprocess, method: str = RETARGET.method, floor: bool = RETARGET.floor,
-             prompt: str = "", w_text: float = RETARGET.w_text, **kw: Any) -> Motion:
+             prompt: str = "", w_text: float = RETARGET.w_text, floor_rule: bool = RETARGET.floor_rule,
+             **kw: Any) -> Motion:
     """Retarget: c_s = (prompt, S) -> c_t = (prompt, S'), w_skel and w_text on both sides
     (defaults.RETARGET: the paper's empty text, no text guidance); `floor`: then the feet keep the
-    source's height over the floor. `method` "copy" / "copy_ik" / "copy_floor" returns the model-free
+    source's height over the floor (with `floor_rule`: root and legs placed by the build rule,
+    flowcore.motion.retarget_rule). `method` "copy" / "copy_ik" / "copy_floor" / "rule" returns the model-free
     baselines (flowcore.motion.baselines; `engine` may then be None)."""
     if method != "flow":
         from flowcore.motion.baselines import baseline_retarget
@@ -479,7 +489,8 @@ def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, t
     if engine is None:
         raise InputError("retarget method 'flow' needs a loaded model (Engine)")
     return transport(engine, source, prompt, prompt, target_skeleton, tau_min, steps, (w_skel, w_text),
-                     (w_skel, w_text), variant=variant, postprocess=postprocess, task="retarget", floor=floor, **kw)
+                     (w_skel, w_text), variant=variant, postprocess=postprocess, task="retarget", floor=floor,
+                     floor_rule=floor_rule, **kw)
 
 
 # ----------------------------------------------------------------------------- typed task parameters
