@@ -345,6 +345,9 @@ class Runner:
                     index = pages.build()
                 manifest = write_manifest(self.job, lay, self.records, self.codes, self._ckpt, self._floor, started,
                                           time.perf_counter() - t_start, self.shard, self.merge)
+                if index is not None:  # supplementary videos (flowcore.batch.videos): after the pages and run.json
+                    from flowcore.batch.videos import build_job_videos
+                    build_job_videos(self.job, lay, self.records, self.codes, pages=pages)
             except OSError as exc:  # disk full, folder made read-only meanwhile: one line, naming the file
                 raise output_error(exc, lay.root, "writing pages, studies and run.json") from None
             finally:

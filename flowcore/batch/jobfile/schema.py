@@ -24,6 +24,7 @@ from pydantic import (
 )
 
 from flowcore.base import defaults as D
+from flowcore.batch.video_schema import VideoSpec
 
 SLUG_PATTERN = r"[a-z0-9][a-z0-9_-]*"
 SLUG_RE = re.compile(rf"^{SLUG_PATTERN}$")
@@ -444,3 +445,4 @@ class JobFile(_Model):
     comparisons: list[Comparison] = []
     study: Study | None = None
     studies: list[Study] = []
+    videos: list[VideoSpec] = []  # supplementary videos (flowcore.batch.video_schema, flowcore.batch.videos)
