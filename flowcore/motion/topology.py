@@ -296,13 +296,12 @@ def resolve_map(bvh: "BVH", topology: str | None = None, map_file: str | Path | 
             raise InputError(f"map targets topology {tmap.topology}, not {topology}", map_file)
         return tmap
     name = detect_rig(bvh, topology)
-    if name is None:
+    if name is None:  # any humanoid: the automatic map (flowcore.motion.rigmap), or a clear refusal
+        from flowcore.motion.rigmap import resolve_auto
+
         names = _bvh_names(bvh)
-        raise InputError(
-            f"rig not recognised for topology {topology or CANONICAL}: no built-in map "
-            f"({', '.join(BUILTIN_MAPS)}) matches its joints ({', '.join(names[:12])}"
-            f"{', ...' if len(names) > 12 else ''}); write a map YAML (see flowcore/motion/topologies/mixamo.yaml) "
-            "and pass it with --topology-map FILE", getattr(bvh, "path", None))
+        return resolve_auto(bvh, topology, f"no built-in map ({', '.join(BUILTIN_MAPS)}) matches its joints "
+                                           f"({', '.join(names[:12])}{', ...' if len(names) > 12 else ''})")
     return load_map(name)
 
 
