@@ -237,8 +237,9 @@ def build_job_studies(job: Any, layout: Any, motion_files: Mapping[str, Mapping[
             continue
         # Study clips are rendered from the motions with the study's own spec (never the task videos).
         spec = study_render_spec(job.defaults.render.model_dump(), s.render)
+        platform = study_platform(job, s)
         key = sha256_bytes(canonical([s.to_dict(), spec, [motion_files[t]["motion.npz"] for t in tids],
-                                      study_code, render_code]))
+                                      study_code, render_code, platform]))
         d = layout.study_dir(s.id)
         stamp = d / "private" / "build.json"
         try:
@@ -246,7 +247,8 @@ def build_job_studies(job: Any, layout: Any, motion_files: Mapping[str, Mapping[
                 continue
         except (OSError, ValueError):
             pass
-        build_study(s, {t: layout.motion_npz(t) for t in tids}, d, render=spec, progress=progress)
+        build_study(s, {t: layout.motion_npz(t) for t in tids}, d, render=spec, progress=progress,
+                    platform=platform)
         atomic_write_json(stamp, {"key": key}, ensure_ascii=True, allow_nan=True)
 
 
@@ -333,12 +335,15 @@ def _plan_sets(study: PlannedStudy, rng: random.Random) -> list[list[dict]]:
     return sets
 
 
-def _platform_dict(study: PlannedStudy) -> dict | None:
-    """The study's `platform:` entry (recruitment; read by `flowreel study serve`), if the job has one."""
+def study_platform(job: Any, study: PlannedStudy) -> dict | None:
+    """The study's `platform:` entry (recruitment; read by `flowreel study serve` from the key), if
+    the job has one: from the planned study when it carries it, else from the job file."""
     p = getattr(study, "platform", None)
-    if p is None:
-        return None
-    return p if isinstance(p, dict) else p.model_dump()
+    if p is not None:
+        return p if isinstance(p, dict) else p.model_dump()
+    from flowcore.batch.study_server_platforms import job_study_platforms
+
+    return job_study_platforms(job.file).get(study.id) if getattr(job, "file", None) else None
 
 
 def _previous_key(out_dir: Path, study: PlannedStudy) -> dict | None:
@@ -354,7 +359,8 @@ def _previous_key(out_dir: Path, study: PlannedStudy) -> dict | None:
 
 def build_study(study: PlannedStudy, motions: Mapping[str, str | Path], out_dir: str | Path,
                 render: Mapping[str, Any] | None = None, secret: bytes | None = None,
-                progress: bool = False, panels: PanelFactory | None = None) -> StudyPackage:
+                progress: bool = False, panels: PanelFactory | None = None,
+                platform: Mapping[str, Any] | None = None) -> StudyPackage:
     """Build the participant folder and the private key for one study.
 
     `motions` maps task ids to their motion files (.npz as the runner writes them); the clips are
@@ -362,6 +368,7 @@ def build_study(study: PlannedStudy, motions: Mapping[str, str | Path], out_dir:
     (bytes) fixes the plan; None reuses the one in an existing `private/key.json` of the same
     study (with its tokens, so the rebuilt package is the same), else draws a new one with
     `secrets.token_bytes(32)`. `panels(task, spec, caption)` replaces the motion renderer (tests).
+    `platform`: the study's recruitment entry (`study_platform`), recorded in the key for the server.
     The participant folder is written to a temporary folder and swapped in whole, so a half-built
     package is never left in place.
     """
@@ -515,7 +522,7 @@ def build_study(study: PlannedStudy, motions: Mapping[str, str | Path], out_dir:
                    "method_b": it.method_b, "source": it.source, "prompt": it.prompt,
                    "source_prompt": it.source_prompt} for k, it in enumerate(study.items)],
         "sets": key_sets,
-        "platform": _platform_dict(study),
+        "platform": dict(platform) if platform is not None else None,
         "tokens": {"shape": shape, "study": token, "trials": [[t["trial"] for t in s["trials"]] for s in key_sets],
                    "clips": names, "specs": [{"spec": list(k), "clips": v} for k, v in jobs.items()]},
     }

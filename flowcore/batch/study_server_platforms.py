@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Any, Literal, Mapping
 from urllib.parse import quote, urlencode, urlsplit
 
@@ -162,3 +163,27 @@ def outcome_target(platform: StudyPlatform, status: str, platform_id: str | None
 def frame_ancestors(platform: StudyPlatform) -> str:
     """CSP frame-ancestors: MTurk shows ExternalQuestion pages in a frame on its own hosts."""
     return " ".join(MTURK_HOSTS) if platform.name == "mturk" else "'none'"
+
+
+def job_study_platforms(job_file: str | Path) -> dict[str, dict | None]:
+    """Study id -> its validated `platform:` entry (model_dump) as written in the job file.
+
+    Why read the file again: the planned study (jobfile.plan.PlannedStudy) does not carry the
+    platform; the job file was already validated against the schema (jobfile.schema.Study.platform)
+    when it was parsed, so this only picks the entries out. An unreadable file gives {}."""
+    from flowcore.batch.jobfile.marks import load_yaml
+
+    try:
+        text = Path(job_file).read_text(encoding="utf-8")
+    except OSError:
+        return {}
+    data, _ = load_yaml(text, job_file)
+    if not isinstance(data, dict):
+        return {}
+    entries = ([data["study"]] if isinstance(data.get("study"), dict) else []) + [
+        s for s in (data.get("studies") or []) if isinstance(s, dict)]
+    out: dict[str, dict | None] = {}
+    for s in entries:
+        p = s.get("platform")
+        out[str(s.get("id", "study"))] = None if p is None else StudyPlatform.model_validate(p).model_dump()
+    return out

@@ -157,7 +157,8 @@ def run_build(args: argparse.Namespace) -> int:
         motions = {t: layout.motion_npz(t) for it in st.items for t in (it.a, it.b, it.source) if t}
         spec = S.study_render_spec(job.defaults.render.model_dump(), st.render)
         pkg = S.build_study(st, motions, layout.study_dir(st.id), render=spec, progress=sys.stderr.isatty(),
-                            secret=secrets.token_bytes(32) if args.new_secret else None)
+                            secret=secrets.token_bytes(32) if args.new_secret else None,
+                            platform=S.study_platform(job, st))
         print(f"study {st.id}: participant folder {pkg.participant_dir} ({', '.join(map(str, pkg.trials_per_set))} "
               f"trials per set); key {pkg.key_path} (keep private)")
     return 0

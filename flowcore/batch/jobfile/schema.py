@@ -24,6 +24,8 @@ from pydantic import (
 )
 
 from flowcore.base import defaults as D
+from flowcore.batch.jobfile.executor_schema import ExecutorBlock
+from flowcore.batch.study_server_platforms import StudyPlatform
 from flowcore.batch.video_schema import VideoSpec
 
 SLUG_PATTERN = r"[a-z0-9][a-z0-9_-]*"
@@ -432,6 +434,7 @@ class Study(_Model):
     seed: Seed = 0  # recorded only: sides, order and checks come from a secret in private/key.json
     attention: AttentionChecks = AttentionChecks()
     render: StudyRender = StudyRender()
+    platform: StudyPlatform | None = None  # recruitment (`flowreel study serve`): prolific | mturk | sona | link
 
 
 class JobFile(_Model):
@@ -445,4 +448,5 @@ class JobFile(_Model):
     comparisons: list[Comparison] = []
     study: Study | None = None
     studies: list[Study] = []
+    executor: ExecutorBlock = ExecutorBlock()  # where tasks run (flowcore.batch.jobfile.executor_schema)
     videos: list[VideoSpec] = []  # supplementary videos (flowcore.batch.video_schema, flowcore.batch.videos)
