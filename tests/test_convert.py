@@ -48,7 +48,8 @@ def test_full_rig_and_fps(data_root: Path, tmp_path: Path, capsys: pytest.Captur
     m = load_motion(out)
     full = read_bvh(src)
     assert m.skeleton.num_joints == len(full.joints)  # no topology: fingers and all
-    assert m.fps == 30 and m.n_frames == (full.n_frames - 1) // 2 + 1
+    # an explicit --fps covers the whole clip, both ends included (issue 22): 121 source intervals -> 61 + 1 last
+    assert m.fps == 30 and m.n_frames == -(-(full.n_frames - 1) // 2) + 1
 
 
 def test_folder_and_user_map(data_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -15,6 +15,8 @@ from flowcore.motion.formats.registry import (Format, Member, ReadOptions, detec
 
 #: Above this mean joint error (mm) of the rotation fit, an InputWarning says so (issue 22: 1 cm).
 FIT_WARN_MM = 10.0
+#: Formats whose motions keep their stored meta untouched (round trips of flowreel's own files).
+NATIVE = ("flowreel-npz", "bvh")
 
 
 @dataclass
@@ -49,7 +51,12 @@ def choose_format(path: Path, format: str = "auto") -> Format:
     if not pool:
         readable = sorted({s for f in formats().values() if f.read for s in f.suffixes})
         raise InputError(f"unsupported motion file type {suffix!r}; expected one of {', '.join(readable)}", path)
-    fmt, guess = detect(path, pool)
+    try:
+        fmt, guess = detect(path, pool)
+    except InputError:
+        if pool[0].name in NATIVE:  # unrecognised .npz / .bvh: the native reader says what is wrong with it
+            return pool[0]
+        raise
     if guess.score < 1.0:
         warnings.warn(InputWarning(f"{path}: read as {fmt.name} ({guess.reason}); pass --format (job key "
                                    f"`format`) to choose another"), stacklevel=3)
@@ -60,6 +67,8 @@ def read_motions(path: str | Path, format: str = "auto", options: ReadOptions | 
     """Every motion in `path` as a Motion (see Loaded). InputError (naming the file, what was found and
     what was expected) for unusable files; an InputWarning for guessed formats and fits above 1 cm."""
     path = Path(path)
+    if format == "auto" and not formats_for_suffix(suffix_of(path)):
+        choose_format(path, format)  # "unsupported motion file type", even for a missing file
     _check_file(path)
     opt = options or ReadOptions()
     fmt = choose_format(path, format)
@@ -104,6 +113,8 @@ def _to_loaded(m: Member, fmt: Format, path: Path) -> Loaded:
                 "bone lengths change over the clip"), stacklevel=3)
     else:
         raise InputError(f"format {fmt.name} returned an empty member", path)
+    if fmt.name in NATIVE and not (m.name or m.prompt or m.meta):
+        return Loaded(motion, m.name, m.prompt, fmt.name, m.extra, fit)  # flowreel's own files: meta as stored
     meta = dict(motion.meta)
     meta.setdefault("source", str(path))
     meta["format"] = fmt.name

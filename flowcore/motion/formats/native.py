@@ -22,9 +22,13 @@ def _sniff_npz(pr: Probe) -> Guess | None:
 
 
 def _read_npz(path: Path, opt: ReadOptions) -> list[Member]:
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.formats.arrays import check_npz
+    from flowcore.motion.motion import load_native_motion
 
-    return [Member(motion=load_motion(path, topology=opt.topology, topology_map=opt.topology_map))]
+    check_npz(path)  # a zip bomb is refused from its directory, before anything is inflated
+    return [Member(motion=retimed(load_native_motion(path, topology=opt.topology, topology_map=opt.topology_map,
+                                                     up=opt.up, scale=1.0 if opt.scale is None else float(opt.scale)),
+                                  opt.fps))]
 
 
 def _write_npz(motion: Any, path: Path, opt: Mapping[str, Any]) -> dict:
@@ -49,10 +53,21 @@ def _sniff_bvh(pr: Probe) -> Guess | None:
 
 
 def _read_bvh(path: Path, opt: ReadOptions) -> list[Member]:
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.motion import load_native_motion
 
-    return [Member(motion=load_motion(path, topology=opt.topology, topology_map=opt.topology_map, up=opt.up,
-                                      scale=1.0 if opt.scale is None else float(opt.scale)))]
+    m = load_native_motion(path, topology=opt.topology, topology_map=opt.topology_map, up=opt.up,
+                           scale=1.0 if opt.scale is None else float(opt.scale))
+    return [Member(motion=retimed(m, opt.fps))]
+
+
+def retimed(m: Any, fps: float | None) -> Any:
+    """`fps` given: the same frames played at `fps` (the user says the file's Frame Time is wrong),
+    as for the formats without a rate of their own; the file's rate goes to meta["fps_in_file"]."""
+    if fps is None or abs(m.fps - float(fps)) < 1e-9:
+        return m
+    from flowcore.motion.motion import Motion
+
+    return Motion(m.skeleton, m.local_rot, m.root_pos, float(fps), {**m.meta, "fps_in_file": m.fps}, m.contacts)
 
 
 def _write_bvh(motion: Any, path: Path, opt: Mapping[str, Any]) -> dict:
