@@ -242,3 +242,65 @@ def available_platforms() -> list[str]:
         except GLUnavailableError:
             pass
     return found
+
+
+# -- which backend draws: GL or the numpy/OpenCV rasteriser -------------------------------------------
+#: GL_RENDERER substrings of software rasterisers: there `auto` draws with the raster backend.
+SOFTWARE_GL = ("llvmpipe", "softpipe", "swrast", "osmesa", "swiftshader", "software")
+
+
+@dataclass
+class RasterBackend:
+    """Stands in for a GLBackend when the raster backend draws (no GL context): the same
+    `platform` / `renderer` / `describe()` fields that run records and reports read."""
+
+    platform: str = "raster"
+    renderer: str = "numpy + OpenCV"
+    version: str = ""
+    max_samples: int = 0
+    max_size: int = 8192
+    kind: str = "raster"
+
+    def make_current(self) -> None:
+        return None
+
+    def describe(self) -> dict[str, Any]:
+        import cv2
+        import numpy
+
+        return {"platform": "raster", "renderer": self.renderer, "version": f"opencv {cv2.__version__}, "
+                f"numpy {numpy.__version__}", "max_samples": 0, "backend": "raster"}
+
+
+def is_software_gl(renderer: str, platform: str) -> bool:
+    """True where GL is a CPU rasteriser (Mesa llvmpipe/softpipe, OSMesa, SwiftShader)."""
+    r = renderer.lower()
+    return platform == "osmesa" or any(tag in r for tag in SOFTWARE_GL)
+
+
+def choose_render_backend(requested: str, styles: list[str], platform: str = "auto") -> tuple[str, str | None]:
+    """("gl" | "raster", note or None) for a render asking for `requested` (auto | gl | raster) with
+    characters of `styles`. Meshes (skinned bodies) are drawn by GL only: `raster` with a mesh falls
+    back to GL with a note. `auto`: GL when its renderer is a GPU, raster when it is a software
+    rasteriser (llvmpipe, OSMesa) and every style is one the raster backend draws; a named GL
+    `platform` (egl, osmesa) keeps `auto` on GL. `auto` without
+    any working GL raises GLUnavailableError (as GL renders did), naming `backend: raster` as the way
+    to render without GL. `$FLOWREEL_RENDER_BACKEND` (gl | raster) overrides `auto`."""
+    from renderer.settings import RASTER_STYLES
+
+    supported = all(s in RASTER_STYLES for s in styles)
+    if requested == "auto":
+        requested = os.environ.get("FLOWREEL_RENDER_BACKEND", "auto") or "auto"
+    if requested == "gl":
+        return "gl", None
+    if requested == "raster":
+        if supported:
+            return "raster", None
+        return "gl", "style mesh is drawn by GL (the raster backend draws stick and mannequin figures)"
+    if not supported or platform != "auto":   # naming a GL platform (egl, osmesa) asks for GL
+        return "gl", None
+    try:
+        gl = get_backend(platform)
+    except GLUnavailableError as exc:
+        raise GLUnavailableError(f"{exc} (backend: raster / --backend raster renders without OpenGL)") from exc
+    return ("raster" if is_software_gl(gl.renderer, gl.platform) else "gl"), None

@@ -12,7 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
-from renderer.backend import GLBackend, get_backend
+from renderer.backend import GLBackend, choose_render_backend, get_backend
 from renderer.camera import Camera, camera_path
 from renderer.engine import DrawList, Engine, MeshDraw
 from renderer.errors import RenderInputError
@@ -66,11 +66,19 @@ class FrameStream:
         body_margin = 0.14 * prep.height
         self._shadow_radius = float(np.linalg.norm(allpts - self._centres[:, None, :], axis=-1).max()) + body_margin
 
-        self.backend = get_backend(s.platform)
-        if max(self.width, self.height) * (2 if s.aa == "ssaa" else 1) > self.backend.max_size:
-            raise RenderInputError(f"{self.width}x{self.height} with aa={s.aa} exceeds this GL's "
-                                   f"limit of {self.backend.max_size} px")
-        self.engine = get_engine(self.backend, s, self.width, self.height)
+        kind, note = choose_render_backend(s.backend, [pc.source.style for pc in prep.characters], s.platform)
+        self.notes += [note] if note else []
+        if kind == "raster":   # numpy + OpenCV, no GL context (renderer/raster.py)
+            from renderer.backend import RasterBackend
+            from renderer.raster import get_raster_engine
+
+            self.backend, self.engine = RasterBackend(), get_raster_engine(self.width, self.height)
+        else:
+            self.backend = get_backend(s.platform)
+            if max(self.width, self.height) * (2 if s.aa == "ssaa" else 1) > self.backend.max_size:
+                raise RenderInputError(f"{self.width}x{self.height} with aa={s.aa} exceeds this GL's "
+                                       f"limit of {self.backend.max_size} px")
+            self.engine = get_engine(self.backend, s, self.width, self.height)
         self.engine.configure(s, prep.height)
 
         self._layouts: list[object] = []

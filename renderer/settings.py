@@ -24,6 +24,11 @@ AA_MODES = ("edge", "msaa", "ssaa", "none")
 CODECS = ("h264", "vp9")
 SHADINGS = ("lit", "flat")
 STYLES = ("stick", "mannequin", "mesh")
+# Who draws the frames: "gl" (moderngl on EGL/OSMesa), "raster" (numpy + OpenCV, no GL context; stick
+# and mannequin styles), "auto" (raster where GL is a software rasteriser such as llvmpipe, GL on a
+# GPU; meshes always GL). renderer.backend.choose_render_backend decides; docs/RENDERING.md.
+BACKENDS = ("auto", "gl", "raster")
+RASTER_STYLES = ("stick", "mannequin")
 
 # The H.264 encoder settings of every renderer video (the one place to change them; encode.VideoWriter
 # and RenderSettings take their defaults from here). ultrafast + tune animation: ~2.4 ms of ffmpeg CPU
@@ -88,6 +93,9 @@ class RenderSettings:
     preset: str = H264_PRESET              # x264 preset (tune: H264_TUNE)
     encoder_threads: int = 0               # 0 = ffmpeg's choice
     platform: str = "auto"                 # auto | egl | osmesa
+    # gl | raster | auto. The library default stays "gl" (its pixel tests and goldens are GL); the CLI
+    # and job renders default to "auto" (raster on CPU-only machines).
+    backend: str = "gl"
 
     def replace(self, **changes: object) -> "RenderSettings":
         return dataclasses.replace(self, **changes)
@@ -119,6 +127,7 @@ class RenderSettings:
         _one_of("aa", self.aa, AA_MODES)
         _one_of("codec", self.codec, CODECS)
         _one_of("shading", self.shading, SHADINGS)
+        _one_of("backend", self.backend, BACKENDS)
         if self.fps is not None and not (0 < self.fps <= 240):
             raise RenderInputError(f"fps={self.fps} out of range; expected 0 < fps <= 240")
         if not (0.05 <= self.speed <= 20):

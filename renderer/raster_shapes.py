@@ -1,0 +1,219 @@
+"""The raster backend's figures: the GL engine's instances (capsules, spheres, ellipsoids, contact
+discs: `renderer/geometry.py` records of 24 floats) as screen polygons with shaded layers.
+
+Each instance is the Minkowski sum of a segment (start -> start + length * axis) and an ellipsoid
+M·ball (M = the record's scaled axes), exactly the GL capsule. On screen it becomes the Minkowski
+sum of the projected segment and the ellipse J·R·M·ball (J: the projection's Jacobian at the
+instance's centre, i.e. locally affine; joint centres project exactly): a convex polygon of two
+half-ellipses joined at their tangent points.
+
+Shading: the GL fragment lighting (hemisphere ambient, warm key, fill, rim, specular; gamma 2) is
+evaluated at a few normals per instance and drawn as nested, shrinking copies of the outline moved
+towards the brightest point (normalize(L + V)), so the figure gets a gradient from the light
+direction (`LAYERS` steps, fewer for small instances). Not modelled: shadows cast onto the
+figures themselves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from renderer.camera import Camera
+
+LAYERS = (1.0, 0.74, 0.5, 0.28)      # outline scale of each shading layer (outermost first)
+HALF = 8                             # outline points per half-ellipse (+1)
+SKY, GROUND = np.array([0.42, 0.45, 0.52]), np.array([0.20, 0.19, 0.18])
+KEY = np.array([1.0, 0.97, 0.92]) * 0.95
+
+
+@dataclass
+class Shapes:
+    """Instances ready to draw, sorted far to near. Polygons are in frame pixels (x right, y down,
+    pixel centres at +0.5): `polys` [N, K, P, 2] for K layers, `colors` [N, K, 3] sRGB 0..255,
+    `n_layers` [N], `depth` [N] (cm towards the camera), `alpha` [N], `radius_px` [N]."""
+
+    polys: np.ndarray
+    colors: np.ndarray
+    n_layers: np.ndarray
+    depth: np.ndarray
+    alpha: np.ndarray
+    radius_px: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.depth.shape[0])
+
+    def bounds(self) -> tuple[float, float, float, float] | None:
+        """(x0, y0, x1, y1) pixel box of the outermost outlines, None when empty."""
+        if not len(self):
+            return None
+        p = self.polys[:, 0].reshape(-1, 2)
+        return float(p[:, 0].min()), float(p[:, 1].min()), float(p[:, 0].max()), float(p[:, 1].max())
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def shade(base: np.ndarray, emissive: np.ndarray, n: np.ndarray, V: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """GL LIT_FS without shadows: sRGB colours [..., 3] in 0..255 for base sRGB [..., 3], emissive [...],
+    unit normals n [..., 3], unit directions to the eye V [..., 3] and to the light L [3]."""
+    lin = base * base
+    hemi = GROUND + (SKY - GROUND) * (0.5 + 0.5 * n[..., 1:2])
+    fill_dir = _unit(np.array([-L[0], 0.3, -L[2]]))
+    fill = 0.18 * np.maximum(n @ fill_dir, 0.0)[..., None]
+    ndl = np.maximum(n @ L, 0.0)[..., None]
+    Hh = _unit(L + V)
+    x = np.maximum(np.sum(n * Hh, axis=-1), 0.0)
+    spec = 0.16 * x ** 48
+    r = 1.0 - np.maximum(np.sum(n * V, axis=-1), 0.0)
+    rim = 0.10 * r ** 3
+    col = lin * (hemi + fill + KEY * ndl) + (spec + rim)[..., None] + lin * emissive[..., None]
+    return np.sqrt(np.clip(col, 0.0, None)) * 255.0
+
+
+def _any_perp(v: np.ndarray) -> np.ndarray:
+    """Unit vectors perpendicular to unit vectors v [N, 3]."""
+    a = np.where(np.abs(v[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    return _unit(np.cross(v, a))
+
+
+_G = 9
+_DISC = np.array([(x, y) for x in np.linspace(-1, 1, _G) for y in np.linspace(-1, 1, _G) if x * x + y * y < 1.0])
+_LINE = np.stack([np.linspace(-0.97, 0.97, len(_DISC)), np.zeros(len(_DISC))], axis=1)
+
+
+def _layer_colors(M: np.ndarray, w: np.ndarray, uview: np.ndarray, capsule: np.ndarray, cen: np.ndarray,
+                  n_layers: np.ndarray, base: np.ndarray, em: np.ndarray, V: np.ndarray,
+                  L: np.ndarray) -> np.ndarray:
+    """Mean GL shading [N, K, 3] (0..255) of the visible part of each layer (see build_shapes)."""
+    N, K = cen.shape
+    q = np.where(capsule[:, None, None], _LINE[None], _DISC[None])             # [N, G, 2] screen offsets
+    wperp = _unit(np.cross(uview, w))
+    qz = np.sqrt(np.clip(1.0 - np.sum(q * q, axis=-1), 0.0, 1.0))
+    u = q[..., :1] * w[:, None] + q[..., 1:] * wperp[:, None] + qz[..., None] * uview[:, None]
+    inv_r2 = 1.0 / np.maximum(np.sum(M * M, axis=1), 1e-20)                   # [N, 3] 1 / radius^2
+    n = _unit(np.einsum("nij,ngj->ngi", M, u * inv_r2[:, None]))              # ellipsoid normals [N, G, 3]
+    col = shade(base[:, None], em[:, None], n, V[:, None], L)                  # [N, G, 3]
+    scales = np.asarray(LAYERS)
+    dx = q[None, :, :, 0] - cen.T[:, :, None]                                  # [K, N, G]
+    dist2 = np.where(capsule[None, :, None], dx * dx, dx * dx + q[None, :, :, 1] ** 2)
+    inside = dist2 <= (scales * scales)[:, None, None]
+    drawn = np.arange(K)[:, None] < n_layers[None, :]                          # [K, N]
+    covered = np.concatenate([inside[1:] & drawn[1:, :, None], np.zeros_like(inside[:1])])
+    vis = (inside & ~covered).astype(np.float64)                               # [K, N, G]
+    wsum = vis.sum(axis=2)
+    mean = np.einsum("kng,ngc->nkc", vis, col) / np.maximum(wsum.T, 1.0)[..., None]
+    fallback = col.mean(axis=1)[:, None, :]
+    return np.where((wsum.T > 0)[..., None], mean, fallback)
+
+
+def _jacobian(cam: Camera, c_cam: np.ndarray, W: int, H: int) -> np.ndarray:
+    """d(pixel)/d(camera-space point) [N, 2, 3] at camera-space points c_cam [N, 3]."""
+    P = cam.proj(W / H)
+    N = c_cam.shape[0]
+    J = np.zeros((N, 2, 3))
+    if cam.projection == "orthographic":
+        J[:, 0, 0] = 0.5 * W * P[0, 0]
+        J[:, 1, 1] = -0.5 * H * P[1, 1]
+        return J
+    d = np.maximum(-c_cam[:, 2], 1e-6)
+    J[:, 0, 0] = 0.5 * W * P[0, 0] / d
+    J[:, 0, 2] = 0.5 * W * P[0, 0] * c_cam[:, 0] / d ** 2
+    J[:, 1, 1] = -0.5 * H * P[1, 1] / d
+    J[:, 1, 2] = -0.5 * H * P[1, 1] * c_cam[:, 1] / d ** 2
+    return J
+
+
+def capsule_outline(p0: np.ndarray, p1: np.ndarray, C: np.ndarray, half: int = HALF) -> np.ndarray:
+    """Convex outline [N, 2 * (half + 1), 2] of the Minkowski sum of segments p0 -> p1 [N, 2] and
+    ellipses with covariance C [N, 2, 2] (boundary = chol(C) · unit circle)."""
+    l11 = np.sqrt(np.maximum(C[:, 0, 0], 1e-12))
+    l21 = C[:, 1, 0] / l11
+    l22 = np.sqrt(np.maximum(C[:, 1, 1] - l21 ** 2, 1e-12))
+    d = p1 - p0
+    g0 = d[:, 0] / l11
+    g1 = (d[:, 1] - l21 * g0) / l22
+    th0 = np.arctan2(g1, g0)                        # direction of the segment in the circle's frame
+    k = np.arange(half + 1) / half * np.pi
+    th = np.concatenate([th0[:, None] - 0.5 * np.pi + k, th0[:, None] + 0.5 * np.pi + k], axis=1)
+    cx, cy = np.cos(th), np.sin(th)
+    qx = l11[:, None] * cx
+    qy = l21[:, None] * cx + l22[:, None] * cy
+    centre = np.concatenate([np.repeat(p1[:, None], half + 1, 1), np.repeat(p0[:, None], half + 1, 1)], axis=1)
+    return centre + np.stack([qx, qy], axis=-1)
+
+
+def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.ndarray,
+                 flat: bool = False) -> Shapes:
+    """Shapes for instance records [N, 24] (zero-radius records, e.g. contacts that are off, dropped)."""
+    inst = np.asarray(inst, dtype=np.float64)
+    if len(inst):
+        inst = inst[np.linalg.norm(inst[:, 0:3], axis=1) > 1e-9]
+    N = len(inst)
+    K = len(LAYERS)
+    if N == 0:
+        z = np.zeros((0,))
+        return Shapes(np.zeros((0, K, 2 * (HALF + 1), 2)), np.zeros((0, K, 3)), z.astype(int), z, z, z)
+    M = np.stack([inst[:, 0:3], inst[:, 4:7], inst[:, 8:11]], axis=-1)        # [N, 3, 3] columns
+    rz = np.linalg.norm(inst[:, 8:11], axis=1)
+    zhat = inst[:, 8:11] / np.maximum(rz, 1e-12)[:, None]
+    s = inst[:, 12:15]
+    length = inst[:, 20]
+    e = s + length[:, None] * zhat
+    c = 0.5 * (s + e)
+    view = cam.view()
+    Rv, tv = view[:3, :3], view[:3, 3]
+    c_cam = c @ Rv.T + tv
+    A = _jacobian(cam, c_cam, W, H) @ Rv @ M                                  # [N, 2, 3] local ball -> px
+    C = A @ np.transpose(A, (0, 2, 1))
+    px, _ = cam.project(np.concatenate([s, e]), W, H)
+    p0, p1 = px[:N], px[N:]
+
+    eye = np.asarray(cam.eye, float)
+    back = eye - np.asarray(cam.target, float)
+    back /= np.linalg.norm(back)
+    depth = c @ back
+    V = _unit(eye - c) if cam.projection == "perspective" else np.broadcast_to(back, c.shape)
+    L = np.asarray(light_dir, float)
+    # brightest visible point: normal along L + V (across the axis for capsules longer than their caps)
+    nstar = _unit(L[None, :] + V)
+    along = np.sum(nstar * zhat, axis=1, keepdims=True)
+    nperp = nstar - along * zhat
+    long_ = (length > rz)[:, None] & (np.linalg.norm(nperp, axis=1, keepdims=True) > 1e-6)
+    nstar = np.where(long_, _unit(nperp), nstar)
+    ustar = _unit(np.einsum("nji,nj->ni", M, nstar))                           # local ball direction
+    uview = np.einsum("nji,nj->ni", M, V)
+    # capsules: the visible width runs over normals across the axis (no component along it)
+    uview = _unit(np.where(long_, uview * np.array([1.0, 1.0, 0.0]), uview))
+    # screen offset of the brightest point, as a fraction m of the radius along w (local coords)
+    wv = ustar - np.sum(ustar * uview, axis=1, keepdims=True) * uview
+    m = np.linalg.norm(wv, axis=1)
+    w = np.where(m[:, None] > 1e-6, wv / np.maximum(m, 1e-12)[:, None], _any_perp(uview))
+    off = np.einsum("nij,nj->ni", A, ustar) - np.einsum("nij,nj->ni", A, uview) * np.sum(ustar * uview, axis=1)[:, None]
+
+    scales = np.asarray(LAYERS)
+    nxt = np.append(scales[1:], 0.0)
+    # layer i's outline (scale s_i) is centred at cen_i along w, the innermost on the brightest
+    # point; each layer is coloured with the mean shading of the part of it that stays visible
+    # (inside it, outside the next drawn layer), sampled at points of the unit disc (spheres) or
+    # across the width (capsules, whose normals have no component along the axis)
+    cen = np.minimum(m[:, None] * ((1.0 - scales) / (1.0 - scales[-1]))[None, :], (1.0 - scales)[None, :])
+    r_px = np.sqrt(np.sqrt(np.maximum(np.linalg.det(C), 1e-12)))
+    n_layers = np.where(r_px < 1.5, 1, np.where(r_px < 4.0, 2, np.where(r_px < 8.0, 3, K)))
+    base = np.clip(inst[:, 16:19], 0.0, 1.0)
+    em = inst[:, 21]
+    polys = np.empty((N, K, 2 * (HALF + 1), 2))
+    for i, sc in enumerate(scales):
+        o = off * (cen[:, i] / np.maximum(m, 1e-9))[:, None]
+        polys[:, i] = capsule_outline(p0 + o, p1 + o, C * sc * sc)
+    if flat:
+        colors = np.repeat(base[:, None, :] * 255.0, K, axis=1)
+    else:
+        colors = _layer_colors(M, w, uview, long_[:, 0], cen, n_layers, base, em, V, L)
+    if flat:
+        n_layers = np.ones(N, dtype=int)
+    order = np.argsort(depth, kind="stable")                                   # far to near
+    return Shapes(polys=polys[order], colors=np.clip(colors[order], 0, 255), n_layers=n_layers[order],
+                  depth=depth[order], alpha=inst[order, 19], radius_px=r_px[order])
