@@ -99,3 +99,25 @@ comparisons:
     columns: [Source, Edited + child skeleton]
     rows:
       - [mocap-walk, edit-retarget-child]
+
+# The supplementary video itself (docs/VIDEO.md): one H.264 MP4 with chapters, WebVTT captions, a
+# poster and a contact sheet, within the venue's size limit and anonymous for double-blind review.
+# `flowreel run` builds it after the pages; `flowreel video jobs/supplementary.yaml` rebuilds it alone
+# (a changed caption re-encodes that section only).
+videos:
+  - id: supplementary          # -> out/supplementary/videos/supplementary.mp4
+    size: [1920, 1080]
+    fps: 30
+    max_mb: 100
+    anonymous: true
+    transition: cut
+    sections:
+      - {kind: title, text: "Unified conditional flow", subtitle: "Supplementary video", seconds: 3}
+      - {kind: text, text: "Text-to-motion samples (three seeds per prompt)", seconds: 2}
+      - {kind: comparison, comparison: generation, caption: "Three samples for each prompt"}
+      - {kind: text, text: "Editing real motion capture", seconds: 2}
+      - {kind: sweep, task: edit-elderly, source: true, caption: "Edit strength tau_min: later starts stay closer to the source"}
+      - {kind: comparison, comparison: editing-local, caption: "A local edit: the legs keep the source's steps"}
+      - {kind: text, text: "Retargeting", seconds: 2}
+      - {kind: gallery, task: mocap-walk, targets: [retarget], caption: "One motion, many bodies"}
+      - {kind: clip, task: edit-retarget-child, caption: "Edited and retargeted at once"}

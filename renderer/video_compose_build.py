@@ -108,6 +108,12 @@ def video_code() -> str:
     for name in ("video_compose.py", "video_compose_encode.py", "video_compose_media.py", "video_compose_build.py",
                  "text.py"):
         h.update(name.encode() + b"\0" + (here / name).read_bytes())
+    try:  # the encoder's build (its name holds its version)
+        from renderer.encode import ffmpeg_exe
+
+        h.update(Path(ffmpeg_exe()).name.encode())
+    except Exception:  # noqa: BLE001 - no ffmpeg: encoding fails later with its own message
+        pass
     return h.hexdigest()[:16]
 
 
@@ -166,9 +172,11 @@ def _encode_all(v: VideoJob, cache: SectionCache, p: EncodeParams) -> list[tuple
     return [cache.get(s, p) for s in v.sections]
 
 
-def build_video(v: VideoJob, out_dir: Path, sections_dir: Path, code: str, old: dict | None = None) -> dict:
+def build_video(v: VideoJob, out_dir: Path, sections_dir: Path, code: str = "", old: dict | None = None) -> dict:
     """Build `out_dir/<id>.mp4` with its side files; returns the record for run.json. `old`: the
-    previous record (its final key: the file is joined again only when a section changed)."""
+    previous record (its final key: the file is joined again only when a section changed); `code`:
+    anything else the caller wants in the section keys (clips enter by their hashes, this code by
+    `video_code`)."""
     if not v.sections:
         raise RenderInputError(f"video '{v.id}' has no sections")
     for s in v.sections:

@@ -91,6 +91,10 @@ _FILE_RE = re.compile(r"\b[\w.-]+\.(?:bvh|npz|gz|ya?ml|json|mp4|webm|png|jpe?g|p
                       re.IGNORECASE)
 
 
+#: Account and host names that name nobody (and are words of captions: "root trajectory").
+GENERIC_NAMES = {"root", "user", "admin", "ubuntu", "debian", "runner", "localhost", "nobody"}
+
+
 def identifying_names() -> list[tuple[str, str]]:
     """(name, what) pairs an anonymous video must not show: the user's and the machine's names."""
     out: list[tuple[str, str]] = []
@@ -102,11 +106,11 @@ def identifying_names() -> list[tuple[str, str]]:
     home = Path.home().name
     users.add(home)
     for u in sorted(users):
-        if len(u) >= 3:
+        if len(u) >= 2 and u.lower() not in GENERIC_NAMES:
             out.append((u, "the user name"))
     host = socket.gethostname()
-    for h in {host, host.split(".")[0]}:
-        if len(h) >= 3:
+    for h in sorted({host, host.split(".")[0]}):
+        if len(h) >= 2 and h.lower() not in GENERIC_NAMES:
             out.append((h, "the host name"))
     return out
 
@@ -138,6 +142,9 @@ def section_strings(s: PlannedSection, job: Job) -> list[tuple[str, str]]:
     return [(w, x) for w, x in out if x]
 
 
+_OWN_KEYS = ("title", "text", "subtitle", "caption")
+
+
 def check_anonymous(v: PlannedVideo, index: int, job: Job, err) -> None:
     """Refuse (JobError at the section's line) an anonymous video that would show a name or path."""
     names = identifying_names()
@@ -146,7 +153,8 @@ def check_anonymous(v: PlannedVideo, index: int, job: Job, err) -> None:
             found = identifying(text, names)
             if found:
                 raise err(f"video '{v.id}' is anonymous, but section {j + 1} ({s.kind}) shows {found} in its {what}; "
-                          "anonymous videos carry no user, host, path or file names", ("videos", index, "sections", j))
+                          "anonymous videos carry no user, host, path or file names",
+                          ("videos", index, "sections", j) + ((what,) if what in _OWN_KEYS else ()))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -272,7 +280,7 @@ def build_job_videos(job: Job, layout: Layout, records: Mapping[str, TaskRecord]
         try:
             vj = VideoJob(id=v.id, width=v.width, height=v.height, fps=v.fps, max_mb=v.max_mb, anonymous=v.anonymous,
                           title=None if v.anonymous else v.title, sections=[builder.build(v, s) for s in v.sections])
-            rec = build_video(vj, out, sections_dir, codes.get("render_code", ""), old)
+            rec = build_video(vj, out, sections_dir, codes.get("flowreel", ""), old)  # clips enter by sha256
             rec["status"] = "done"
             if not rec["within_budget"]:
                 print(f"flowreel video: {v.id}: {rec['mb']:.2f} MB is over max_mb {v.max_mb:g}", file=sys.stderr)
