@@ -12,6 +12,9 @@ Variants (--repeat runs of every measurement, the fastest kept)
                    writer thread feeds ffmpeg while the next frame renders), x264 settings from
                    renderer.settings (H264_PRESET ultrafast, H264_TUNE animation, CRF 20, yuv420p,
                    +faststart)
+  flowreel_raster  render_video with backend="raster" (numpy + OpenCV, no GL context; renderer/raster.py),
+                   otherwise the defaults; flowreel_raster_*: unpipelined, x264 superfast / veryfast,
+                   no shadows
   flowreel_*       one lever changed: unpipelined (blocking writes), veryfast[_unpipelined] (the
                    previous default: x264 veryfast, no tune, blocking), superfast, ultrafast without
                    tune, x264 on 1 thread, 256² shadow map, no shadows, no floor, 4x MSAA, no AA,
@@ -637,6 +640,16 @@ def _one_round(ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
     # the default path: renderer.render_video with every default (pipelined writer, x264 settings
     # from renderer.settings: ultrafast + tune animation, shadows, edge AA)
     res["flowreel"] = flowreel_variant(ch, size, ffmpeg, api=True, **fr)
+    # the raster backend (numpy + OpenCV, no GL; renderer/raster.py): the default as render_video
+    # draws it, then its encoder levers (x264 presets re-measured on raster frames)
+    res["flowreel_raster"] = flowreel_variant(ch, size, ffmpeg, api=True, backend="raster", **fr)
+    res["flowreel_raster_unpipelined"] = flowreel_variant(ch, size, ffmpeg, pipelined=False, backend="raster", **fr)
+    res["flowreel_raster_superfast"] = flowreel_variant(ch, size, ffmpeg, preset="superfast", backend="raster", **fr)
+    res["flowreel_raster_veryfast"] = flowreel_variant(ch, size, ffmpeg, preset="veryfast", tune=None,
+                                                       backend="raster", **fr)
+    res["flowreel_raster_no_shadows"] = flowreel_variant(ch, size, ffmpeg, shadows=False, backend="raster", **fr)
+    if "gl_levers" in skip:
+        return _mpl_rounds(res, ch, P, parents, size, ffmpeg, skip, args)
     res["flowreel_unpipelined"] = flowreel_variant(ch, size, ffmpeg, pipelined=False, **fr)
     res["flowreel_veryfast"] = flowreel_variant(ch, size, ffmpeg, preset="veryfast", tune=None, **fr)
     res["flowreel_veryfast_unpipelined"] = flowreel_variant(ch, size, ffmpeg, preset="veryfast", tune=None,
@@ -660,6 +673,11 @@ def _one_round(ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
             del osm
         except Exception as exc:  # OSMesa missing: report, keep going
             res["flowreel_osmesa"] = {"error": str(exc)}
+    return _mpl_rounds(res, ch, P, parents, size, ffmpeg, skip, args)
+
+
+def _mpl_rounds(res: dict, ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
+    """The matplotlib and pyrender variants of a round (added to `res`)."""
     if "mpl_mdm" not in skip:
         res["mpl_mdm"] = mpl_variant(mpl_mdm_frames, P, parents, size, ffmpeg, ch.fps, 1, save=mpl_mdm_save)
         res["mpl_mdm_canvas_draw"] = mpl_variant(mpl_mdm_draw_frames, P, parents, size, ffmpeg, ch.fps, 1)
@@ -693,7 +711,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pyrender-python", default=str(Path(tempfile.gettempdir()) / "pyrender-venv" / "bin" / "python"),
                     help="python of a throwaway venv with `pip install pyrender 'numpy<2'` (skipped if missing)")
     ap.add_argument("--skip", default="", help="comma-separated variants to skip (mpl_mdm, mpl_best, pyrender, lp, "
-                                               "osmesa, quality)")
+                                               "osmesa, quality, gl_levers = the GL rows other than the default)")
     ap.add_argument("--repeat", type=int, default=3, help="rounds over all variants; per variant the best fps "
                                                           "and the lowest CPU ms of the rounds are kept")
     ap.add_argument("--frames-dir", type=Path, default=None, help="write frame 60 of the default and the veryfast "
@@ -722,8 +740,9 @@ def main(argv: list[str] | None = None) -> int:
         from renderer import FrameStream, RenderSettings, Scene
 
         for size in [int(s) for s in args.sizes.split(",")]:
-            for aa in ("edge", "msaa"):
-                with FrameStream(Scene([ch]), RenderSettings(width=size, height=size, aa=aa), text=False) as fs:
+            for aa, be in (("edge", "gl"), ("msaa", "gl"), ("edge", "raster")):
+                with FrameStream(Scene([ch]), RenderSettings(width=size, height=size, aa=aa, backend=be),
+                                 text=False) as fs:
                     fs.engine.render(fs.draw_list(0))
                     fs.engine.profile = {}
                     for k in range(fs.n_frames):
@@ -731,7 +750,7 @@ def main(argv: list[str] | None = None) -> int:
                     prof, fs.engine.profile = fs.engine.profile, None
                 total = 1e3 * sum(prof.values()) / fs.n_frames
                 stages = "  ".join(f"{k} {1e3 * v / fs.n_frames:.2f}" for k, v in prof.items())
-                print(f"{size}x{size} aa={aa}: {total:.2f} ms/frame CPU | {stages}")
+                print(f"{size}x{size} {be} aa={aa}: {total:.2f} ms/frame CPU | {stages}")
         return 0
     rep = args.repeat
     for size in [int(s) for s in args.sizes.split(",")]:

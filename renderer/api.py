@@ -42,11 +42,17 @@ class RenderResult:
     gl_renderer: str = ""
     extra: dict = field(default_factory=dict)
 
+    @property
+    def backend(self) -> str:
+        """Who drew the frames: "raster" (numpy + OpenCV) or the GL platform ("egl", "osmesa")."""
+        return self.platform
+
     def to_dict(self) -> dict:
         return {"path": str(self.path), "frames": self.frames, "fps": self.fps, "width": self.width,
                 "height": self.height, "seconds": round(self.seconds, 4), "render_s": round(self.render_s, 4),
                 "encode_wait_s": round(self.encode_wait_s, 4), "notes": self.notes, "platform": self.platform,
-                "gl_renderer": self.gl_renderer, **self.extra}
+                "gl_renderer": self.gl_renderer, "backend": "raster" if self.platform == "raster" else "gl",
+                **self.extra}
 
 
 def _as_scene(scene: Scene | Character | Sequence[Character]) -> Scene:

@@ -126,27 +126,21 @@ class RasterEngine:
         a = tr.color[3] * np.clip(1.0 - age / max(tr.span, 1.0), 0.15, 1.0)
         level = np.rint(a * 255.0 / 8.0).astype(int) * 8
         thick = max(1, int(round(tr.width_cm * _px_per_cm(cam, W, H, tr.points[n - 1]))))
-        pad = thick + 2
-        x0, y0 = (max(0, int(np.floor(v)) - pad) for v in px.min(axis=0))
-        x1, y1 = int(min(W, np.ceil(px[:, 0].max()) + pad)), int(min(H, np.ceil(px[:, 1].max()) + pad))
-        if x1 <= x0 or y1 <= y0:
-            return
-        mask = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
-        pts = np.rint((px - 0.5 - np.array([x0, y0])) * 16.0).astype(np.int32)
+        # drawn straight into the frame in the colour the ribbon has over the floor's mean colour
+        # (GL blends it per pixel; over the checker the two differ by a few levels)
+        pts = np.rint((px - 0.5) * 16.0).astype(np.int32)
+        col = np.asarray(tr.color[:3]) * 255.0
+        floor = np.asarray(self.settings.floor_colors).mean(axis=0) * 255.0
         cuts = np.nonzero(np.diff(level))[0] + 1
         for i0, i1 in zip(np.r_[0, cuts], np.r_[cuts, n - 1]):
-            cv2.polylines(mask, [np.ascontiguousarray(pts[i0:i1 + 1])], False, int(min(255, level[i0])),
-                          thick, cv2.LINE_AA, 4)
-        roi = out[y0:y1, x0:x1]
-        col = np.clip(np.rint(np.asarray(tr.color[:3]) * 255.0), 0, 255).astype(np.uint16)
-        m = mask.astype(np.uint16)[..., None]
-        np.copyto(roi, ((roi.astype(np.uint16) * (255 - m) + col * m + 127) // 255).astype(np.uint8))
+            a_i = min(255, int(level[i0])) / 255.0
+            c = (a_i * col + (1.0 - a_i) * floor).tolist()
+            cv2.polylines(out, [np.ascontiguousarray(pts[i0:i1 + 1])], False, c, thick, cv2.LINE_AA, 4)
 
     def _figures(self, out: np.ndarray, dl: DrawList, flat: bool) -> None:
         """Contact discs, opaque instances (far to near), ghosts: 2x supersampled in their box."""
         cam, W, H, L = dl.camera, self.width, self.height, self.light_dir
-        groups = {k: [g for kind, _, g in dl.groups if kind == k and len(g)] for k in ("marker", "opaque", "ghost")}
-        shapes = {k: build_shapes(np.concatenate(v), cam, W, H, L, flat) if v else None for k, v in groups.items()}
+        shapes = _split_shapes(dl, cam, W, H, L, flat)
         markers = shapes["marker"]
         if markers is not None and len(markers):
             self._marker_colors(markers, cam, flat)
@@ -194,6 +188,22 @@ class RasterEngine:
         a = markers.alpha[:, None]
         markers.colors[:, 0] = np.clip(a * col + (1 - a) * floor, 0, 255)
         markers.n_layers[:] = 1
+
+
+def _split_shapes(dl: DrawList, cam: Camera, W: int, H: int, L: np.ndarray, flat: bool) -> dict:
+    """{"marker" | "opaque" | "ghost": Shapes or None} of the frame, built in one vectorised call
+    (the kind rides along in the record's unused float 22: 0 marker, 1 opaque, 2 ghost)."""
+    code = {"marker": 0.0, "opaque": 1.0, "ghost": 2.0}
+    parts = []
+    for kind, _, g in dl.groups:
+        if len(g):
+            g = np.array(g, dtype=np.float64)
+            g[:, 22] = code[kind]
+            parts.append(g)
+    if not parts:
+        return {k: None for k in code}
+    sh = build_shapes(np.concatenate(parts), cam, W, H, L, flat)
+    return {k: sh.select(sh.kind == v) for k, v in code.items()}
 
 
 def _fill(img: np.ndarray, sh: Shapes, origin: np.ndarray, ss: int, mask: np.ndarray | None = None) -> None:

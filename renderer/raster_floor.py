@@ -183,9 +183,10 @@ class FloorRaster:
 
     @staticmethod
     def _level(width_steps: float) -> int:
-        if not np.isfinite(width_steps) or width_steps <= 1.0:
+        if not np.isfinite(width_steps) or width_steps <= 2.0:
             return 0
-        return int(min(LEVELS - 1, round(np.log2(width_steps))))
+        # even levels only (filter widths 1, 4, 16, 64 steps): fewer bands of rows, fewer calls
+        return int(min(LEVELS - 2, 2 * round(np.log2(width_steps) / 2)))
 
     # -- per frame -------------------------------------------------------------------------------
     def draw(self, out: np.ndarray, cam: Camera, floor_y: float, fixed: bool = False) -> np.ndarray:

@@ -67,12 +67,16 @@ def apply_shadows(out: np.ndarray, f4: np.ndarray, inst: np.ndarray, cam: Camera
     for poly in pts:   # one call per outline: fillPoly's even-odd rule would punch holes into overlaps
         cv2.fillConvexPoly(mask, poly, 255, cv2.LINE_8, 4)
     mask = cv2.GaussianBlur(mask, (0, 0), sigma)
-    # factor = 1 - strength * m * (1 - f4/15), in 1/256 fixed point
-    live = f4[y0:y1, x0:x1].astype(np.uint16)
-    k = (mask.astype(np.uint32) * (15 - live) * int(round(strength * 256)) // (255 * 15)).astype(np.uint16)
-    fac = (256 - k)[..., None]
+    # factor = 1 - strength * m * (1 - f4 / 15) as uint8 (255 = 1)
+    live = f4[y0:y1, x0:x1]
+    if live.any():
+        k = mask.astype(np.uint32) * (15 - live.astype(np.uint32)) * int(round(strength * 255)) // (255 * 15)
+        keep = (255 - k).astype(np.uint8)
+    else:
+        lut = np.clip(np.rint(255.0 - strength * np.arange(256)), 0, 255).astype(np.uint8)
+        keep = cv2.LUT(mask, lut)
     roi = out[y0:y1, x0:x1]
-    np.copyto(roi, ((roi.astype(np.uint16) * fac + 128) >> 8).astype(np.uint8))
+    cv2.multiply(roi, cv2.cvtColor(keep, cv2.COLOR_GRAY2RGB), dst=roi, scale=1.0 / 255.0)
 
 
 def _px_per_cm(cam: Camera, W: int, H: int, point: np.ndarray) -> float:

@@ -40,6 +40,11 @@ class Shapes:
     depth: np.ndarray
     alpha: np.ndarray
     radius_px: np.ndarray
+    kind: np.ndarray | None = None     # [N] the record's float 22 (the compositor's group code)
+
+    def select(self, sel: np.ndarray) -> "Shapes":
+        return Shapes(self.polys[sel], self.colors[sel], self.n_layers[sel], self.depth[sel], self.alpha[sel],
+                      self.radius_px[sel], None if self.kind is None else self.kind[sel])
 
     def __len__(self) -> int:
         return int(self.depth.shape[0])
@@ -79,7 +84,7 @@ def _any_perp(v: np.ndarray) -> np.ndarray:
     return _unit(np.cross(v, a))
 
 
-_G = 9
+_G = 7
 _DISC = np.array([(x, y) for x in np.linspace(-1, 1, _G) for y in np.linspace(-1, 1, _G) if x * x + y * y < 1.0])
 _LINE = np.stack([np.linspace(-0.97, 0.97, len(_DISC)), np.zeros(len(_DISC))], axis=1)
 
@@ -141,8 +146,12 @@ def capsule_outline(p0: np.ndarray, p1: np.ndarray, C: np.ndarray, half: int = H
     cx, cy = np.cos(th), np.sin(th)
     qx = l11[:, None] * cx
     qy = l21[:, None] * cx + l22[:, None] * cy
-    centre = np.concatenate([np.repeat(p1[:, None], half + 1, 1), np.repeat(p0[:, None], half + 1, 1)], axis=1)
-    return centre + np.stack([qx, qy], axis=-1)
+    out = np.empty(th.shape + (2,))
+    out[:, :half + 1, 0] = p1[:, None, 0] + qx[:, :half + 1]
+    out[:, :half + 1, 1] = p1[:, None, 1] + qy[:, :half + 1]
+    out[:, half + 1:, 0] = p0[:, None, 0] + qx[:, half + 1:]
+    out[:, half + 1:, 1] = p0[:, None, 1] + qy[:, half + 1:]
+    return out
 
 
 def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.ndarray,
@@ -155,7 +164,7 @@ def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.nd
     K = len(LAYERS)
     if N == 0:
         z = np.zeros((0,))
-        return Shapes(np.zeros((0, K, 2 * (HALF + 1), 2)), np.zeros((0, K, 3)), z.astype(int), z, z, z)
+        return Shapes(np.zeros((0, K, 2 * (HALF + 1), 2)), np.zeros((0, K, 3)), z.astype(int), z, z, z, z)
     M = np.stack([inst[:, 0:3], inst[:, 4:7], inst[:, 8:11]], axis=-1)        # [N, 3, 3] columns
     rz = np.linalg.norm(inst[:, 8:11], axis=1)
     zhat = inst[:, 8:11] / np.maximum(rz, 1e-12)[:, None]
@@ -204,10 +213,10 @@ def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.nd
     n_layers = np.where(r_px < 1.5, 1, np.where(r_px < 4.0, 2, np.where(r_px < 8.0, 3, K)))
     base = np.clip(inst[:, 16:19], 0.0, 1.0)
     em = inst[:, 21]
-    polys = np.empty((N, K, 2 * (HALF + 1), 2))
-    for i, sc in enumerate(scales):
-        o = off * (cen[:, i] / np.maximum(m, 1e-9))[:, None]
-        polys[:, i] = capsule_outline(p0 + o, p1 + o, C * sc * sc)
+    o = off[:, None, :] * (cen / np.maximum(m, 1e-9)[:, None])[..., None]     # [N, K, 2] layer offsets
+    Ck = C[:, None] * (scales * scales)[None, :, None, None]
+    polys = capsule_outline((p0[:, None] + o).reshape(-1, 2), (p1[:, None] + o).reshape(-1, 2),
+                            Ck.reshape(-1, 2, 2)).reshape(N, K, 2 * (HALF + 1), 2)
     if flat:
         colors = np.repeat(base[:, None, :] * 255.0, K, axis=1)
     else:
@@ -216,4 +225,4 @@ def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.nd
         n_layers = np.ones(N, dtype=int)
     order = np.argsort(depth, kind="stable")                                   # far to near
     return Shapes(polys=polys[order], colors=np.clip(colors[order], 0, 255), n_layers=n_layers[order],
-                  depth=depth[order], alpha=inst[order, 19], radius_px=r_px[order])
+                  depth=depth[order], alpha=inst[order, 19], radius_px=r_px[order], kind=inst[order, 22])

@@ -65,7 +65,8 @@ def render_settings(spec: Mapping[str, Any], distance: float | None = None, targ
                                    floor_y=0.0, checker_size=PAGE_CHECKER_CM,
                                    distance=float(d) if d not in (None, "auto") else distance,
                                    target_y=target_y, show_labels=bool(spec.get("labels", True)),
-                                   show_frame_counter=bool(spec.get("counter", True)), **kw)
+                                   show_frame_counter=bool(spec.get("counter", True)),
+                                   backend=str(spec.get("backend", "auto")), **kw)
 
 
 def render_task(req: dict) -> dict:
@@ -78,7 +79,8 @@ def render_task(req: dict) -> dict:
           resolved "color"), "label": str, "caption": str or None, optional "poster_frame" (wins over
           the spec's), "camera_distance" / "camera_target_y" (cm: a comparison row's shared camera)}.
     Returns {"files": [paths written], "seconds": float, "frames": int, "fps": float,
-             "poster_frame": int or None, "notes": [...]}.
+             "poster_frame": int or None, "notes": [...], "backend": "raster" | "egl" | "osmesa"
+             (who drew the frames)}.
     """
     import renderer
     from renderer.api import poster_index
@@ -106,10 +108,10 @@ def render_task(req: dict) -> dict:
     if req.get("video"):
         res = renderer.render_video(scene, settings, req["video"])
         files.append(req["video"])
-        n, fps, notes = int(res.frames), float(res.fps), list(res.notes)
+        n, fps, notes, backend = int(res.frames), float(res.fps), list(res.notes), res.backend
     else:
         with renderer.FrameStream(scene, settings) as fs:
-            n, fps = int(fs.n_frames), float(fs.fps)
+            n, fps, backend = int(fs.n_frames), float(fs.fps), fs.backend.platform
     k = None
     if req.get("poster"):
         k = poster_index(req.get("poster_frame", spec.get("poster_frame", "first")), n)
@@ -120,7 +122,7 @@ def render_task(req: dict) -> dict:
         renderer.render_filmstrip(char, strip, req["filmstrip"], n_poses=int(req["filmstrip_frames"]))
         files.append(req["filmstrip"])
     return {"files": files, "seconds": time.perf_counter() - t0, "frames": n, "fps": fps, "poster_frame": k,
-            "notes": notes}
+            "notes": notes, "backend": backend}
 
 
 class RenderPool:

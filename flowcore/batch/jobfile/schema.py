@@ -130,6 +130,7 @@ class RenderSpec(_Model):
     caption: Literal["prompt", "label", "none"] = "prompt"  # text across the top of the video
     counter: bool = True  # frame counter drawn in the video (top right)
     poster_frame: PosterFrame = "first"  # first | middle | a frame index of the video (clamped)
+    backend: Literal["auto", "gl", "raster"] = "auto"  # who draws: renderer.settings.BACKENDS (auto: raster on CPU GL)
 
 
 class RenderOverride(_Model):
@@ -156,6 +157,7 @@ class RenderOverride(_Model):
     caption: Literal["prompt", "label", "none"] | None = None
     counter: bool | None = None
     poster_frame: PosterFrame | None = None
+    backend: Literal["auto", "gl", "raster"] | None = None
 
 
 class ComparisonRender(RenderOverride):
