@@ -14,6 +14,11 @@ How it runs:
   outputs.
 - Pages (flowcore.batch.pages), studies (flowcore.batch.study) and run.json (flowcore.batch.manifest)
   come last.
+- Stages (for cluster executors, flowcore.batch.executors): `stage="model:K"` makes only the motions of
+  the tasks at dependency depth K (those below must be cached) and renders nothing; `stage="render"`
+  makes no motion and renders. `should_stop` is asked before each task: a member told to stop by
+  SIGTERM / SIGUSR1 (flowcore.batch.executors.member) finishes the task it is on and returns.
+- `run_job` runs a job through the executor chosen on the command line or in the job file.
 
 Output layout under `<out root>/<job output>/`: flowcore.batch.layout.
 """
@@ -27,7 +32,7 @@ import time
 import traceback
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import flowcore
 from flowcore.base.atomic import atomic_write_text
@@ -44,6 +49,45 @@ from flowcore.batch.planning import (check_ids, code_versions, expand_ids, motio
 from flowcore.batch.rendering import RenderPool, render_task
 
 
+def error_line(layout: Layout, tid: str) -> str | None:
+    """The first line of a task's error.txt (what went wrong, written by Runner._fail), if any."""
+    try:
+        with open(layout.error_txt(tid), encoding="utf-8", errors="replace") as fh:
+            return fh.readline(2000).strip() or None
+    except OSError:
+        return None
+
+
+def task_depths(job: Job) -> dict[str, int]:
+    """Task id -> dependency depth: 0 for a task without sources in the job, else one more than its
+    deepest source. Tasks of one depth form one model stage of a cluster run."""
+    depth: dict[str, int] = {}
+    for tid, t in job.tasks.items():  # run order: sources first
+        depth[tid] = 1 + max((depth[d] for d in t.deps), default=-1)
+    return depth
+
+
+def parse_stage(stage: str | None) -> tuple[int | None, bool]:
+    """'model:K' -> (K, no renders); 'render' -> (-1: no motions made, renders); None -> (None, True)."""
+    if stage is None:
+        return None, True
+    if stage == "render":
+        return -1, True
+    kind, _, k = stage.partition(":")
+    if kind != "model" or not k.isdigit():
+        raise FlowreelError(f"--stage expects model:K or render, got {stage!r}")
+    return int(k), False
+
+
+def run_job(job: Job, out_root: str | Path, options: Any) -> Any:
+    """Run `job` through its executor (flowcore.batch.executors): `options.executor` (the command
+    line) or the job file's `executor.kind`, the local pool by default. Returns an Outcome."""
+    from flowcore.batch.executors import get_executor
+
+    kind = options.executor or (job.executor.kind if job.executor is not None else "local")
+    return get_executor(kind).run(job, Path(out_root), options)
+
+
 def default_executor() -> Executor:
     """The model tasks of flowcore.model.api (`api_executor`) and the renderer (`render_task`)."""
     return api_executor(render=render_task)
@@ -55,7 +99,8 @@ class Runner:
     def __init__(self, job: Job, out_root: str | Path, executor: Executor | None = None, jobs: int = 1,
                  force: Sequence[str] | None = None, shard: tuple[int, int] | None = None, merge: bool = False,
                  only: Sequence[str] | None = None, progress: bool | None = None, pages: bool = True,
-                 batch_tasks: int | None = None):
+                 batch_tasks: int | None = None, stage: str | None = None,
+                 should_stop: Callable[[], bool] | None = None):
         from flowcore.base.defaults import BATCH_TASKS
 
         self.job = job
@@ -81,6 +126,12 @@ class Runner:
         self.force_all = force is not None and len(force) == 0
         self.force = set(expand_ids(job, force or []))
         self.selected = select_tasks(job, only, shard, merge)
+        self.depth = task_depths(job)
+        self.model_depth, self.render_on = parse_stage(stage)
+        if self.model_depth is not None and self.model_depth >= 0:
+            self.selected = [t for t in self.selected if self.depth[t] <= self.model_depth]
+        self.should_stop = should_stop
+        self.stopped = False  # set when should_stop() answered True: the rest of the slice is left undone
 
     # ---- keys
     def checkpoint(self, model: str) -> str:
@@ -169,7 +220,9 @@ class Runner:
         pos = m.positions()
         foot = m.skeleton.contact_joints() if m.skeleton.has_contact_joints() else None
         write_json_atomic(self.layout.metrics(t.id), motion_metrics(pos, m.contacts, m.fps, foot))
-        self._motions[t.id] = m
+        # Dependants read the saved file (float32), exactly as a later run or another cluster member
+        # does, so a task's output never depends on where or when its source was made.
+        self._motions.pop(t.id, None)
         rec.model_s = time.perf_counter() - t0 + self._batch_share.pop(t.id, 0.0)
         rec.frames, rec.fps = m.n_frames, m.fps
         rec.files = {n: sha256_file(self.layout.task_dir(t.id) / n) for n in motion_files(t)}
@@ -216,9 +269,21 @@ class Runner:
         share = (time.perf_counter() - t0) / len(group)  # each task's model_s: its share of the batch
         self._batched.update({u.id: (m, share) for u, m in zip(group, motions)})
 
+    def _cache_only(self, t: PlannedTask) -> bool:
+        """Whether this run may only find `t`'s motion in the cache (an earlier stage makes it)."""
+        return self.model_depth is not None and self.depth[t.id] != self.model_depth
+
+    def _not_made(self, t: PlannedTask, rec: TaskRecord) -> None:
+        """A cache-only task whose motion is not there: failed (its error.txt) or missing."""
+        first = error_line(self.layout, t.id)
+        rec.status, rec.error = ("failed", first) if first else ("missing", "its motion was not made")
+
     def _model_step(self, t: PlannedTask, rec: TaskRecord, bar) -> None:
         rec.motion_key = self.motion_key(t)
         old = self._cache_hit(t, rec.motion_key)
+        if old is None and self._cache_only(t):
+            self._not_made(t, rec)
+            return
         if old is not None:
             names = motion_files(t)
             rec.status = "cached"
@@ -243,7 +308,7 @@ class Runner:
 
     # ---- render phase
     def _render_needed(self, t: PlannedTask, rec: TaskRecord) -> bool:
-        return bool(render_files(t)) and rec.render_key is None  # a key: the cached render is still valid
+        return self.render_on and bool(render_files(t)) and rec.render_key is None  # a key: the cached render is still valid
 
     def _finish_render(self, t: PlannedTask, rec: TaskRecord, result: dict) -> None:
         rec.render_s = float(result.get("seconds", 0.0))
@@ -293,6 +358,9 @@ class Runner:
             pending: dict[cf.Future, tuple[PlannedTask, TaskRecord]] = {}
             try:
                 for tid in self.selected:
+                    if self.should_stop is not None and self.should_stop():
+                        self.stopped = True  # told to stop (preemption): the task before is complete
+                        break
                     t = self.job.tasks[tid]
                     rec = self.records[tid]
                     blocked = [d for d in t.deps if self.records[d].status not in ("done", "cached")]
@@ -301,7 +369,8 @@ class Runner:
                         bar.update(2)
                         continue
                     try:
-                        self._prefetch(t, bar)
+                        if not self._cache_only(t):
+                            self._prefetch(t, bar)
                         self._model_step(t, rec, bar)
                     except KeyboardInterrupt:
                         raise
@@ -310,6 +379,9 @@ class Runner:
                         bar.update(2)
                         continue
                     bar.update(1)
+                    if rec.status not in ("done", "cached") or (self._cache_only(t) and not self.render_on):
+                        bar.update(1)  # not made by its stage, or made by an earlier one: nothing to record
+                        continue
                     if not self._render_needed(t, rec):
                         self._write_task_json(t, rec)
                         bar.update(1)
@@ -331,6 +403,7 @@ class Runner:
             finally:
                 bar.close()
             load_unselected(self.job, lay, self.records)
+            self._recorded_failures()
             index = None
             try:
                 if self.shard is None and self.pages:
@@ -372,6 +445,45 @@ class Runner:
         else:
             for tid in self.selected:
                 remove_stale_temps(lay.task_dir(tid))
+
+    def _recorded_failures(self) -> None:
+        """Tasks this run did not make that failed in another run (a shard, a cluster member): their
+        error.txt, and for a merge the members that died without one (flowcore.batch.executors)."""
+        for tid, rec in self.records.items():
+            if rec.status == "missing":
+                first = error_line(self.layout, tid)
+                if first:
+                    rec.status, rec.error = "failed", first
+        if self.merge:
+            from flowcore.batch.executors.state import member_failures
+
+            for tid, why in member_failures(self.job, self.layout).items():
+                if self.records[tid].status == "missing":
+                    self.records[tid].status, self.records[tid].error = "failed", why
+
+    def survey(self) -> dict[str, TaskRecord]:
+        """Every selected task's state from the cache without computing anything: cached (motion and
+        renders valid), failed (error.txt), blocked (a source is not made) or missing."""
+        for tid in self.selected:
+            t, rec = self.job.tasks[tid], self.records[tid]
+            if any(self.records[d].status != "cached" for d in t.deps):
+                rec.status, rec.error = "blocked", "needs " + ", ".join(
+                    d for d in t.deps if self.records[d].status != "cached")
+                first = error_line(self.layout, tid)
+                if first:
+                    rec.status, rec.error = "failed", first
+                continue
+            rec.motion_key = self.motion_key(t)
+            old = self._cache_hit(t, rec.motion_key)
+            rnames = render_files(t)
+            if old is not None and (not rnames or (old.get("render_key") == self.render_key(t, rec.motion_key)
+                                                   and has_files(self.layout, tid, old, rnames))):
+                rec.status, rec.error = "cached", None
+            elif old is not None:
+                rec.status, rec.error = "missing", "not rendered yet"
+            else:
+                self._not_made(t, rec)
+        return self.records
 
     def _fail(self, t: PlannedTask, rec: TaskRecord, exc: BaseException, phase: str = "model") -> None:
         rec.status = "failed"

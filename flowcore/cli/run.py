@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from flowcore.base import defaults as D
@@ -34,45 +33,40 @@ def register(subparsers) -> None:
                    help="run shard I of N (1-based) of the tasks, for cluster array jobs; then run --merge")
     p.add_argument("--merge", action="store_true", help="build pages and studies from all shards' outputs")
     p.add_argument("--no-pages", action="store_true", help="skip pages and study packages")
+    p.add_argument("--executor", choices=("local", "slurm"), default=None,
+                   help="where tasks run: local (this machine's worker pool) or slurm (stages as job arrays, "
+                        "see docs/CLUSTER.md); default: the job file's executor.kind, else local")
+    p.add_argument("--wait", action="store_true",
+                   help="slurm: block until the merge is done, showing progress (default: submit and return)")
+    p.add_argument("--members", type=int, default=None, metavar="N",
+                   help="slurm: array members (slices) per stage (default: the job file's executor.members)")
+    p.add_argument("--stage", default=None, help=argparse.SUPPRESS)  # a cluster member's stage: model:K | render
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of text")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from flowcore.batch.executors import RunOptions
     from flowcore.batch.jobs import load_job
     from flowcore.batch.planning import parse_shard
-    from flowcore.batch.runner import Runner, default_executor
+    from flowcore.batch.runner import parse_stage, run_job
 
     check_number("--threads", args.threads, lo=1, hi=256)
     check_number("--batch", args.batch, lo=1, hi=1024)
+    if args.members is not None:
+        check_number("--members", args.members, lo=1, hi=10_000)
+    parse_stage(args.stage)  # a clear error before any work
     job = load_job(args.job, data_root=args.data_root)
     shard = parse_shard(args.shard) if args.shard else None
     if not args.merge:
         set_threads(args.threads)
-    executor = None if args.merge else default_executor()
-    runner = Runner(job, args.out_root, executor, jobs=args.jobs, force=args.force, shard=shard,
-                    merge=args.merge, only=args.only, pages=not args.no_pages,
-                    batch_tasks=args.batch)
-    result = runner.run()
-    counts: dict[str, int] = {}
-    for r in result.records.values():
-        counts[r.status] = counts.get(r.status, 0) + 1
+    options = RunOptions(executor=args.executor, jobs=args.jobs, batch_tasks=args.batch, threads=args.threads,
+                         force=args.force, only=args.only, shard=shard, merge=args.merge, pages=not args.no_pages,
+                         stage=args.stage, data_root=args.data_root, wait=args.wait, members=args.members)
+    outcome = run_job(job, args.out_root, options)
     if args.json:
-        print(json.dumps({"out_dir": str(result.out_dir), "index": str(result.index) if result.index else None,
-                          "manifest": str(result.manifest), "ok": result.ok, "counts": counts,
-                          "failed": {k: r.error for k, r in result.records.items() if r.status == "failed"}},
-                         indent=1))
+        print(json.dumps(outcome.summary, indent=1))
     else:
-        print("tasks: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
-        for k, r in result.records.items():
-            if r.status in ("failed", "blocked", "missing") and (
-                    (shard is None and not args.only) or r.status != "missing"):
-                print(f"  {k}: {r.status}" + (f" ({r.error})" if r.error else ""), file=sys.stderr)
-        print(f"manifest: {result.manifest}")
-        if result.index:
-            print(result.index)
-    if shard is not None:
-        return 0 if all(r.status != "failed" for r in result.records.values()) else 1
-    if args.only:  # tasks not asked for (and not needed) are not computed: they do not count
-        return 0 if all(result.records[t].status in ("done", "cached", "skipped") for t in runner.selected) else 1
-    return 0 if result.ok else 1
+        for line in outcome.lines:
+            print(line)
+    return outcome.code

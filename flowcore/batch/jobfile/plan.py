@@ -166,6 +166,7 @@ class Job:
     groups: dict[str, list[str]]  # id written in the file -> expanded task ids
     comparisons: list[PlannedComparison] = field(default_factory=list)
     studies: list[PlannedStudy] = field(default_factory=list)
+    executor: Any = None  # the `executor:` block (flowcore.batch.jobfile.executor_schema.ExecutorBlock)
 
     def output_dir(self, root: str | Path) -> Path:
         """The job's output folder under `root` (checked: inside root, no symlink escape)."""

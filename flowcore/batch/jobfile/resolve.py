@@ -117,7 +117,7 @@ class Resolver(PathResolver):
             cids[c.id] = i
         return Job(name=name, title=spec.title or name, description=spec.description, file=self.file,
                    output=output, data_root=self.data_root, defaults=d, tasks=tasks, groups=groups,
-                   comparisons=comparisons, studies=studies)
+                   comparisons=comparisons, studies=studies, executor=spec.executor)
 
     def _name_from_file(self) -> str:
         stem = self.file.name
