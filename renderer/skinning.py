@@ -191,6 +191,38 @@ class MeshBinding:
                    parents=par, mode=mode, color=color,
                    sides=None if sides is None else np.asarray(sides))
 
+    @classmethod
+    def from_weights(cls, vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, rest_positions: np.ndarray,
+                     parents: Sequence[int], color: RGB | None = None) -> "MeshBinding":
+        """Bind a mesh that brings its own skinning weights [V, J] (e.g. an SMPL body: the model's
+        LBS weights), vertices [V, 3] in the rest pose of `rest_positions` [J, 3], same units. The 4
+        largest weights per vertex are kept and renormalised (the GPU path blends 4 joints)."""
+        import trimesh
+
+        v = np.asarray(vertices, dtype=np.float64)
+        w = np.asarray(weights, dtype=np.float64)
+        rest = np.asarray(rest_positions, dtype=np.float64)
+        par = np.asarray(parents, dtype=np.int64)
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) > MAX_VERTICES:
+            raise RenderInputError(f"vertices must be [V, 3] with V <= {MAX_VERTICES}, got {v.shape}")
+        if w.shape != (len(v), len(par)) or rest.shape != (len(par), 3):
+            raise RenderInputError(f"weights must be [V, J] = {[len(v), len(par)]} and rest_positions [J, 3], "
+                                   f"got {list(w.shape)} and {list(rest.shape)}")
+        f = np.asarray(faces)
+        if f.ndim != 2 or f.shape[1] != 3 or (f.size and (f.min() < 0 or f.max() >= len(v))):
+            raise RenderInputError("faces must be [F, 3] vertex indices")
+        k = min(4, len(par))
+        order = np.argsort(-w, axis=1)[:, :k]
+        top = np.take_along_axis(w, order, axis=1)
+        top = np.maximum(top, 0.0)
+        top /= np.maximum(top.sum(axis=1, keepdims=True), 1e-12)
+        joints = np.zeros((len(v), 4), dtype=np.int32)
+        wts = np.zeros((len(v), 4), dtype=np.float32)
+        joints[:, :k], wts[:, :k] = order, top
+        normals = np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals, dtype=np.float64)
+        return cls(vertices=v, faces=f.astype(np.uint32), normals=normals, joints=joints, weights=wts,
+                   rest_positions=rest, parents=par, mode="lbs", color=color)
+
     def upload(self, engine: Any) -> Any:
         return engine.make_mesh(self.vertices, self.normals, self.faces, self.joints, self.weights,
                                 len(self.parents))
