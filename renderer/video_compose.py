@@ -214,24 +214,37 @@ class Layer:
 
 
 class Blender:
-    """Pre-multiplied blend of a fixed RGBA layer into frames, restricted to its non-empty rows."""
+    """Blend of a fixed RGBA layer into frames, restricted to the patches where it is not empty
+    (runs of rows, split into runs of columns): a 1080p grid's labels and caption cover a few per
+    cent of the frame. Integer arithmetic (uint16): out = (frame * (255 - a) + rgb * a + 127) // 255."""
+
+    GAP = 16  # columns of empty alpha that split a band into two patches
 
     def __init__(self, rgba: np.ndarray):
         a = rgba[..., 3]
-        rows = np.nonzero(a.max(axis=1))[0]
-        if rows.size == 0:
-            self.y0 = self.y1 = 0
-            return
-        self.y0, self.y1 = int(rows[0]), int(rows[-1]) + 1
-        part = rgba[self.y0:self.y1].astype(np.float32)
-        self.alpha = part[..., 3:4] / 255.0
-        self.rgb = part[..., :3] * self.alpha
+        self.patches: list[tuple[int, int, int, int, np.ndarray, np.ndarray]] = []
+        for y0, y1 in _runs(a.max(axis=1) > 0, 1):
+            for x0, x1 in _runs(a[y0:y1].max(axis=0) > 0, self.GAP):
+                p = rgba[y0:y1, x0:x1].astype(np.uint16)
+                alpha = p[..., 3:4]
+                self.patches.append((y0, y1, x0, x1, 255 - alpha, p[..., :3] * alpha + 127))
 
     def apply(self, frame: np.ndarray) -> np.ndarray:
-        if self.y1 > self.y0:
-            region = frame[self.y0:self.y1].astype(np.float32)
-            frame[self.y0:self.y1] = (region * (1.0 - self.alpha) + self.rgb + 0.5).astype(np.uint8)
+        for y0, y1, x0, x1, inv, pre in self.patches:
+            region = frame[y0:y1, x0:x1]
+            region[:] = ((region.astype(np.uint16) * inv + pre) // 255).astype(np.uint8)
         return frame
+
+
+def _runs(mask: np.ndarray, gap: int) -> list[tuple[int, int]]:
+    """[start, end) runs of True in `mask`, runs closer than `gap` merged."""
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(idx) > gap)
+    starts = np.r_[idx[0], idx[breaks + 1]]
+    ends = np.r_[idx[breaks], idx[-1]] + 1
+    return [(int(a), int(b)) for a, b in zip(starts, ends)]
 
 
 def blank(width: int, height: int, color: RGB = BACKGROUND) -> np.ndarray:
