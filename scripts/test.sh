@@ -4,4 +4,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
+# One-node Slurm for tests/test_slurm.py (docs/CLUSTER.md): where it cannot start those tests skip; CI needs it.
+bash scripts/cluster.sh up || { [ "${CI:-}" != true ] || exit 1; echo "test.sh: no Slurm, its tests skip" >&2; }
 exec .venv/bin/python -m pytest "$@"
