@@ -1,4 +1,5 @@
-"""`flowreel render`: motions (flowreel .npz or BVH files) to browser-playable videos and stills.
+"""`flowreel render`: motions (any format of docs/FORMATS.md: BVH, flowreel .npz, HumanML3D / KIT /
+263-feature .npy, MDM results.npy, ...) to browser-playable videos and stills.
 
     flowreel render walk.bvh.gz --out out/                       # out/walk.mp4 (H.264, 512x512, shadows)
     flowreel render a.npz b.npz --layout grid --labels GT,ours --out cmp.mp4
@@ -6,6 +7,9 @@
     flowreel render walk.bvh --style mannequin --camera orbit --size 1024 --out walk.webm
     flowreel render walk.bvh --filmstrip --poster --thumbnail --out figs/   # + PNG/PDF filmstrip, poster, GIF
     flowreel render out/generate-a-person-walks/motion.npz --out walk.mp4  # captioned with the stored prompt
+    flowreel render new_joints/012314.npy --out walk.mp4                # HumanML3D joints (rotations fitted)
+    flowreel render results.npy --out mdm/                              # MDM: one video per sample, captioned
+    flowreel render results.npy --layout grid --out mdm_grid.mp4        # all samples in one grid
 
 The caption is --caption, else the prompt stored in a .npz motion (meta "prompt"; --no-caption: none);
 labels are --labels, else the file stems (the folder's name for a generic motion.npz).
@@ -100,6 +104,9 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--colors", default=None, metavar="C1,C2,..",
                    help="per-motion colours: '#rrggbb' or names separated by commas")
     g.add_argument("--background", default=None, metavar="COLOR", help="background colour")
+    g.add_argument("--backend", choices=("auto", "gl", "raster"), default=None,
+                   help="who draws: raster (numpy + OpenCV, no GL; stick and mannequin), gl, or auto (default: "
+                        "raster where GL is a CPU rasteriser such as llvmpipe, else GL; meshes always GL)")
     g.add_argument("--platform", choices=("auto", "egl", "osmesa"), default="auto",
                    help="off-screen OpenGL platform (default auto: EGL, else OSMesa)")
     g.add_argument("--topology", default=None, metavar="NAME",
@@ -116,9 +123,11 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("render", help=HELP, description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("motions", nargs="+", metavar="MOTION", help="flowreel .npz motion files or .bvh/.bvh.gz files")
+    p.add_argument("motions", nargs="+", metavar="MOTION",
+                   help="motion files: .bvh/.bvh.gz, flowreel .npz, HumanML3D/KIT/263 .npy, MDM results.npy, ...")
     p.add_argument("--out", required=True, help="output file (.mp4/.webm/.gif/.webp/.png) or folder")
     add_render_options(p)
+    add_format_options(p)
     t = p.add_argument_group("time")
     t.add_argument("--fps", type=_positive(float, "--fps"), default=None, help="output fps (default: the motion's)")
     t.add_argument("--speed", type=_positive(float, "--speed"), default=1.0, help="playback speed (default 1)")
@@ -150,6 +159,69 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--png-frames", action="store_true", help="write a PNG frame sequence instead of a video")
     o.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def add_format_options(p: argparse.ArgumentParser) -> None:
+    """How to read non-BVH inputs (flowcore.motion.formats; docs/FORMATS.md)."""
+    g = p.add_argument_group("motion formats")
+    g.add_argument("--format", default="auto", metavar="NAME",
+                   help="input format (default auto: detected from content; a guess from an array's shape warns)")
+    g.add_argument("--in-fps", type=_positive(float, "--in-fps"), default=None, metavar="F",
+                   help="the input's frame rate where the format has none (HumanML3D 20, KIT 12.5)")
+    g.add_argument("--mean", metavar="FILE", help="263 features: the model's mean.npy (undo its normalisation)")
+    g.add_argument("--std", metavar="FILE", help="263 features: the model's std.npy")
+    g.add_argument("--body-model", metavar="DIR", default=None, help="SMPL-family model folder (SMPL/AMASS .npz)")
+
+
+def load_inputs(args: argparse.Namespace) -> list[tuple[Any, str, str]]:
+    """(motion, output stem, default label) for every motion of every input: one per file, one per
+    member of a multi-motion file (MDM results.npy: stem `results_sample00_rep00`, label the member)."""
+    out: list[tuple[Any, str, str]] = []
+    for path in args.motions:
+        for m, member in _read_all(path, args):
+            stem = _stem(path) + (f"_{member}" if member else "")
+            out.append((m, stem, member or default_label(path)))
+    return out
+
+
+def _read_all(path: str, args: argparse.Namespace) -> list[tuple[Any, str]]:
+    from flowcore.base.errors import FlowreelError, InputError
+    from flowcore.motion.formats import read_motions
+    from flowcore.motion.formats.load import read_options
+    from flowcore.motion.motion import require_frames
+
+    fmt = getattr(args, "format", "auto")
+    extra = [getattr(args, k, None) for k in ("in_fps", "mean", "std", "body_model")]
+    low = path.lower()
+    if fmt == "auto" and not any(extra) and (low.endswith((".bvh", ".bvh.gz")) or _flowreel_npz(path)):
+        return [(load_motion_checked(path, args.topology, args.topology_map, args.up, args.scale), "")]
+    p = Path(path)
+    if not p.exists():
+        raise InputError("no such motion file", p)
+    if not p.is_file():
+        raise InputError("not a file (expected a motion file)", p)
+    in_fps, mean, std, body_model = extra
+    opt = read_options(fps=in_fps, up=args.up, scale=None if args.scale == 1.0 else args.scale, mean=mean, std=std,
+                       body_model=body_model, topology=args.topology, topology_map=args.topology_map)
+    try:
+        return [(require_frames(it.motion, p), it.name) for it in read_motions(p, fmt, opt)]
+    except FlowreelError:
+        raise
+    except (ValueError, KeyError, OSError, EOFError) as exc:
+        raise InputError(f"cannot read motion: {exc}", p) from exc
+
+
+def _flowreel_npz(path: str) -> bool:
+    """A .npz that is flowreel's own motion file (or unreadable: load_motion_checked says why)."""
+    if not path.lower().endswith(".npz"):
+        return False
+    from flowcore.motion.formats.native import _sniff_npz
+    from flowcore.motion.formats.registry import probe
+
+    try:
+        return _sniff_npz(probe(Path(path))) is not None
+    except Exception:  # noqa: BLE001
+        return True
 
 
 # -- motion -> renderer.Character ---------------------------------------------------------------------
@@ -224,6 +296,7 @@ def settings_from_args(args: argparse.Namespace, base: Any = None) -> tuple[Any,
     if getattr(args, "background", None):
         ch["background"] = parse_color(args.background)
     ch["platform"] = args.platform
+    ch["backend"] = getattr(args, "backend", None) or getattr(args, "default_backend", "auto")
     return s.replace(**ch).checked()
 
 
@@ -283,27 +356,37 @@ def _run(args: argparse.Namespace) -> int:
                          "or give a folder as --out", out)
     if args.ghost and args.layout != "overlay":
         raise InputError("--ghost needs --layout overlay")
-    labels = [default_label(m) for m in args.motions]
+    if args.colors:  # a bad colour fails before any file is read
+        try:
+            [parse_color(c.strip()) for c in args.colors.split(",")]
+        except RenderInputError as exc:
+            raise InputError(str(exc)) from exc
+    entries = load_inputs(args)
+    motions = [e[0] for e in entries]
+    stems = [e[1] for e in entries]
+    if single_file and len(entries) > 1 and args.layout == "separate":
+        raise InputError(f"{len(entries)} motions (a multi-motion file) and one output file: give a folder as --out "
+                         "(one video each) or choose --layout grid", out)
+    labels = [e[2] for e in entries]
     if args.labels is not None:
         labels = [x.strip() for x in args.labels.split(",")]
-        if len(labels) != len(args.motions):
-            raise InputError(f"--labels has {len(labels)} entries for {len(args.motions)} motions")
-    colors: list[Any] = [None] * len(args.motions)
+        if len(labels) != len(entries):
+            raise InputError(f"--labels has {len(labels)} entries for {len(entries)} motions")
+    colors: list[Any] = [None] * len(entries)
     if args.colors:
         cs = [c.strip() for c in args.colors.split(",")]
-        if len(cs) != len(args.motions):
-            raise InputError(f"--colors has {len(cs)} entries for {len(args.motions)} motions")
+        if len(cs) != len(entries):
+            raise InputError(f"--colors has {len(cs)} entries for {len(entries)} motions")
         try:
             colors = [parse_color(c) for c in cs]
         except RenderInputError as exc:
             raise InputError(str(exc)) from exc
 
-    motions = [load_motion_checked(m, args.topology, args.topology_map, args.up, args.scale) for m in args.motions]
     # Captions: --caption, else each motion's stored prompt (one scene of several: their common prompt).
     prompts = [None if args.no_caption else (args.caption or stored_prompt(m)) for m in motions]
     common = prompts[0] if len(set(prompts)) == 1 else None
     chars = []
-    for i, (m, path) in enumerate(zip(motions, args.motions)):
+    for i, m in enumerate(motions):
         mesh = None
         style = args.style
         if args.mesh:
@@ -316,8 +399,8 @@ def _run(args: argparse.Namespace) -> int:
 
     outputs: list[dict] = []
     if args.layout == "separate":
-        jobs = [(Scene([c], caption=cap, time_shift="auto" if args.time_shift else False), _stem(p))
-                for c, p, cap in zip(chars, args.motions, prompts)]
+        jobs = [(Scene([c], caption=cap, time_shift="auto" if args.time_shift else False), stem)
+                for c, stem, cap in zip(chars, stems, prompts)]
     elif args.layout == "grid":
         jobs = []
     else:
