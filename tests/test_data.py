@@ -22,7 +22,7 @@ torch.set_num_threads(1)
 
 def test_every_bandai_label_has_distinct_phrasings():
     cfg = yaml.safe_load((D.PROMPT_DIR / "bandai.yaml").read_text())
-    assert len(cfg["contents"]) == 10 and len(cfg["styles"]) == 7
+    assert len(cfg["contents"]) == 24 and len(cfg["styles"]) == 19  # datasets 2 (10 x 7) and 1 (16 x 15) share walk, run, normal, feminine, active
     seen = set()
     for content in cfg["contents"]:
         for style in cfg["styles"]:
@@ -33,11 +33,41 @@ def test_every_bandai_label_has_distinct_phrasings():
             if "left" in content:
                 assert all("left" in p and "right" not in p for p in ps)
                 assert all("right" in p and "left" not in p for p in D.bandai_prompts(content, style, mirrored=True))
-    assert len(seen) > 70 * 9
+    assert len(seen) > 24 * 19 * 9
     assert "a person walks forward in an exhausted way" in D.bandai_prompts("walk", "exhausted")
     assert "an elderly person waves with the left hand" in D.bandai_prompts("wave-left-hand", "elderly")
     with pytest.raises(D.InputError, match="bandai.yaml"):
         D.bandai_prompts("moonwalk", "normal")
+
+
+def test_heldout_phrasings_never_reach_training():
+    """The `heldout` phrasings (templates and words) of every label are absent from every training
+    caption of every label: they measure the words people type, and choose the OOV threshold."""
+    cfg = yaml.safe_load((D.PROMPT_DIR / "bandai.yaml").read_text())
+    train = {p for c in cfg["contents"] for s in cfg["styles"] for p in D.bandai_prompts(c, s)}
+    n = 0
+    for c in cfg["contents"]:
+        assert cfg["heldout"]["contents"].get(c), f"no held-out phrasing for {c}"
+        for s in cfg["styles"]:
+            ho = D.bandai_heldout_prompts(c, s)
+            assert ho and not set(ho) & train
+            n += len(ho)
+    assert n > 24 * 19 * 4
+    assert "a man walks backward sadly" in D.bandai_heldout_prompts("walk-back", "sad")
+    assert "a person backs away sorrowfully" in D.bandai_heldout_prompts("walk-back", "sad")
+
+
+def test_bandai_file_names_of_both_datasets():
+    """Styles with hyphens (dataset 1's not-confident) parse; dataset 1's takes get a "b1-" key so they
+    never collide with dataset 2's takes of the same label; the corpus is read back from the name."""
+    m = D._BANDAI_RE.match("dataset-1_walk-back_not-confident_003.bvh.gz")
+    assert m and (m["ds"], m["content"], m["style"], m["take"]) == ("1", "walk-back", "not-confident", "003")
+    m = D._BANDAI_RE.match("dataset-2_raise-up-left-hand_elderly_012.bvh")
+    assert m and (m["ds"], m["content"], m["style"]) == ("2", "raise-up-left-hand", "elderly")
+    assert D.bandai_take_key("1", "003") == "b1-003" and D.bandai_take_key("2", "003") == "003"
+    assert D.clip_corpus("bandai", "walk/happy/b1-003") == "bandai1"
+    assert D.clip_corpus("bandai", "walk/happy/003") == "bandai2"
+    assert D.clip_corpus("mixamo", "Aj/Idle") == "mixamo"
 
 
 def test_mixamo_names_become_prompts():
@@ -261,6 +291,21 @@ def test_motion_windows_masks_crops_and_determinism(small_cache):
     assert len(D.MotionWindows(small_cache, "test", W, seed=0)) > 0
     with pytest.raises(D.InputError):
         D.MotionWindows(small_cache, "holdout", W)
+
+
+@pytest.mark.data
+def test_oversample_multiplies_the_windows_of_one_corpus(small_cache):
+    """`oversample: {mixamo: 3}` draws each Mixamo clip's windows 3x as often; others are unchanged."""
+    base = D.MotionWindows(small_cache, "train", 120, seed=0)
+    over = D.MotionWindows(small_cache, "train", 120, seed=0, oversample={"mixamo": 3})
+    corpus = lambda ds, c: str(ds.source[c])  # noqa: E731
+    for ds in (base, over):
+        ds.count = {k: int(sum(corpus(ds, c) == k for c in ds.clip_of)) for k in ("bandai", "mixamo")}
+    assert base.count["mixamo"] > 0 and base.count["bandai"] > 0
+    assert over.count["bandai"] == base.count["bandai"]
+    assert over.count["mixamo"] == pytest.approx(3 * base.count["mixamo"], rel=0.2)
+    with pytest.raises(D.InputError, match="unknown corpora"):
+        D.MotionWindows(small_cache, "train", 120, oversample={"cmu": 2})
 
 
 @pytest.mark.data

@@ -153,6 +153,25 @@ def bandai_prompts(content: str, style: str, mirrored: bool = False) -> list[str
     return [mirror_text(p) for p in out] if mirrored else out
 
 
+def bandai_heldout_prompts(content: str, style: str) -> list[str]:
+    """Phrasings of a Bandai label that training never sees (prompts/bandai.yaml `heldout`): held-out
+    templates with the training words, and the training templates with held-out words. [] when the
+    file has none for this label."""
+    cfg = _prompt_file("bandai")
+    ho = cfg.get("heldout") or {}
+    acts_tr = cfg["contents"].get(content, [])
+    mans_tr = [m for m in (cfg["styles"].get(style) or {}).get("manner") or [""]]
+    acts_ho = list((ho.get("contents") or {}).get(content, []))
+    mans_ho = list((ho.get("styles") or {}).get(style, []))
+    out: list[str] = []
+    for tpl in ho.get("templates") or []:
+        out += [_tidy(tpl.format(action=a, manner=m)) for a in acts_tr[:1] for m in mans_tr[:2]]
+    for tpl in ("a person {action} {manner}", "{action} {manner}"):
+        out += [_tidy(tpl.format(action=a, manner=m)) for a in acts_ho for m in (mans_ho or mans_tr[:1])]
+    train = set(bandai_prompts(content, style)) if content in cfg["contents"] and style in cfg["styles"] else set()
+    return [p for p in dict.fromkeys(out) if p and p not in train]
+
+
 _COPY_RE = re.compile(r"\s*\(\d+\)\s*$")
 
 
@@ -243,29 +262,57 @@ def mixamo_split(base_name: str, character: str, holdout_characters: Iterable[st
     return "val" if u < tf + vf else "train"
 
 
-_BANDAI_RE = re.compile(r"^dataset-2_(?P<content>.+)_(?P<style>[a-z]+)_(?P<take>\d+)\.bvh(\.gz)?$")
+_BANDAI_RE = re.compile(r"^dataset-(?P<ds>[12])_(?P<content>.+)_(?P<style>[a-z-]+?)_(?P<take>\d+)\.bvh(\.gz)?$")
+#: The Bandai-Namco datasets read, by folder under the data root, with the dataset number of their file
+#: names. Dataset 1's takes are named "b1-NNN" so that they never collide with dataset 2's (both have
+#: walk/normal/001, ...); labels are one vocabulary (prompts/bandai.yaml).
+BANDAI_DATASETS = {"bandai2": "2", "bandai1": "1"}
 
 
-def _read_label_list(path: Path) -> list[str]:
+def _read_label_list(path: Path, prefix: str = "dataset-2_") -> list[str]:
     try:
         lines = path.read_text(encoding="utf-8").split()
     except OSError as exc:
         raise InputError(f"cannot read Bandai label list: {exc}", path) from exc
-    return [ln.strip().removeprefix("dataset-2_") for ln in lines if ln.strip()]
+    return [ln.strip().removeprefix(prefix) for ln in lines if ln.strip()]
+
+
+CORPORA = ("bandai1", "bandai2", "mixamo")
+
+
+def clip_corpus(source: str, name: str) -> str:
+    """Which collection a cached clip came from: bandai1 / bandai2 (by the take's "b1-" mark) or mixamo."""
+    if source != "bandai":
+        return source
+    take = name.split("/")[2] if name.count("/") >= 2 else ""
+    return "bandai1" if take.startswith("b1-") else "bandai2"
+
+
+def bandai_take_key(dataset: str, take: str) -> str:
+    """The take as stored in clip names: "001" for dataset 2 (unchanged, so its splits stay), "b1-001" for 1."""
+    return take if dataset == "2" else f"b{dataset}-{take}"
 
 
 def find_bandai(data_root: str | Path) -> list[ClipSpec]:
-    """Bandai clips under `<data_root>/bandai2/data` with labels from their .json + cfg/*.txt."""
-    root = Path(data_root) / "bandai2"
+    """Bandai clips under `<data_root>/bandai2/data` and `<data_root>/bandai1/data`, with labels from
+    their .json + cfg/*.txt. Names are "content/style/take" (dataset 1: take "b1-NNN")."""
+    specs = []
+    for folder, ds in BANDAI_DATASETS.items():
+        specs += _find_bandai_dataset(Path(data_root) / folder, ds)
+    return specs
+
+
+def _find_bandai_dataset(root: Path, ds: str) -> list[ClipSpec]:
     data_dir = root / "data"
     if not data_dir.is_dir():
         return []
-    contents = _read_label_list(root / "cfg" / "content_label.txt")
-    styles = _read_label_list(root / "cfg" / "style_label.txt")
+    prefix = f"dataset-{ds}_"
+    contents = _read_label_list(root / "cfg" / "content_label.txt", prefix)
+    styles = _read_label_list(root / "cfg" / "style_label.txt", prefix)
     specs = []
     for p in sorted(data_dir.glob("*.bvh*")):
         m = _BANDAI_RE.match(p.name)
-        if not m or p.suffix not in (".gz", ".bvh"):
+        if not m or m.group("ds") != ds or p.suffix not in (".gz", ".bvh"):
             continue
         content, style, take = m.group("content"), m.group("style"), m.group("take")
         label_path = p.with_name(p.name.split(".bvh")[0] + ".json")
@@ -278,9 +325,10 @@ def find_bandai(data_root: str | Path) -> list[ClipSpec]:
                                  label_path) from None
             if (content, style) != (m.group("content"), m.group("style")):
                 raise InputError(f"label {content}/{style} disagrees with the file name", label_path)
-        key = f"{content}/{style}/{take}"
-        specs.append(ClipSpec("bandai", str(p), "bandai", key, key, bandai_split(content, style, take),
-                              {"content": content, "style": style, "take": take}))
+        tk = bandai_take_key(ds, take)
+        key = f"{content}/{style}/{tk}"
+        specs.append(ClipSpec("bandai", str(p), "bandai", key, key, bandai_split(content, style, tk),
+                              {"content": content, "style": style, "take": tk, "dataset": ds}))
     return specs
 
 
@@ -684,7 +732,7 @@ class MotionWindows(torch.utils.data.Dataset):
 
     def __init__(self, cache_dir: str | Path, split: str = "train", window: int | None = None, seed: int = 0,
                  sources: Sequence[str] | None = None, stats: Mapping[str, np.ndarray] | None = None,
-                 augment: "SkeletonAugment | None" = None):
+                 augment: "SkeletonAugment | None" = None, oversample: Mapping[str, float] | None = None):
         root = Path(cache_dir)
         if not (root / "clips.npz").is_file():
             raise InputError("not a data cache (clips.npz missing); build it with `flowreel data build`", root)
@@ -722,7 +770,15 @@ class MotionWindows(torch.utils.data.Dataset):
         self.offsets, self.fps = z["offsets"], float(z["fps"])
         self._topology = None
         self.source, self.character, self.name = z["source"], z["character"], z["name"]
-        reps = np.maximum(1, np.rint(self.clip_len[self.clips] / self.window)).astype(np.int64)
+        reps = np.maximum(1, np.rint(self.clip_len[self.clips] / self.window))
+        if oversample:
+            unknown = sorted(set(oversample) - set(CORPORA))
+            if unknown:
+                raise InputError(f"oversample names unknown corpora {unknown}; expected some of {', '.join(CORPORA)}")
+            corpus = np.array([clip_corpus(str(self.source[c]), str(self.name[c])) for c in self.clips])
+            for name, w in oversample.items():
+                reps = np.where(corpus == name, np.maximum(1, np.rint(reps * float(w))), reps)
+        reps = reps.astype(np.int64)
         self.clip_of = np.repeat(self.clips, reps)
         self._draws = np.zeros(len(self.clip_of), dtype=np.int64)
 

@@ -86,6 +86,10 @@ class TrainConfig(BaseModel):
     val_split: str | None = Field("val", description="split for the validation loss; null = none")
     sources: list[str] | None = Field(None, description="subset of the cache's sources (bandai, mixamo); null = all")
     window: int = Field(120, ge=2, description="training window length in frames (shorter clips are padded)")
+    oversample: dict[str, float] = Field(
+        default_factory=dict, description="windows per clip multiplied per corpus (bandai1, bandai2, mixamo): "
+                                          "a small corpus (Bandai 1: 152 clips beside 2,640) is seen as often as its "
+                                          "weight says; {} = every clip by its length only")
     num_workers: int = Field(0, ge=0)
     # text
     text_encoder: str = Field("minilm", description="'minilm' or 't5:/local/path'")
@@ -606,7 +610,8 @@ def build_components(cfg: TrainConfig, dist: Dist | None = None) -> Components:
     summary = ckpt.read_json(root / "summary.json") if (root / "summary.json").is_file() else {}
     sources = list(cfg.sources) if cfg.sources else None
     augment = cfg.skeleton_augment.to_augment() if cfg.skeleton_augment else None
-    dataset = MotionWindows(root, cfg.split, cfg.window, cfg.seed, sources=sources, stats=stats, augment=augment)
+    dataset = MotionWindows(root, cfg.split, cfg.window, cfg.seed, sources=sources, stats=stats, augment=augment,
+                            oversample=cfg.oversample)
     if len(dataset) == 0:
         raise InputError(f"split {cfg.split!r} has no clips" + (f" from {sources}" if sources else ""), root)
     val = None
