@@ -332,6 +332,8 @@ def test_key_database_and_paths_outside_the_participant_folder_are_never_served(
     assert "default-src 'none'" in headers["content-security-policy"]
     assert "frame-ancestors 'none'" in headers["content-security-policy"]
     assert headers["x-content-type-options"] == "nosniff"
+    st, body, headers = c.get("/favicon.ico")  # browsers ask for it: an empty answer, not a file
+    assert (st, body) == (204, b"") and "default-src 'none'" in headers["content-security-policy"]
     secret = key["secret"].encode()
     for path in ["/private/key.json", "/../private/key.json", "/%2e%2e/private/key.json", "/..%2fprivate/key.json",
                  "/clips/../../private/key.json", "/clips/..%2f..%2fprivate%2fkey.json", "/%2e%2e%2fprivate%2fkey.json",

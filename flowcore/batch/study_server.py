@@ -310,7 +310,7 @@ def create_app(cfg: ServerConfig):
     """The ASGI app (Starlette) of one study."""
     from starlette.applications import Starlette
     from starlette.concurrency import run_in_threadpool
-    from starlette.responses import FileResponse, HTMLResponse, PlainTextResponse
+    from starlette.responses import FileResponse, HTMLResponse, PlainTextResponse, Response
     from starlette.routing import Route
 
     state = StudyApp(cfg)
@@ -364,12 +364,16 @@ def create_app(cfg: ServerConfig):
         code, page = await run_in_threadpool(state.mturk_page, request.query_params.get("session", ""))
         return HTMLResponse(page, code, headers={**headers(), "Cache-Control": "no-store"})
 
+    async def favicon(request):  # browsers ask for it; the pages have none
+        return Response(b"", 204, headers=headers())
+
     async def not_allowed(request):
         return PlainTextResponse("method not allowed", 405, headers=headers())
 
     routes = [Route("/api/{name}", api, methods=["POST"]),
               Route("/api/{name}", not_allowed, methods=["GET", "PUT", "DELETE", "PATCH"]),
               Route("/mturk-submit", mturk, methods=["GET"]),
+              Route("/favicon.ico", favicon, methods=["GET", "HEAD"]),
               Route("/", files, methods=["GET", "HEAD"]),
               Route("/{path:path}", files, methods=["GET", "HEAD"])]
     app = Starlette(routes=routes)
