@@ -9,9 +9,10 @@
     flowreel convert new_joints/012314.npy walk.bvh --units m        # HumanML3D joints -> BVH in metres
     flowreel convert walk.bvh feats.npy --out-format humanml3d-263   # 263-dim features for an evaluator
     flowreel convert results.npy mdm_bvh/ --to bvh                   # MDM: one file per sample
+    flowreel convert walk.bvh walk.glb                               # glTF 2.0 binary: skinned skeleton + animation
 
 Without --topology the full rig is kept (fingers and all). The output type follows OUT's suffix
-(.npz, .bvh, .bvh.gz, .npy = HumanML3D joints; --out-format picks another writer of that suffix); for a
+(.npz, .bvh, .bvh.gz, .glb, .npy = HumanML3D joints; --out-format picks another writer of that suffix); for a
 folder, or an input holding several motions (MDM results.npy), --to chooses it. Inputs are detected
 from content (--format to force; a guess from an array's shape warns). A JSON manifest of what was written goes to
 stdout with --json, and to OUT/manifest.json for folders. BVH inputs are checked on the way in: Z-up
