@@ -20,7 +20,7 @@ model_overrides:
   n_heads: 4
 
 batch_size: 16
-steps: 2000
+steps: 1200
 cpu_budget_s: 4000           # stops earlier (checkpoint + validation loss) if the steps cost more CPU
 lr: 3.0e-4
 min_lr_ratio: 0.1

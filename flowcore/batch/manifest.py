@@ -47,6 +47,8 @@ class TaskRecord:
     video_frames: int | None = None  # what the renderer wrote
     video_fps: float | None = None
     files: dict[str, str] = field(default_factory=dict)  # name -> sha256
+    # the prompt's check against the model's vocabulary (flowcore.model.vocabulary.PromptCheck.to_json)
+    prompt_check: dict | None = None
 
 
 @dataclass
@@ -147,7 +149,7 @@ def write_task_json(layout: Layout, t: PlannedTask, rec: TaskRecord, codes: Mapp
         "label": t.label, "method": t.method, "spec": t.spec(), "status": rec.status,
         "motion_key": rec.motion_key, "render_key": rec.render_key, "files": rec.files,
         "frames": rec.frames, "fps": rec.fps, "video_frames": rec.video_frames, "video_fps": rec.video_fps,
-        "model_s": rec.model_s, "render_s": rec.render_s,
+        "model_s": rec.model_s, "render_s": rec.render_s, "prompt_check": rec.prompt_check,
         "code": dict(codes), "checkpoint": checkpoint,
         "written": datetime.now(timezone.utc).isoformat(timespec="seconds")})
 
@@ -172,6 +174,7 @@ def load_unselected(job: Job, layout: Layout, records: Mapping[str, TaskRecord])
             rec.frames, rec.fps = old.get("frames"), old.get("fps")
             rec.model_s, rec.render_s = old.get("model_s"), old.get("render_s")
             rec.video_frames, rec.video_fps = old.get("video_frames"), old.get("video_fps")
+            rec.prompt_check = old.get("prompt_check")
         else:
             rec.status = "missing"
 
@@ -199,7 +202,8 @@ def write_manifest(job: Job, layout: Layout, records: Mapping[str, TaskRecord], 
         "versions": versions, "checkpoints": checkpoints,
         "tasks": {tid: {"status": r.status, "error": r.error, "seed": job.tasks[tid].params.get("seed"),
                         "motion_key": r.motion_key, "render_key": r.render_key, "files": r.files,
-                        "model_s": r.model_s, "render_s": r.render_s, "floor": floors(tid)}
+                        "model_s": r.model_s, "render_s": r.render_s, "floor": floors(tid),
+                        **({"prompt_check": r.prompt_check} if r.prompt_check is not None else {})}
                   for tid, r in records.items() if r.status != "pending"},
         "resolved_job": job.to_dict(),
     }

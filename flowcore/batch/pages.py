@@ -87,7 +87,7 @@ class Pages:
             filmstrip=rel(lay.filmstrip(tid)) if has("filmstrip.png") else None,
             prompt=t.params.get("prompt") or None, source_prompt=t.params.get("source_prompt"),
             params=params, metrics=metrics, links=links,
-            warnings=[floor["warning"]] if floor and floor["warning"] else [], motion3d=motion3d)
+            warnings=_warnings(floor, t, rec), motion3d=motion3d)
 
     def video_length(self, tid: str, spec: Mapping[str, Any] | None = None) -> tuple[float, int]:
         """(fps, frames) of a task's video, or of its render with `spec` (a comparison's fps)."""
@@ -257,7 +257,7 @@ class Pages:
                                           prompt=t.params.get("prompt") or None, status=status,
                                           poster=rel(lay.poster(tid)) if "poster.png" in rec.files else None,
                                           links=tl, seconds=secs,
-                                          warnings=[floor["warning"]] if floor and floor["warning"] else []))
+                                          warnings=_warnings(floor, t, rec)))
         counts: dict[str, int] = {}
         for rec in self.records.values():
             counts[rec.status] = counts.get(rec.status, 0) + 1
@@ -268,3 +268,17 @@ class Pages:
         page = report.IndexPage(title=self.job.title, description=self.job.description, comparisons=links,
                                 studies=studies, tasks=tasks, info=info)
         return report.write_index_page(lay.index, page)
+
+
+def _warnings(floor: Mapping[str, Any] | None, t: Any, rec: Any) -> list[str]:
+    """A task's warnings on pages: its floor check's, and its prompt's when far from the model's
+    vocabulary (issue 25; flowcore.model.vocabulary)."""
+    out = [floor["warning"]] if floor and floor.get("warning") else []
+    check = getattr(rec, "prompt_check", None)
+    if check and not check.get("known", True):
+        from flowcore.model.vocabulary import PromptCheck
+
+        with contextlib.suppress(KeyError, TypeError, ValueError):
+            out.append(PromptCheck.from_json(str(t.params.get("prompt") or ""), check).message())
+    return out
+

@@ -225,6 +225,7 @@ class Runner:
         self._motions.pop(t.id, None)
         rec.model_s = time.perf_counter() - t0 + self._batch_share.pop(t.id, 0.0)
         rec.frames, rec.fps = m.n_frames, m.fps
+        rec.prompt_check = m.meta.get("prompt_check")  # issue 25: the prompt outside the vocabulary, on pages
         rec.files = {n: sha256_file(self.layout.task_dir(t.id) / n) for n in motion_files(t)}
 
     def _prefetch(self, t: PlannedTask, bar) -> None:
@@ -289,6 +290,7 @@ class Runner:
             rec.status = "cached"
             rec.files = {n: old["files"][n] for n in names}
             rec.frames, rec.fps, rec.model_s = old.get("frames"), old.get("fps"), old.get("model_s")
+            rec.prompt_check = old.get("prompt_check")
             rec.render_key = self.render_key(t, rec.motion_key)
             rnames = render_files(t)
             if old.get("render_key") == rec.render_key and has_files(self.layout, t.id, old, rnames):

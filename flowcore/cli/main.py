@@ -18,7 +18,7 @@ from flowcore.base.errors import FlowreelError, InputWarning
 # Order is the order shown in `flowreel --help`.
 COMMAND_MODULES = [
     "run", "status", "validate", "generate", "edit", "retarget", "render", "check_render",
-    "convert", "data", "train", "eval", "study", "video",
+    "convert", "data", "train", "eval", "study", "prompts", "video",
 ]
 
 

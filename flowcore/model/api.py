@@ -136,6 +136,30 @@ class Engine:
         text = user_text_encoder(enc_info["id"], int(enc_info["dim"]), int(enc_info.get("max_tokens", 128)))
         return cls(model, sidecar, text, sidecar.skeleton(), d, checkpoint_id(d))
 
+    # -- what the model knows (issue 25) ---------------------------------------------------------
+    def check_prompts(self, prompts: Sequence[str]) -> list:
+        """flowcore.model.vocabulary.PromptCheck per prompt ([] when the checkpoint has no vocabulary):
+        `known` is False for a prompt far from every training caption."""
+        from flowcore.model.vocabulary import PromptChecker
+
+        if not hasattr(self, "_checker"):
+            self._checker = PromptChecker.for_model(self.checkpoint, self.text)
+        return self._checker.check(list(prompts)) if self._checker is not None else []
+
+    def warn_unknown_prompts(self, prompts: Sequence[str]) -> dict[str, dict]:
+        """Warn (InputWarning) once per prompt outside the vocabulary; returns {prompt: check JSON}
+        for run.json and pages."""
+        import warnings
+
+        from flowcore.base.errors import InputWarning
+
+        out = {}
+        for c in self.check_prompts(list(dict.fromkeys(p for p in prompts if p and p.strip()))):
+            out[c.prompt] = c.to_json()
+            if not c.known:
+                warnings.warn(InputWarning(c.message()), stacklevel=2)
+        return out
+
     # -- normalisation -------------------------------------------------------------------------
     def _stat(self, key: str):
         import torch
@@ -277,7 +301,8 @@ def generate(engine: Engine, prompt: str, skeleton: Skeleton | None = None, fram
                progress=progress, window_overlap=overlap)  # [samples, T, D]
     sampler = {"solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess,
                "heading": heading}
-    return [_generated(engine, x[i], prompt, skel, n, seed, i, sampler) for i in range(samples)]
+    checks = engine.warn_unknown_prompts([prompt])
+    return [_with_check(_generated(engine, x[i], prompt, skel, n, seed, i, sampler), checks) for i in range(samples)]
 
 
 def generate_batch(engine: Engine, prompts: Sequence[str], skeletons: Sequence[Skeleton], seeds: Sequence[int],
@@ -304,8 +329,17 @@ def generate_batch(engine: Engine, prompts: Sequence[str], skeletons: Sequence[S
                progress=progress, window_overlap=overlap)  # [B, n, D]
     sampler = {"solver": solver, "steps": steps, "w_text": w_text, "w_skel": w_skel, "postprocess": postprocess,
                "heading": heading}
-    return [_generated(engine, x[i], p, sk, n, int(sd), 0, sampler)
+    checks = engine.warn_unknown_prompts(list(prompts))
+    return [_with_check(_generated(engine, x[i], p, sk, n, int(sd), 0, sampler), checks)
             for i, (p, sk, sd) in enumerate(zip(prompts, skeletons, seeds))]
+
+
+def _with_check(m: Motion, checks: dict[str, dict]) -> Motion:
+    """`m` with meta["prompt_check"] (Engine.warn_unknown_prompts' JSON of its prompt) where checked."""
+    c = checks.get(m.meta.get("prompt") or "")
+    if c is not None:
+        m.meta["prompt_check"] = c
+    return m
 
 
 def _generated(engine: Engine, x, prompt: str, skeleton: Skeleton, frames: int, seed: int, sample: int,
@@ -432,6 +466,10 @@ def transport(engine: Engine, source: Motion, source_prompt: str, prompt: str, t
         "floor": ("rule" if floor_rule else "source") if floor else "model", "frame": "world", "root_scale": scale, "windows": len(starts),
         "frames": source.n_frames,
         "direct_positions_rms_cm": parts[0].meta.get("direct_positions_rms_cm")}
+    if prompt and prompt.strip() and prompt != source_prompt:  # an edit's target prompt (retargets have none)
+        c = engine.warn_unknown_prompts([prompt]).get(prompt)
+        if c is not None:
+            meta["prompt_check"] = c
     m.meta = meta
     m = _restore_detail(_at_source_frames(m, source.fps, source.n_frames), source, base, scale)
     if floor and floor_rule:
