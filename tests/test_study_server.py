@@ -384,6 +384,33 @@ def test_rate_limit_per_address(study, tmp_path):
     assert rl.allow("b", now=0.0) and rl.allow("a", now=0.5)  # per address; refills at 2/s
 
 
+def test_rate_limits_follow_x_forwarded_for_only_from_the_trusted_proxy(study, tmp_path):
+    """Behind a proxy every request comes from the proxy's address: the limits must be per client
+    (X-Forwarded-For), but only a trusted proxy may say who the client is. --rate 0.01 refills one
+    request per 100 s, so the burst (10) is all a client gets during the test."""
+    sdir, key = study
+    body = json.dumps({"study": key["token"]}).encode()
+
+    def hello(c: Client, client_addr: str) -> int:
+        return c._request("POST", "/api/hello", body, {"Content-Type": "application/json",
+                                                        "X-Forwarded-For": client_addr})[0]
+
+    got = {}
+    for name, extra in (("trusted", ()), ("untrusted", ("--trusted-proxy", "192.0.2.1"))):
+        srv = Server(sdir, tmp_path / f"{name}.sqlite", extra=("--rate", "0.01", *extra))
+        try:
+            c = Client("127.0.0.1", srv.port)
+            first = [hello(c, "203.0.113.1") for _ in range(11)]
+            got[name] = (first, hello(c, "203.0.113.2"))
+            c.close()
+        finally:
+            srv.stop()
+    for name, (first, other) in got.items():
+        assert first == [200] * 10 + [429], (name, first)
+    assert got["trusted"][1] == 200  # another client behind the same proxy has its own bucket
+    assert got["untrusted"][1] == 429  # an untrusted X-Forwarded-For is ignored: the same address
+
+
 # ------------------------------------------------------------------------------------------------
 # durability
 # ------------------------------------------------------------------------------------------------
@@ -496,6 +523,36 @@ def test_analyze_db_reproduces_the_answers_preferences(study, tmp_path):
     with open(tmp_path / "res" / "preferences.csv", newline="") as fh:
         prefs = {r["criterion"]: r for r in csv.DictReader(fh)}
     assert float(prefs["accuracy"]["share_1"]) == (1.0 if prefs["accuracy"]["method_1"] == "ours" else 0.0)
+
+
+def test_analyze_db_report_escapes_participant_text(study, tmp_path):
+    """The report shows participant ids from the database and from downloaded files: markup in them
+    is shown as text. (The server refuses such ids at arrival; the page must not rely on that.)"""
+    from flowcore.batch.study_server_db import StudyDB
+
+    sdir, key = study
+    choose = chooser(key)
+    crit = [c["id"] for c in key["criteria"]]
+    db = StudyDB(tmp_path / "esc.sqlite", key["token"])
+    p, _ = db.arrive("prolific", "<img src=x onerror=alert(1)>", {}, len(key["sets"]), "e" * 32)
+    for t in key["sets"][p.set_no - 1]["trials"]:
+        db.record(p.id, t["trial"], {c: choose(p.set_no, t["trial"], c) for c in crit}, 900)
+    db.finish(p.id, "completed", [])
+    db.close()
+    set1 = key["sets"][0]["trials"]
+    (tmp_path / "f.json").write_text(json.dumps({
+        "format": S.RESPONSE_FORMAT, "study": key["token"], "set": 1, "participant": "<script>alert(2)</script>",
+        "answers": [{"trial": t["trial"], "criterion": c, "choice": choose(1, t["trial"], c)} for t in set1
+                    for c in crit]}))
+    res = subprocess.run([sys.executable, "-m", "flowcore.cli.main", "study", "analyze", str(tmp_path / "f.json"),
+                          "--db", str(tmp_path / "esc.sqlite"), "--key", str(sdir / "private" / "key.json"),
+                          "--out", str(tmp_path / "res")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    page = (tmp_path / "res" / "results.html").read_text()
+    assert "&lt;img src=x onerror=alert(1)&gt;" in page and "<img src=x" not in page
+    assert "&lt;script&gt;alert(2)&lt;/script&gt;" in page and "<script>alert" not in page
+    summary = json.loads((tmp_path / "res" / "summary.json").read_text())
+    assert summary["participants"]["included"] == 2
 
 
 def test_export_csv_lists_every_trial_with_its_clips_and_is_blind(study, tmp_path):
