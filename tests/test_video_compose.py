@@ -145,6 +145,67 @@ def test_side_files(built):
         assert im.width > 320 and im.height > 100
 
 
+_SEEK_PAGE = """<!doctype html>
+<html><head><meta charset="utf-8"></head><body>
+<video id="v" src="{src}" muted preload="auto"></video><canvas id="c" width="{w}" height="{h}"></canvas>
+<pre id="result">pending</pre>
+<script>
+const v = document.getElementById("v"), out = {{}}, seeks = {seeks};
+let i = 0;
+function report() {{ document.getElementById("result").textContent = "FLOW" + "REEL_RESULT:" + JSON.stringify(out); }}
+function next() {{
+  if (i >= seeks.length) {{ report(); return; }}
+  v.currentTime = seeks[i];
+}}
+v.addEventListener("seeked", () => {{
+  const ctx = document.getElementById("c").getContext("2d");
+  ctx.drawImage(v, 0, 0, {w}, {h});
+  const d = ctx.getImageData(0, 0, {w}, {h}).data, cols = {colors}, counts = cols.map(() => 0);
+  for (let p = 0; p < d.length; p += 4)
+    cols.forEach((c, k) => {{ if (Math.abs(d[p] - c[0]) < 25 && Math.abs(d[p + 1] - c[1]) < 25 &&
+                                  Math.abs(d[p + 2] - c[2]) < 25) counts[k]++; }});
+  out["t" + i] = {{time: v.currentTime, readyState: v.readyState, counts}};
+  i++; next();
+}});
+v.addEventListener("canplaythrough", () => {{ out.readyState = v.readyState; out.duration = v.duration; next(); }},
+                   {{once: true}});
+v.addEventListener("error", () => {{ out.error = v.error ? v.error.code : -1; report(); }});
+</script></body></html>
+"""
+
+
+def test_plays_in_chromium_and_seeks_to_a_chapter(built, tmp_path):
+    """Headless Chromium: the MP4 reaches readyState 4 (HAVE_ENOUGH_DATA); seeking to the start of
+    the grid chapter (plus two frames, as a player's chapter list lands on the keyframe) shows the
+    three clips' colours in the drawn frame, and seeking into the text card before it shows none."""
+    import json
+
+    from devkit.browser import dump_dom, extract_result, find_chromium
+
+    if find_chromium() is None:
+        pytest.skip("chromium not installed")
+    d, refs, _ = built
+    mp4 = (d / "videos" / "supp.mp4").resolve()
+    _, chapters = read_ffmetadata(mp4)
+    grid_start = next(c["start"] for c in chapters if c["title"] == "Overview")
+    text_start = next(c["start"] for c in chapters if c["title"] == "Comparisons")
+    page = tmp_path / "seek.html"
+    page.write_text(_SEEK_PAGE.format(src=mp4.as_uri(), w=W, h=H, colors=json.dumps([list(c) for c in COLORS]),
+                                      seeks=json.dumps([grid_start + 2 / FPS, text_start + 2 / FPS])))
+    res = extract_result(dump_dom(page, virtual_time_budget_ms=8000, extra_args=("--allow-file-access-from-files",)))
+    assert res is not None and "error" not in res, res
+    assert res["readyState"] == 4 and abs(res["duration"] - rec_duration(refs)) <= 2 / FPS
+    grid, text = res["t0"], res["t1"]
+    assert abs(grid["time"] - (grid_start + 2 / FPS)) < 1e-3 and grid["readyState"] >= 2
+    cell_px = 0.5 * (W / 4) * (H / 4)        # each cell covers far more than this many pixels at 480x270
+    assert all(c > cell_px for c in grid["counts"]), grid
+    assert all(c < 0.01 * cell_px for c in text["counts"]), text
+
+
+def rec_duration(refs) -> float:
+    return sum(s.section.n_frames for s in video_job(refs).sections) / FPS
+
+
 def test_one_caption_changed_encodes_one_section(tmp_path):
     refs = clips(tmp_path)
     out, secs = tmp_path / "videos", tmp_path / "videos" / "sections"
