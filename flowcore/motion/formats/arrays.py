@@ -17,6 +17,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from flowcore.base.errors import InputError
+from flowcore.motion.formats.registry import HEADER_ERRORS
 
 #: Largest array a motion file may announce (bytes): 10 minutes of 52 SMPL-H joints at 120 fps in
 #: float64 is ~90 MB; 512 MB leaves room and stays far below this machine's memory.
@@ -36,7 +37,7 @@ def npy_header_of(f, path: Path) -> tuple[tuple[int, ...], np.dtype, bool]:
             shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
         else:
             raise ValueError(f"unknown .npy version {version}")
-    except (ValueError, OSError, EOFError, SyntaxError) as exc:
+    except HEADER_ERRORS as exc:
         raise InputError(f"not a readable .npy file ({exc}); expected a NumPy array file", path) from None
     return tuple(int(s) for s in shape), dtype, bool(fortran)
 

@@ -13,6 +13,7 @@ per sample x repetition). A member holds either a flowcore `Motion` (formats wit
 
 from __future__ import annotations
 
+import tokenize
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,9 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from flowcore.base.errors import InputError
+
+#: What numpy's .npy header parser raises on a damaged header (its tokenizer raises TokenError).
+HEADER_ERRORS = (ValueError, OSError, EOFError, SyntaxError, TypeError, tokenize.TokenError, RecursionError)
 
 
 @dataclass(frozen=True)
@@ -160,7 +164,7 @@ def npy_header(path: Path) -> tuple[tuple[int, ...], str] | None:
                 shape, _, dtype = np.lib.format.read_array_header_2_0(f)
             else:
                 return None
-    except (ValueError, OSError, EOFError, SyntaxError):
+    except HEADER_ERRORS:
         return None
     return tuple(int(s) for s in shape), dtype.str if dtype.fields is None else "|V"
 
