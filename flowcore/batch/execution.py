@@ -119,25 +119,43 @@ def api_executor(render: Callable[[dict], dict] | None = None) -> Executor:
 # --------------------------------------------------------------------------------------------------
 
 def import_motion(t: Any):
-    """An `import` task's motion: its file on the flowreel22 topology (or the task's `topology`: a
-    name, a map file or `full`), BVH up axis detected unless given."""
+    """An `import` task's motion: its file read through flowcore.motion.formats (`format`, `fps`,
+    `scale`, `body_model`, `mean`, `std`, `member` as the task gives them). BVH rigs go onto the
+    flowreel22 topology (or the task's `topology`: a name, a map file or `full`), their up axis
+    detected unless given; other formats keep the skeleton they come with (SMPL-22 joints are fitted
+    onto flowreel22, KIT onto kit21)."""
     from flowcore.motion.motion import load_motion, require_frames
 
-    topo = t.params.get("topology")
-    kwargs: dict[str, Any] = {}
+    p = t.params
+    f = str(t.source.file)
+    topo = p.get("topology")
+    kwargs: dict[str, Any] = _format_kwargs(p)
+    bvh = f.lower().endswith((".bvh", ".bvh.gz")) and kwargs.get("format", "auto") in ("auto", "bvh")
     if topo is None:
-        kwargs["topology"] = "flowreel22"
+        if bvh:
+            kwargs["topology"] = "flowreel22"
     elif topo.endswith((".yaml", ".yml")):
         kwargs["topology_map"] = topo
     elif topo != "full":
         kwargs["topology"] = topo
-    if not str(t.source.file).endswith(".npz"):  # BVH up axis (a .npz is Y-up by format)
-        kwargs["up"] = t.params.get("up", "auto")
-    return require_frames(load_motion(t.source.file, **kwargs), t.source.file)
+    if not f.lower().endswith(".npz") or p.get("up") is not None:  # a flowreel .npz is Y-up by format
+        kwargs["up"] = p.get("up", "auto")
+    return require_frames(load_motion(f, **kwargs), f)
+
+
+def _format_kwargs(params: dict) -> dict[str, Any]:
+    """load_motion's format options from a task's params (only those given)."""
+    out: dict[str, Any] = {}
+    for k in ("format", "fps", "body_model", "mean", "std", "member"):
+        if params.get(k) is not None:
+            out[k] = params[k]
+    if params.get("scale") is not None:
+        out["scale"] = float(params["scale"])
+    return out
 
 
 def source_file_motion(t: Any):
-    """A model task's source read from a file (flowreel22)."""
+    """A model task's source read from a file: any format (flowcore.motion.formats), on flowreel22."""
     from flowcore.motion.motion import load_motion, require_frames
 
     return require_frames(load_motion(t.source.file, topology="flowreel22"), t.source.file)

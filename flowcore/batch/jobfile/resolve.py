@@ -372,6 +372,21 @@ class Resolver(PathResolver):
             params = {"prompt": t.prompt, "topology": t.topology, "start": t.start, "seconds": t.seconds}
             if t.up != "auto":  # only when given: the default keeps earlier cache keys valid
                 params["up"] = t.up
+            if t.format != "auto":
+                from flowcore.motion.formats import formats
+
+                readable = sorted(n for n, f in formats().items() if f.read is not None)
+                if t.format not in readable:
+                    raise self.err(f"format: unknown motion format {t.format!r}; expected auto or one of "
+                                   f"{', '.join(readable)} (docs/FORMATS.md)", at("format"))
+            if (t.mean is None) != (t.std is None):
+                raise self.err("mean and std go together: give both (the model's normalisation files) or neither",
+                               at("mean" if t.std is None else "std"))
+            for k in ("format", "fps", "scale", "body_model", "mean", "std", "member"):  # issue 22, when given
+                v = getattr(t, k, None)
+                if v is not None and v != "auto":
+                    params[k] = (str(self.file_path(v, at(k), k, directory=k == "body_model"))
+                                 if k in ("body_model", "mean", "std") else v)
             if t.topology and self._looks_like_path(t.topology):
                 params["topology"] = str(self.file_path(t.topology, at("topology"), "topology",
                                                         suffixes=(".yaml", ".yml")))

@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal, Mapping, Sequence, Union
 
 from pydantic import (
     AfterValidator,
+    BeforeValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -35,7 +36,7 @@ SLUG_RE = re.compile(rf"^{SLUG_PATTERN}$")
 DERIVED_RE = re.compile(r"^[a-z0-9][a-z0-9_.-]*$")
 MAX_ID_LEN = 64
 MAX_DERIVED_ID_LEN = 200
-MOTION_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
+MOTION_SUFFIXES = (".bvh", ".bvh.gz", ".npz", ".npy")  # .npy: HumanML3D / KIT / 263 / MDM (issue 22)
 TASK_KINDS = ("generate", "edit", "retarget", "edit_retarget", "import")
 MAX_EXPANDED_TASKS = 10_000
 PLOT_KINDS = ("contacts", "trajectory", "speed")
@@ -336,6 +337,16 @@ class EditRetargetTask(_ModelTask, _SourceCrop):
     n_avg: Annotated[int, Field(ge=1, le=64)] | None = None
 
 
+def _member(v: Any) -> Any:
+    """One error for a bad `member` (a plain union would report one per branch)."""
+    if v is None or (isinstance(v, int) and not isinstance(v, bool) and v >= 0) or (isinstance(v, str) and v):
+        return v
+    raise ValueError(f"member must be a sample index (0, 1, ...) or a member name (sample00_rep00), got {v!r}")
+
+
+Member = Annotated[Any, BeforeValidator(_member)]
+
+
 class ImportTask(_TaskBase):
     """An existing motion file (a baseline's output, a mocap clip), optionally cropped in time."""
 
@@ -346,6 +357,15 @@ class ImportTask(_TaskBase):
     start: CropStart = 0.0  # seconds
     seconds: CropSeconds | None = None
     up: Literal["auto", "y", "z"] = "auto"  # BVH up axis (flowcore.motion.upaxis): auto-detect, as is, or Z-up
+    # issue 22, flowcore.motion.formats (docs/FORMATS.md): the file's format (auto: from content), its frame
+    # rate where the format has none, a length factor, the SMPL model folder, a 263 model's mean/std, one member
+    format: StrictStr = "auto"
+    fps: Annotated[float, Field(ge=1, le=1000)] | None = None
+    scale: Annotated[float, Field(gt=0)] | None = None
+    body_model: StrictStr | None = None
+    mean: StrictStr | None = None
+    std: StrictStr | None = None
+    member: Member = None  # of a multi-motion file (MDM results.npy): index or name
 
 
 Task = Annotated[
