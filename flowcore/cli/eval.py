@@ -155,6 +155,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     j.add_argument("--limit", type=int, default=None, help="at most N labels (deterministic subset; default all 70)")
     j.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour retrieval row")
     j.add_argument("--no-loo", action="store_true", help="skip the leave-one-out / cross-validation ceiling")
+    j.add_argument("--contents", default=None, metavar="LIST",
+                   help="only these contents (comma list of prompts/bandai.yaml content names; default all)")
+    j.add_argument("--styles", default=None, metavar="LIST",
+                   help="only these styles (comma list; default all)")
+    j.add_argument("--phrasing", choices=["canonical", "heldout"], default="canonical",
+                   help="prompt per label: its canonical training phrasing (default) or one held out of training")
     j.set_defaults(func=run_judge)
 
     r = sub.add_parser("retarget", help="paper Table retargeting on Mixamo pairs, scored as a user sees the output",
@@ -338,6 +344,10 @@ def run_generation(args: argparse.Namespace) -> int:
     return _finish(args, "generation", res, generation_markdown(res), t0)
 
 
+def _names(text: str | None) -> tuple[str, ...] | None:
+    return tuple(x.strip() for x in text.split(",") if x.strip()) or None if text else None
+
+
 def run_judge(args: argparse.Namespace) -> int:
     _setup(args)
     from flowcore.evaluation.judge import JudgeSettings, evaluate_judge, judge_markdown
@@ -346,7 +356,8 @@ def run_judge(args: argparse.Namespace) -> int:
     s = JudgeSettings(seconds=args.seconds, solver=args.solver, steps=args.steps, w_text=args.w_text,
                       w_skel=args.w_skel, postprocess=args.postprocess, heading=args.heading,
                       seeds=max(1, args.seeds), seed=args.seed,
-                      limit=_limit(args.limit), nn=not args.no_nn, loo=not args.no_loo)
+                      limit=_limit(args.limit), nn=not args.no_nn, loo=not args.no_loo,
+                      contents=_names(args.contents), styles=_names(args.styles), phrasing=args.phrasing)
     res = evaluate_judge(args.data, args.checkpoint, s, out_dir=args.out, progress=not args.quiet)
     return _finish(args, "judge", res, judge_markdown(res), t0)
 

@@ -645,6 +645,11 @@ class JudgeSettings:
     limit: int | None = None  # at most N labels (deterministic order)
     nn: bool = True
     loo: bool = True
+    contents: tuple[str, ...] | None = None  # only these contents / styles (None: all of prompts/bandai.yaml)
+    styles: tuple[str, ...] | None = None
+    # the prompt of a label: its canonical training phrasing, or one of its phrasings held out of
+    # training (prompts/bandai.yaml `heldout`; picked by the label's hash), as a user would type it
+    phrasing: str = "canonical"
 
     def resolved(self) -> dict[str, Any]:
         from flowcore.base.defaults import GENERATE as G
@@ -655,7 +660,27 @@ class JudgeSettings:
                 "w_skel": G.w_skel if self.w_skel is None else self.w_skel,
                 "postprocess": G.postprocess if self.postprocess is None else self.postprocess,
                 "heading": self.heading or G.heading,
-                "seeds": self.seeds, "seed": self.seed, "limit": self.limit, "nn": self.nn, "loo": self.loo}
+                "seeds": self.seeds, "seed": self.seed, "limit": self.limit, "nn": self.nn, "loo": self.loo,
+                "contents": list(self.contents) if self.contents else None,
+                "styles": list(self.styles) if self.styles else None, "phrasing": self.phrasing}
+
+
+PHRASINGS = ("canonical", "heldout")
+
+
+def judge_prompt(content: str, style: str, phrasing: str = "canonical") -> str:
+    """A label's prompt (JudgeSettings.phrasing): the canonical phrasing, or a held-out one."""
+    from flowcore.evaluation.editing import label_prompt
+    from flowcore.training.data import bandai_heldout_prompts, unit_hash
+
+    if phrasing == "canonical":
+        return label_prompt(content, style)
+    if phrasing != "heldout":
+        raise InputError(f"phrasing must be one of {', '.join(PHRASINGS)}, not {phrasing!r}")
+    options = bandai_heldout_prompts(content, style)
+    if not options:
+        raise InputError(f"prompts/bandai.yaml holds no held-out phrasing of {content}/{style}")
+    return options[int(unit_hash(f"judge:{content}/{style}") * len(options))]
 
 
 def bandai_label_order() -> tuple[list[str], list[str]]:
@@ -688,10 +713,11 @@ def _generated(engine: Any, labels: Sequence[tuple[str, str]], s: dict[str, Any]
     import json
 
     from flowcore.model import api
-    from flowcore.evaluation.editing import label_prompt
 
     key = json.dumps({"ck": engine.checkpoint_hash, **{k: s[k] for k in ("seconds", "solver", "steps", "w_text",
-                                                                           "w_skel", "postprocess", "heading")}}, sort_keys=True)
+                                                                           "w_skel", "postprocess", "heading")},
+                      **({"phrasing": s["phrasing"]} if s.get("phrasing", "canonical") != "canonical" else {})},
+                     sort_keys=True)
     store: dict[str, np.ndarray] = {}
     if cache is not None and cache.is_file():
         with np.load(cache, allow_pickle=False) as z:
@@ -700,7 +726,7 @@ def _generated(engine: Any, labels: Sequence[tuple[str, str]], s: dict[str, Any]
     clips, times, reused = [], [], 0
     jobs = [(ct, st, s["seed"] + r) for r in range(s["seeds"]) for ct, st in labels]
     for n, (ct, st, seed) in enumerate(jobs):
-        prompt = label_prompt(ct, st)
+        prompt = judge_prompt(ct, st, s.get("phrasing", "canonical"))
         name = f"{ct}/{st}/seed{seed}"
         if name in store:
             pos = store[name]
@@ -777,7 +803,11 @@ def evaluate_judge(data: str | Path, checkpoint: str | Path | None = None, setti
     rows["real"] = score_row(judge, test, real_level=level)
     rows["real_first"] = score_row(judge, [Clip(c.positions[:frames], c.skeleton, c.fps, c.content, c.style, c.name)
                                            for c in test], real_level=level)
-    labels = [(ct, st) for ct in contents for st in styles]
+    for given, known, what in ((s["contents"], contents, "content"), (s["styles"], styles, "style")):
+        bad = [x for x in given or () if x not in known]
+        if bad:
+            raise InputError(f"unknown {what}(s) {', '.join(bad)}; prompts/bandai.yaml has {', '.join(known)}")
+    labels = [(ct, st) for ct in (s["contents"] or contents) for st in (s["styles"] or styles)]
     if s["limit"]:
         labels = sorted(labels, key=_label_hash)[: s["limit"]]
     cache = Path(out_dir) / "judge_generated.npz" if out_dir is not None else None
@@ -829,11 +859,14 @@ def judge_markdown(res: dict[str, Any]) -> str:
     rows = res["rows"]
     L = [f"Independent judge (flowcore/evaluation/judge.py): {len(res['features'])} hand-made features of world-frame joint "
          f"positions; kNN (k={res['classifiers']['knn_k']}) and multinomial logistic regression "
-         f"(C={res['classifiers']['logistic_C']}) fitted only on the {res['train_takes']} real Bandai-2 takes of the "
+         f"(C={res['classifiers']['logistic_C']}) fitted only on the {res['train_takes']} real Bandai takes of the "
          f"train split ({res['classifiers']['implementation']}). Generation: `flowreel generate` defaults "
          f"({s['solver']} x {s['steps']}, w_text {s['w_text']}, w_skel {s['w_skel']}, {s['seconds']:g} s, "
          f"post-processing {'on' if s['postprocess'] else 'off'}), one clip per content x style label "
-         f"x {s['seeds']} seed(s), prompt = the label's canonical phrasing. Chance: content "
+         f"x {s['seeds']} seed(s), prompt = "
+         f"{'the label' + chr(39) + 's canonical phrasing' if s.get('phrasing', 'canonical') == 'canonical' else 'a phrasing of the label held out of training'}"
+         f"{'; contents ' + ', '.join(s['contents']) if s.get('contents') else ''}"
+         f"{'; styles ' + ', '.join(s['styles']) if s.get('styles') else ''}. Chance: content "
          f"{1 / len(res['classes']['content']):.2f}, style {1 / len(res['classes']['style']):.2f}.", ""]
     if "loo" in res:
         lo = res["loo"]
