@@ -14,7 +14,8 @@ Variants (--repeat runs of every measurement, the fastest kept)
                    +faststart)
   flowreel_raster  render_video with backend="raster" (numpy + OpenCV, no GL context; renderer/raster.py),
                    otherwise the defaults; flowreel_raster_*: unpipelined, x264 superfast / veryfast,
-                   no shadows
+                   no shadows; flowreel_raster_grid4 / flowreel_grid4: a 4-character grid (render_grid,
+                   2x2 cells of size/2, so the same frame size; mpl_best draws one character)
   flowreel_*       one lever changed: unpipelined (blocking writes), veryfast[_unpipelined] (the
                    previous default: x264 veryfast, no tune, blocking), superfast, ultrafast without
                    tune, x264 on 1 thread, 256² shadow map, no shadows, no floor, 4x MSAA, no AA,
@@ -495,6 +496,67 @@ def flowreel_variant(ch, size: int, ffmpeg: str, *, repeat: int = 3, pipelined: 
             "settings": {k: v for k, v in settings.items()}}
 
 
+def grid_variant(ch, size: int, ffmpeg: str, *, repeat: int = 3, cells: int = 4, **settings) -> dict:
+    """A 2x2 grid of `cells` characters (the clip at four time offsets), each cell size/2 x size/2,
+    so the frame is size x size like the single-character rows (and mpl_best draws one character:
+    the ratios against it are conservative). render only: the four FrameStreams' frames tiled into
+    arrays; encode only: those frames into ffmpeg; render+encode: renderer.render_grid itself
+    (labels, pipelined writer, the renderer's x264 settings)."""
+    import dataclasses
+
+    import numpy as np
+
+    from renderer import FrameStream, RenderSettings, Scene, render_grid
+    from renderer.settings import H264_TUNE
+
+    half = size // 2
+    s = RenderSettings(width=half, height=half, **settings)
+    chars = []
+    for i in range(cells):
+        sh = (i * ch.n_frames) // cells
+        chars.append(dataclasses.replace(ch, positions=np.roll(ch.positions, -sh, axis=0), label=f"cell {i + 1}",
+                                         contacts=None if ch.contacts is None else np.roll(ch.contacts, -sh, axis=0)))
+    scenes = [Scene([c]) for c in chars]
+    streams = [FrameStream(sc, s.replace(show_labels=False)) for sc in scenes]
+    for f in streams:
+        f.frame(0)
+    n = min(f.n_frames for f in streams)
+    frames: list = []
+
+    def render_only():
+        frames.clear()
+        t0, c0 = time.perf_counter(), time.process_time()
+        for k in range(n):
+            t = [f.frame(k) for f in streams]
+            frames.append(np.concatenate([np.concatenate(t[0:2], axis=1), np.concatenate(t[2:4], axis=1)], axis=0))
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    render_s, render_cpu = _best(render_only, repeat)
+    h, w = frames[0].shape[:2]
+    enc_only, _, _, enc_cpu = _best(lambda: _timed_encode(iter(frames), ffmpeg, w, h, ch.fps, s.preset, H264_TUNE),
+                                    repeat)
+    frames.clear()
+    for f in streams:
+        f.close()
+
+    def render_encode():
+        with tempfile.TemporaryDirectory() as d:
+            c0, k0 = cpu_clock()
+            t0 = time.perf_counter()
+            res = render_grid(scenes, s, Path(d) / "grid.mp4")
+            dt = time.perf_counter() - t0
+            c1, k1 = cpu_clock()
+        return dt, (c1 - c0) + (k1 - k0), res.frames
+
+    enc_s, total_cpu, n2 = _best(render_encode, repeat)
+    return {"render_fps": n / render_s, "render_encode_fps": n2 / enc_s, "encode_only_fps": n / enc_only,
+            "render_cpu_ms": 1e3 * render_cpu / n, "encode_cpu_ms": 1e3 * enc_cpu / n,
+            "total_cpu_ms": 1e3 * total_cpu / n2, "render_ms_per_frame": 1e3 * render_s / n,
+            "encode_ms_per_frame": 1e3 * enc_only / n, "frames": n2, "size": [w, h], "pipelined": True,
+            "x264": f"{s.preset}" + (f" tune {H264_TUNE}" if H264_TUNE else "") + " 2x2",
+            "settings": {"cells": cells, **settings}}
+
+
 def flowreel_subprocess(ch, size: int, env: dict, **kw) -> dict:
     """flowreel_variant in a fresh process with extra environment variables (e.g. LP_NUM_THREADS,
     which llvmpipe reads once per process)."""
@@ -556,10 +618,12 @@ def mpl_variant(gen, P, parents, size: int, ffmpeg: str, fps: float, repeat: int
             "size": [w, h], "pipelined": False, "x264": preset + (f" tune {tune}" if tune else "")}
 
 
-def quality_check(ch, size: int, ffmpeg: str, out_dir: Path | None) -> dict:
+def quality_check(ch, size: int, ffmpeg: str, out_dir: Path | None, backend: str = "gl",
+                  presets: tuple = ()) -> dict:
     """SSIM (ffmpeg's ssim filter, all planes) of the default encode against the previous default
     (x264 veryfast, no tune) and of both against the rendered frames; file sizes; with out_dir,
-    frame 60 of each decoded video as PNG (to look at)."""
+    frame 60 of each decoded video as PNG (to look at). `backend`: who draws the frames; `presets`:
+    further x264 presets (no tune) measured the same way (SSIM against the frames, kB)."""
     import re
 
     from renderer import FrameStream, RenderSettings, Scene
@@ -569,13 +633,15 @@ def quality_check(ch, size: int, ffmpeg: str, out_dir: Path | None) -> dict:
     res: dict = {}
     with tempfile.TemporaryDirectory() as d:
         src = Path(d) / "src.rgb"
-        with FrameStream(Scene([ch]), RenderSettings(width=size, height=size)) as fs, open(src, "wb") as f:
+        with FrameStream(Scene([ch]), RenderSettings(width=size, height=size, backend=backend)) as fs, \
+                open(src, "wb") as f:
             frames = [fs.frame(k) for k in range(fs.n_frames)]
             for img in frames:
                 f.write(img.tobytes())
             fps = fs.fps
         paths = {}
-        for name, preset, tune in (("default", H264_PRESET, H264_TUNE), ("veryfast", "veryfast", None)):
+        for name, preset, tune in (("default", H264_PRESET, H264_TUNE), ("veryfast", "veryfast", None),
+                                   *((p, p, None) for p in presets if p != "veryfast")):
             paths[name] = Path(d) / f"{name}.mp4"
             with VideoWriter(paths[name], size, size, fps, preset=preset, tune=tune) as vw:
                 for img in frames:
@@ -591,7 +657,10 @@ def quality_check(ch, size: int, ffmpeg: str, out_dir: Path | None) -> dict:
 
         res["ssim_default_vs_veryfast"] = ssim(paths["default"], ["-i", str(paths["veryfast"])])
         res["ssim_default_vs_frames"] = ssim(paths["default"], raw)
-        res["ssim_veryfast_vs_frames"] = ssim(paths["veryfast"], raw)
+        for name in paths:
+            if name != "default":
+                res[f"ssim_{name}_vs_frames"] = ssim(paths[name], raw)
+        res["backend"] = backend
         res["default_x264"] = f"{H264_PRESET}" + (f" tune {H264_TUNE}" if H264_TUNE else "") + " crf 20"
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -643,11 +712,18 @@ def _one_round(ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
     # the raster backend (numpy + OpenCV, no GL; renderer/raster.py): the default as render_video
     # draws it, then its encoder levers (x264 presets re-measured on raster frames)
     res["flowreel_raster"] = flowreel_variant(ch, size, ffmpeg, api=True, backend="raster", **fr)
-    res["flowreel_raster_unpipelined"] = flowreel_variant(ch, size, ffmpeg, pipelined=False, backend="raster", **fr)
-    res["flowreel_raster_superfast"] = flowreel_variant(ch, size, ffmpeg, preset="superfast", backend="raster", **fr)
-    res["flowreel_raster_veryfast"] = flowreel_variant(ch, size, ffmpeg, preset="veryfast", tune=None,
-                                                       backend="raster", **fr)
-    res["flowreel_raster_no_shadows"] = flowreel_variant(ch, size, ffmpeg, shadows=False, backend="raster", **fr)
+    if "raster_levers" not in skip:
+        res["flowreel_raster_unpipelined"] = flowreel_variant(ch, size, ffmpeg, pipelined=False, backend="raster",
+                                                              **fr)
+        res["flowreel_raster_superfast"] = flowreel_variant(ch, size, ffmpeg, preset="superfast", backend="raster",
+                                                            **fr)
+        res["flowreel_raster_veryfast"] = flowreel_variant(ch, size, ffmpeg, preset="veryfast", tune=None,
+                                                           backend="raster", **fr)
+        res["flowreel_raster_no_shadows"] = flowreel_variant(ch, size, ffmpeg, shadows=False, backend="raster", **fr)
+    # a 4-character grid (2x2 cells of size/2: the same frame size), raster and GL, through render_grid
+    if "grid" not in skip:
+        res["flowreel_raster_grid4"] = grid_variant(ch, size, ffmpeg, backend="raster", **fr)
+        res["flowreel_grid4"] = grid_variant(ch, size, ffmpeg, backend="gl", **fr)
     if "gl_levers" in skip:
         return _mpl_rounds(res, ch, P, parents, size, ffmpeg, skip, args)
     res["flowreel_unpipelined"] = flowreel_variant(ch, size, ffmpeg, pipelined=False, **fr)
@@ -680,6 +756,7 @@ def _mpl_rounds(res: dict, ch, P, parents, size: int, ffmpeg: str, skip: set, ar
     """The matplotlib and pyrender variants of a round (added to `res`)."""
     if "mpl_mdm" not in skip:
         res["mpl_mdm"] = mpl_variant(mpl_mdm_frames, P, parents, size, ffmpeg, ch.fps, 1, save=mpl_mdm_save)
+    if "mpl_mdm" not in skip and "mpl_extra" not in skip:
         res["mpl_mdm_canvas_draw"] = mpl_variant(mpl_mdm_draw_frames, P, parents, size, ffmpeg, ch.fps, 1)
         # MDM exactly as shipped encodes with matplotlib's defaults (x264 medium, CRF 23): for the
         # comparison with the 16 fps of the reference notes only, not for the ratios
@@ -689,6 +766,7 @@ def _mpl_rounds(res: dict, ch, P, parents, size: int, ffmpeg: str, skip: set, ar
         res["mpl_mdm_x264_default"] = mdm_default
     if "mpl_best" not in skip:
         res["mpl_best"] = mpl_variant(mpl_best_frames, P, parents, size, ffmpeg, ch.fps, 1)
+    if "mpl_best" not in skip and "mpl_extra" not in skip:
         # not for the ratios (matplotlib keeps its encoder settings): mpl_best with flowreel's x264
         from renderer.settings import H264_PRESET, H264_TUNE
         res["mpl_best_flowreel_x264"] = mpl_variant(mpl_best_frames, P, parents, size, ffmpeg, ch.fps, 1,
@@ -711,7 +789,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pyrender-python", default=str(Path(tempfile.gettempdir()) / "pyrender-venv" / "bin" / "python"),
                     help="python of a throwaway venv with `pip install pyrender 'numpy<2'` (skipped if missing)")
     ap.add_argument("--skip", default="", help="comma-separated variants to skip (mpl_mdm, mpl_best, pyrender, lp, "
-                                               "osmesa, quality, gl_levers = the GL rows other than the default)")
+                                               "osmesa, quality, gl_levers = the GL rows other than the default, "
+                                               "raster_levers, grid, mpl_extra = the matplotlib rows not "
+                                               "used for ratios)")
     ap.add_argument("--repeat", type=int, default=3, help="rounds over all variants; per variant the best fps "
                                                           "and the lowest CPU ms of the rounds are kept")
     ap.add_argument("--frames-dir", type=Path, default=None, help="write frame 60 of the default and the veryfast "
@@ -719,6 +799,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--profile", action="store_true",
                     help="only print flowreel's CPU ms per frame per GL stage (Engine.profile) and exit")
+    ap.add_argument("--stills", type=Path, default=None,
+                    help="only write frame --still-frame of the clip drawn by GL and by raster side by side (GL left) "
+                         "at the first --sizes size, stick and mannequin, as DIR/raster-vs-gl-<style>.png, and exit")
+    ap.add_argument("--still-frame", type=int, default=60)
     args = ap.parse_args(argv)
 
     sys.path.insert(0, str(REPO))
@@ -736,6 +820,9 @@ def main(argv: list[str] | None = None) -> int:
     results: dict = {"clip": src, "frames": ch.n_frames, "joints": ch.n_joints, "gl": backend.describe(),
                      "load_before": load, "sizes": {}}
     P, parents = ch.positions, np.asarray(ch.parents)
+    if args.stills is not None:
+        write_stills(args.clip, int(args.sizes.split(",")[0]), args.still_frame, args.stills)
+        return 0
     if args.profile:
         from renderer import FrameStream, RenderSettings, Scene
 
@@ -765,14 +852,46 @@ def main(argv: list[str] | None = None) -> int:
         if "quality" not in skip:
             results.setdefault("quality", {})[size] = quality_check(
                 ch, size, ffmpeg, args.frames_dir / str(size) if args.frames_dir else None)
+            # the x264 presets re-measured on raster frames (SSIM against the frames, file size)
+            results.setdefault("quality_raster", {})[size] = quality_check(
+                ch, size, ffmpeg, args.frames_dir / f"{size}_raster" if args.frames_dir else None, backend="raster",
+                presets=("superfast", "veryfast", "faster"))
         results["sizes"][size] = res
         _print_table(size, res, results.get("quality", {}).get(size))
+        if results.get("quality_raster", {}).get(size):
+            print(f"  quality (raster frames): {results['quality_raster'][size]}")
     results["load_after"] = os.getloadavg()
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=1))
         print(f"wrote {args.json}")
     return 0
+
+
+def write_stills(clip: Path, size: int, frame: int, out_dir: Path) -> None:
+    """The same frame of the clip (captioned, labelled, as render_video draws it) from both backends,
+    GL left and raster right at the same size, one PNG per style; prints the SSIM of each pair."""
+    import numpy as np
+    from PIL import Image
+    from skimage.metrics import structural_similarity
+
+    from flowcore.batch.character import motion_to_character
+    from flowcore.cli.render import load_motion_checked
+    from renderer import FrameStream, RenderSettings, Scene
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    m = load_motion_checked(str(clip))
+    for style in ("stick", "mannequin"):
+        ch = motion_to_character(m, label="bandai walk", style=style)
+        imgs = []
+        for be in ("gl", "raster"):
+            with FrameStream(Scene([ch], caption="a person walks"),
+                             RenderSettings(width=size, height=size, backend=be)) as fs:
+                imgs.append(fs.frame(frame))
+        path = out_dir / f"raster-vs-gl-{style}.png"
+        Image.fromarray(np.concatenate(imgs, axis=1)).save(path, optimize=True)
+        ssim = structural_similarity(imgs[0], imgs[1], channel_axis=2, data_range=255)
+        print(f"{path}: frame {frame}, {size}x{size} each, GL left, raster right, SSIM {ssim:.3f}")
 
 
 def _print_table(size: int, res: dict, quality: dict | None = None) -> None:

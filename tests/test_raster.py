@@ -153,7 +153,7 @@ def test_an_arm_behind_the_body_is_hidden():
 def test_feet_meet_their_shadow_on_the_floor():
     """At a contact frame the foot's lowest pixels and the floor shadow meet at the projected
     floor point under the foot (y = 0): the shadow mask (frame with shadows darker than without)
-    and the figure mask (flat figure on no floor) both reach within 2 px of it."""
+    and the figure mask (flat figure on no floor) both reach within 3 px of it."""
     ch = walking_character(n_frames=60, label="f")
     k = int(np.nonzero(ch.contacts.any(axis=1))[0][len(np.nonzero(ch.contacts.any(axis=1))[0]) // 2])
     s = PLAIN.replace(backend="raster", trail=False, contact_markers=False, floor_y=0.0)
