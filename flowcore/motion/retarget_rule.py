@@ -9,8 +9,15 @@ the ground truth instead
   mean), applied to the midpoint of the two UpLeg joints, not to the Hips joint;
 - takes the height from ground contact: each ankle stands at the target's rest ankle height plus
   s x the source ankle's height above the source's rest ankle height, and the hips follow from the
-  leg chain (the mean of the two legs' answers); in sitting / lying frames (the pelvis far from
-  above the ankles) it is closer to the hip-height ratio, so there the rule blends back to it;
+  leg chain (the two legs' answers, weighted toward the lower foot); in sitting / lying frames (the
+  pelvis far from above the ankles) it is closer to the hip-height ratio, so there the rule blends
+  back to it;
+- with the heel raised (the source's toe at its rest height, its ankle above) the toe carries the
+  contact (RuleSettings.contact = "foot", the default): the toe stands at the target's rest toe
+  height (+ s x the source toe's lift) and the ankle over it by the target's own foot at the foot's
+  world orientation. The ankle rule alone lifts a big-footed target (BigVegas: ankle 27 cm above the
+  floor at rest, Kaya 10) by s x the source's heel lift and put the rule behind Copy on such pairs
+  (Kaya -> BigVegas 'Running': hips error 9.3 cm vs Copy 8.6; foot contact 7.6);
 - re-solves the legs (two-bone IK) so the ankles land there while each foot keeps its world
   orientation; spine, arms and head keep the source's local rotations.
 
@@ -54,7 +61,20 @@ class RuleSettings:
     sit_lo: float = 0.5
     sit_hi: float = 0.8
     smooth_s: float = 0.25
-    anchor: str = "start"  # path scaled about the first frame ("start", as Copy) or the world origin ("origin")
+    # the path is scaled about the world origin, as Mixamo's retargets are (hips error, no alignment,
+    # on every leave-one-character-out fold's validation pairs: 4.2-5.0 cm vs 5.4-6.1 about the
+    # first frame; MSE-neutral); "start": about the first frame, the output starting where `out` does
+    anchor: str = "origin"
+    # how the two legs' root heights combine: their mean (stance_cm = 0), or weighted toward the
+    # leg whose source foot is lower above its rest height (softmin with this temperature, cm)
+    stance_cm: float = 2.0
+    # where each foot meets the ground: "ankle" (the ankle's lift above its rest height, x s) or
+    # "foot" (the lower of ankle and toe: with the heel raised the toe carries the contact, and the
+    # ankle stands over the target's toe by the target's own foot at the foot's world orientation)
+    contact: str = "foot"
+    pivot_cm: float = 1.0  # softmin temperature between the ankle and the toe pivot (contact "foot")
+    # defaults (contact, stance_cm, anchor) chosen on leave-one-character-out validation folds:
+    # scripts/retarget_folds.py, docs/results/retarget_folds.md
 
 
 def _leg_index(sk: Skeleton) -> dict[str, tuple[int, ...]]:
@@ -79,13 +99,25 @@ def build_scale(source: Skeleton, target: Skeleton) -> float:
     return build_measure(target) / build_measure(source)
 
 
-def rest_ankle_heights(sk: Skeleton, rest_root_height: float | None = None) -> np.ndarray:
-    """[2] (left, right) rest ankle heights above the floor (cm): above the lowest rest foot joint,
-    or above root - rest_root_height when the root OFFSET y is given."""
+def rest_foot_heights(sk: Skeleton, rest_root_height: float | None = None) -> np.ndarray:
+    """[2, 2] rest heights above the floor (cm) of (left, right) x (ankle, toe): above the lowest rest
+    foot joint, or above root - rest_root_height when the root OFFSET y is given."""
     rp, legs = sk.rest_positions(), _leg_index(sk)
     floor = (rp[0, 1] - rest_root_height) if rest_root_height is not None else \
         min(rp[j, 1] for s in SIDES for j in legs[s][2:])
-    return np.array([rp[legs[s][2], 1] - floor for s in SIDES])
+    return np.array([[rp[legs[s][2], 1] - floor, rp[legs[s][3], 1] - floor] for s in SIDES])
+
+
+def rest_ankle_heights(sk: Skeleton, rest_root_height: float | None = None) -> np.ndarray:
+    """[2] (left, right) rest ankle heights above the floor (cm) (rest_foot_heights)."""
+    return rest_foot_heights(sk, rest_root_height)[:, 0]
+
+
+def _softmin_weights(x: np.ndarray, temp: float) -> np.ndarray:
+    """Weights over the last axis, toward its smallest entries (temperature `temp`, same unit as x)."""
+    z = -(x - x.min(-1, keepdims=True)) / temp
+    e = np.exp(z)
+    return e / e.sum(-1, keepdims=True)
 
 
 def bvh_rest_root_height(path: str | Path) -> float:
@@ -159,8 +191,10 @@ def place_by_rule(out: Motion, source: Motion, settings: RuleSettings = RuleSett
     `*_root_height`: the rest root OFFSET y (cm) of each skeleton where known (rest_ankle_heights)."""
     if out.n_frames != source.n_frames:
         raise ValueError(f"place_by_rule: {out.n_frames} output frames vs {source.n_frames} source frames")
-    if settings.path not in ("rule", "keep") or settings.anchor not in ("start", "origin"):
-        raise ValueError(f"RuleSettings: path 'rule' | 'keep', anchor 'start' | 'origin'; got {settings}")
+    if settings.path not in ("rule", "keep") or settings.anchor not in ("start", "origin") \
+            or settings.contact not in ("ankle", "foot"):
+        raise ValueError(f"RuleSettings: path 'rule' | 'keep', anchor 'start' | 'origin', contact 'ankle' | 'foot'; "
+                         f"got {settings}")
     from flowcore.motion.kinematics import fk_numpy
 
     S, T = source.skeleton, out.skeleton
@@ -179,12 +213,23 @@ def place_by_rule(out: Motion, source: Motion, settings: RuleSettings = RuleSett
             xz = xz - xz[0] + out.root_pos[0, [0, 2]]
         root[:, [0, 2]] = xz
 
-    a_s = rest_ankle_heights(S, source_root_height)
-    a_t = rest_ankle_heights(T, target_root_height)
-    want = np.stack([a_t[k] + s * (ps[:, ls[side][2], 1] - a_s[k]) for k, side in enumerate(SIDES)], -1)  # [T, 2]
+    f_s = rest_foot_heights(S, source_root_height)  # [2 sides, (ankle, toe)]
+    f_t = rest_foot_heights(T, target_root_height)
+    ank_s = np.stack([ps[:, ls[side][2], 1] for side in SIDES], -1)  # [T, 2] source ankle heights
+    lift_a = ank_s - f_s[:, 0]  # the source ankle above its rest height (cm)
+    want = f_t[:, 0] + s * lift_a  # [T, 2] ankle heights asked for, ankle pivot
+    lift = lift_a
+    if settings.contact == "foot":
+        lift_t = np.stack([ps[:, ls[side][3], 1] for side in SIDES], -1) - f_s[:, 1]  # source toe above rest
+        drop = np.stack([rel[:, lt[side][2], 1] - rel[:, lt[side][3], 1] for side in SIDES], -1)  # target ankle over toe
+        want_t = f_t[:, 1] + s * lift_t + drop  # ankle heights asked for, toe pivot
+        pw = _softmin_weights(np.stack([lift_a, lift_t], -1), settings.pivot_cm)  # [T, 2, 2]
+        want = pw[..., 0] * want + pw[..., 1] * want_t
+        lift = np.minimum(lift_a, lift_t)
     from_leg = want - np.stack([rel[:, lt[side][2], 1] for side in SIDES], -1)  # root y each leg asks for
     w = sitting_weight(ps, ls, source.fps, settings)  # [T]
-    root[:, 1] = w * from_leg.mean(-1) + (1.0 - w) * out.root_pos[:, 1]
+    legw = _softmin_weights(lift, settings.stance_cm) if settings.stance_cm > 0 else np.full_like(lift, 0.5)
+    root[:, 1] = w * (legw * from_leg).sum(-1) + (1.0 - w) * out.root_pos[:, 1]
     if settings.ik:
         now = root[:, 1:2] + np.stack([rel[:, lt[side][2], 1] for side in SIDES], -1)  # ankle y after the root move
         local = _solve_ankles(local, root, T, lt, now + w[:, None] * (want - now))
