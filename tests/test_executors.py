@@ -86,8 +86,9 @@ def test_stages_follow_dependency_depth(tmp_path, data_root):
 
 
 def test_model_stages_then_render_stage_give_the_local_result(tmp_path, data_root):
-    job = load_job(write(tmp_path, chain_job(2)), data_root)
-    ref = run_job(job, tmp_path / "ref", RunOptions(pages=False))
+    # a job file that asks for Slurm: its members' stages and slices run here, locally
+    job = load_job(write(tmp_path, chain_job(2, extra="executor: {kind: slurm, members: 2}\n")), data_root)
+    ref = run_job(job, tmp_path / "ref", RunOptions(executor="local", pages=False))
     assert ref.code == 0
     for stage in ("model:0", "model:1", "render"):
         res = run_job(job, tmp_path / "st", RunOptions(stage=stage, shard=(1, 1), pages=False))

@@ -81,10 +81,13 @@ def parse_stage(stage: str | None) -> tuple[int | None, bool]:
 
 def run_job(job: Job, out_root: str | Path, options: Any) -> Any:
     """Run `job` through its executor (flowcore.batch.executors): `options.executor` (the command
-    line) or the job file's `executor.kind`, the local pool by default. Returns an Outcome."""
+    line) or the job file's `executor.kind`, the local pool by default. A slice (`--shard`), a stage
+    or a merge is what a cluster member runs: here, locally, whatever the job file's kind. Returns an
+    Outcome."""
     from flowcore.batch.executors import get_executor
 
-    kind = options.executor or (job.executor.kind if job.executor is not None else "local")
+    member = options.shard is not None or options.merge or options.stage is not None
+    kind = options.executor or ("local" if member or job.executor is None else job.executor.kind)
     return get_executor(kind).run(job, Path(out_root), options)
 
 

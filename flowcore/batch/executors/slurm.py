@@ -113,7 +113,12 @@ def pages_script(cmd: list[str], layout: Layout) -> str:
 set -u
 echo "{WRAPPER_PREFIX} pages: start on $(hostname) at $(date -u +%FT%TZ)"
 export PYTHONUNBUFFERED=1
-exec {' '.join(q(c) for c in cmd)}
+{' '.join(q(c) for c in cmd)}
+rc=$?
+# exit 1: pages and run.json built, some task failed or is missing (run.json, flowreel status say which)
+if [ $rc -eq 1 ]; then echo "{WRAPPER_PREFIX} pages: built; some tasks failed or are missing"; exit 0; fi
+echo "{WRAPPER_PREFIX} pages: exit $rc"
+exit $rc
 """
 
 
@@ -156,7 +161,7 @@ class SlurmExecutor(JobExecutor):
                      f"follow with: flowreel status {job.file}" + (f" --out-root {out_root}" if str(out_root) != "out"
                                                                     else "")]
             return Outcome(code=0, lines=lines, summary={"submission": sub})
-        return self.follow(job, layout, sub, options)
+        return self.follow(job, out_root, layout, sub, options)
 
     # ---- submission
     def submit(self, job: Any, out_root: Path, layout: Layout, options: RunOptions) -> dict:
@@ -175,7 +180,8 @@ class SlurmExecutor(JobExecutor):
         for f in (sdir / "failed").glob("*.json"):  # this submission's members record their own
             f.unlink(missing_ok=True)
         base = [sys.executable, "-m", "flowcore.cli.main", "run", str(Path(job.file).resolve()),
-                "--out-root", str(Path(out_root).resolve()), "--data-root", str(job.data_root)]
+                "--out-root", str(Path(out_root).resolve()), "--data-root", str(job.data_root),
+                "--executor", "local"]
         extra: list[str] = []
         if options.only:
             extra += ["--only", *options.only]
@@ -228,9 +234,9 @@ class SlurmExecutor(JobExecutor):
         return record
 
     # ---- --wait
-    def follow(self, job: Any, layout: Layout, sub: dict, options: RunOptions) -> Outcome:
+    def follow(self, job: Any, out_root: Path, layout: Layout, sub: dict, options: RunOptions) -> Outcome:
         """Block until every job of `sub` left the queue, printing progress when it changes; then the
-        merge's run.json decides the exit status."""
+        merge's run.json decides the exit status (with --no-pages, the cache: every selected task made)."""
         ids = [s["job_id"] for s in sub["stages"]]
         total = len(job.tasks)
         t0, last = time.monotonic(), ""
@@ -248,11 +254,13 @@ class SlurmExecutor(JobExecutor):
             if not any(v["state"] in ACTIVE for v in states.values()):
                 break
             time.sleep(options.poll_s)
+        if not options.pages:
+            return self._cache_outcome(job, out_root, layout, sub, options)
         try:
             man = json.loads(layout.run_json.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             man = None
-        if man is None or not options.pages or man.get("finished", "") < sub["submitted"]:
+        if man is None or man.get("finished", "") < sub["submitted"]:
             return Outcome(code=1, lines=[f"the merge did not write {layout.run_json}; see flowreel status "
                                           f"{job.file}"], summary={"submission": sub})
         tasks = man.get("tasks", {})
@@ -270,3 +278,27 @@ class SlurmExecutor(JobExecutor):
         return Outcome(code=0 if ok else 1, lines=lines,
                        summary={"out_dir": str(layout.root), "manifest": str(layout.run_json), "ok": ok,
                                 "counts": counts, "failed": failed, "submission": sub})
+
+    @staticmethod
+    def _cache_outcome(job: Any, out_root: Path, layout: Layout, sub: dict, options: RunOptions) -> Outcome:
+        """--wait --no-pages: no merge writes run.json, so the cache says what was made (and the
+        members' error.txt files or failure records why not)."""
+        from flowcore.batch.executors.state import member_failures
+        from flowcore.batch.runner import Runner, default_executor
+
+        runner = Runner(job, out_root, default_executor(), only=options.only)
+        records = runner.survey()
+        died = member_failures(job, layout)
+        counts: dict[str, int] = {}
+        failed: dict[str, str | None] = {}
+        for t in runner.selected:
+            r = records[t]
+            state = "done" if r.status == "cached" else r.status
+            counts[state] = counts.get(state, 0) + 1
+            if state != "done":
+                failed[t] = r.error or died.get(t) or state
+                print(f"  {t}: {state} ({failed[t]})", file=sys.stderr)
+        lines = ["tasks: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())), f"out: {layout.root}"]
+        return Outcome(code=0 if not failed else 1, lines=lines,
+                       summary={"out_dir": str(layout.root), "ok": not failed, "counts": counts, "failed": failed,
+                                "submission": sub})

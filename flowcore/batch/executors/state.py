@@ -104,8 +104,9 @@ def active(sub: dict) -> list[str]:
                    if v["state"] in ACTIVE})
 
 
-def last_line(path: Path, skip_wrapper: bool = True) -> str | None:
-    """The last non-empty line of a log (its last 64 KiB), skipping the member script's own lines."""
+def last_line(path: Path, skip_wrapper: bool = True, about: str | None = None) -> str | None:
+    """The last non-empty line of a log (its last 64 KiB), skipping the member script's own lines;
+    with `about`, the last line that names it (a task id), else the last line."""
     try:
         with open(path, "rb") as fh:
             fh.seek(0, 2)
@@ -113,11 +114,12 @@ def last_line(path: Path, skip_wrapper: bool = True) -> str | None:
             text = fh.read().decode("utf-8", errors="replace")
     except OSError:
         return None
-    for line in reversed(text.splitlines()):
-        line = line.strip()
-        if line and not (skip_wrapper and line.startswith(WRAPPER_PREFIX)):
-            return line[:500]
-    return None
+    lines = [ln.strip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln and not (skip_wrapper and ln.startswith(WRAPPER_PREFIX))]
+    if about is not None:
+        named = [ln for ln in lines if about in ln]
+        lines = named or lines
+    return lines[-1][:500] if lines else None
 
 
 def member_logs(layout: Layout, sub: dict) -> dict[tuple[str, int], Path]:

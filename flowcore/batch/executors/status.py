@@ -42,7 +42,7 @@ def job_status(job: Any, out_root: str | Path) -> dict[str, Any]:
                 stage = f"model:{runner.depth[tid]}" if "render" not in (rec.error or "") else "render"
                 log = logs.get((stage, assign[tid] - 1))
                 if log is not None and log.is_file():
-                    info["log"], info["last_line"] = str(log), last_line(log)
+                    info["log"], info["last_line"] = str(log), last_line(log, about=tid)
         elif rec.error and state != "done":
             info["why"] = rec.error
         tasks[tid] = info
