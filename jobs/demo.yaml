@@ -116,3 +116,16 @@ study:
   items:
     - {source: walk, a: walk-tired, b: walk-tired-strong}
     - {source: walk, a: walk-energetic, b: walk-energetic-strong}
+
+# A short supplementary video of the demo (docs/VIDEO.md): a title card and two comparisons, 720p,
+# ~10 s. `flowreel run` builds it after the pages (out/demo/videos/demo.mp4 with chapters, WebVTT,
+# poster and contact sheet); `flowreel video jobs/demo.yaml` rebuilds it alone.
+videos:
+  - id: demo
+    size: [1280, 720]
+    fps: 30
+    max_mb: 10
+    sections:
+      - {kind: title, text: "flowreel demo", subtitle: "Generate, edit, retarget", seconds: 2}
+      - {kind: comparison, comparison: overview, caption: "One walk: generated, edited, retargeted, and both at once"}
+      - {kind: comparison, comparison: retarget-vs-copy, caption: "Retargeting to a child: ours beside the Copy baseline"}

@@ -131,6 +131,20 @@ def test_example_supplementary_job_plans_its_videos(data_root):
     assert any(v.anonymous for v in videos)
 
 
+def test_demo_job_ends_with_a_short_video():
+    """jobs/demo.yaml (the README's first command) plans one short video: a title card and two of
+    its comparisons, at 720p, far inside its budget, so the demo stays quick."""
+    from flowcore.batch.jobs import load_job
+    from flowcore.batch.videos import plan_job_videos
+
+    job = load_job(REPO / "jobs" / "demo.yaml")
+    (v,) = plan_job_videos(job)
+    assert v.id == "demo" and (v.width, v.height) == (1280, 720)
+    assert [s.kind for s in v.sections] == ["title", "comparison", "comparison"]
+    assert [s.comparison for s in v.sections[1:]] == ["overview", "retarget-vs-copy"]
+    assert [len(s.cells) for s in v.sections[1:]] == [4, 3] and not v.anonymous
+
+
 # --------------------------------------------------------------------------------------------------
 # A real run
 # --------------------------------------------------------------------------------------------------
