@@ -46,13 +46,14 @@ import tempfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
 from flowcore.base.atomic import atomic_output, atomic_write_bytes, atomic_write_text
 from flowcore.base.errors import InputError
-from flowcore.batch.jobs import PlannedItem, PlannedStudy
+if TYPE_CHECKING:  # the server imports this module and needs no job-file machinery
+    from flowcore.batch.jobs import PlannedItem, PlannedStudy
 
 KEY_FORMAT = "flowreel-study-key"
 RESPONSE_FORMAT = "flowreel-study-response"

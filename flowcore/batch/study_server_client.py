@@ -143,9 +143,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(study_dir: Path, db: Path, port: int, extra: Sequence[str] = (), timeout_s: float = 60.0,
+def start_server(study_dir: Path, db: Path, port: int, extra: Sequence[str] = (), timeout_s: float = 180.0,
                  log: Path | None = None) -> subprocess.Popen:
-    """`flowreel study serve` in a subprocess, returned once it answers GET / (or raises with its log)."""
+    """`flowreel study serve` in a subprocess, returned once it answers GET / (or raises with its log).
+    `timeout_s` is generous: on a loaded machine (the project's 2 shared cores) the imports alone
+    have taken tens of seconds."""
     cmd = [sys.executable, "-m", "flowcore.cli.main", "study", "serve", str(study_dir), "--port", str(port),
            "--db", str(db), *extra]
     sink = open(log, "ab") if log else subprocess.DEVNULL

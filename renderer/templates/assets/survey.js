@@ -160,7 +160,12 @@
     show($('done-code-box'), !!out.code);
     $('done-code').textContent = out.code || '';
     show($('done-link-box'), !!out.redirect);
-    if (out.redirect) { $('done-link').setAttribute('href', out.redirect); }
+    if (out.redirect) {
+      $('done-link').setAttribute('href', out.redirect);
+      $('done-link').textContent = {prolific: 'Return to Prolific to complete your submission',
+                                    mturk: 'Submit the HIT', sona: 'Return to SONA for your credit'}[d.platform]
+                                   || 'Continue';
+    }
     st.finished = st.finished || new Date().toISOString();
     save();
     Array.prototype.forEach.call(document.querySelectorAll('video'), function (v) { v.pause(); });
