@@ -683,3 +683,32 @@ def _fuzz_seeds(factory) -> list[bytes]:
         _SEEDS.extend((d / n).read_bytes() for n in ("j.npy", "f.npy", "k.npy", "r.npy"))
         quiet_read(d / "j.npy")  # imports (torch: seconds on a busy machine) before any example is timed
     return _SEEDS
+
+
+# --------------------------------------------------------------------------------------------------
+# flowreel render (raster backend: no GL needed; tiny frames, a few of them)
+# --------------------------------------------------------------------------------------------------
+
+def test_render_mdm_results_writes_one_video_per_sample(tmp_path, capsys):
+    pytest.importorskip("cv2")
+    import imageio.v3 as iio
+
+    mdm_results(tmp_path / "results.npy", num_samples=2, num_repetitions=1, tmax=12)
+    np.save(tmp_path / "012314.npy", processed(smpl_clip(12, seed=15)).astype(np.float32))
+    rc, out, err = cli(["render", str(tmp_path / "results.npy"), "--out", str(tmp_path / "vids") + "/",
+                        "--backend", "raster", "--size", "96x64", "--frames", "0:3", "--quiet"], capsys)
+    assert rc == 0, err
+    vids = sorted(p.name for p in (tmp_path / "vids").iterdir() if p.suffix == ".mp4")
+    assert vids == ["results_sample00_rep00.mp4", "results_sample01_rep00.mp4"], vids
+    for v in vids:
+        assert sum(1 for _ in iio.imiter(tmp_path / "vids" / v)) == 3
+    rc, _, err = cli(["render", str(tmp_path / "012314.npy"), "--out", str(tmp_path / "one.mp4"), "--backend",
+                      "raster", "--size", "96x64", "--frames", "0:3", "--quiet"], capsys)
+    assert rc == 0 and "read as humanml3d" in err and (tmp_path / "one.mp4").is_file()
+    # a hostile input: one line, exit 2, the earlier video intact
+    before = (tmp_path / "one.mp4").read_bytes()
+    np.save(tmp_path / "bad.npy", np.zeros((5, 23, 3), np.float32))
+    rc, _, err = cli(["render", str(tmp_path / "bad.npy"), "--out", str(tmp_path / "one.mp4"), "--backend", "raster",
+                      "--quiet"], capsys)
+    assert rc == 2 and len(errors_of(err)) == 1 and "found a .npy array of shape [5, 23, 3]" in err
+    assert (tmp_path / "one.mp4").read_bytes() == before
