@@ -124,3 +124,33 @@ def test_a_bad_file_fails_its_task_naming_the_file(tmp_path):
     res = Runner(load_job(tmp_path / "j.yaml"), tmp_path / "out", None, progress=False, pages=False).run()
     rec = res.records["a"]
     assert rec.status == "failed" and f"{tmp_path / 'bad.npy'}: found a .npy array of shape [10, 23, 3]" in rec.error
+
+
+def test_humanml3d_clip_retargets_onto_a_mixamo_character(tmp_path, data_root):
+    """Issue 22's 'done when': a HumanML3D-joints clip (here a real Bandai walk written by the humanml3d
+    writer, in HumanML3D's layout) retargets onto a Mixamo character, T frames in and out, feet on the floor."""
+    from flowcore.motion.formats import write_motion
+    from flowcore.motion.motion import load_motion
+
+    walk = sorted((data_root / "bandai2" / "data").glob("*walk*.bvh.gz"))[0]
+    write_motion(load_motion(walk, topology="flowreel22"), tmp_path / "walk.npy")
+    T = np.load(tmp_path / "walk.npy").shape[0]
+    (tmp_path / "k.yaml").write_text("""name: kaya
+defaults:
+  render: {video: false}
+tasks:
+  - {id: hml, kind: import, source: walk.npy, prompt: a person walks}
+  - {id: copy, kind: retarget, source: hml, target_skeleton: '${data_root}/mixamo/Kaya', method: copy}
+  - {id: flow, kind: retarget, source: walk.npy, target_skeleton: '${data_root}/mixamo/Kaya', steps: 2}
+""")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InputWarning)
+        rc = main(["run", str(tmp_path / "k.yaml"), "--out-root", str(tmp_path / "out"), "--data-root",
+                   str(data_root)])
+    assert rc == 0
+    run = json.loads((tmp_path / "out" / "kaya" / "run.json").read_text())
+    for tid in ("copy", "flow"):
+        m = Motion.load(tmp_path / "out" / "kaya" / "tasks" / tid / "motion.npz")
+        assert (m.n_frames, m.fps) == (T, 20.0), tid
+        floor = run["tasks"][tid]["floor"]
+        assert floor["status"] == "ok", (tid, floor)  # the lowest foot within the floor check's tolerance
