@@ -789,9 +789,18 @@ def plot_preferences(summary: Mapping[str, Any], path: str | Path) -> Path:
         lo, hi = d["ci95"][m1]
         ax.errorbar(share * 100, y, xerr=[[(share - lo) * 100], [(hi - share) * 100]], fmt="none",
                     ecolor="#111", capsize=3, lw=1)
-        ax.text(1.5, y, f"{share * 100:.0f}%", va="center", ha="left", color="white", fontsize=8, weight="bold")
-        ax.text(98.5, y, f"{(1 - share) * 100:.0f}%", va="center", ha="right", color="#222", fontsize=8)
+        # The shares sit inside the bar ends, or just above the bar where the interval reaches them.
+        if lo * 100 > 10:
+            ax.text(1.5, y, f"{share * 100:.0f}%", va="center", ha="left", color="white", fontsize=8, weight="bold")
+        else:
+            ax.text(1.5, y + 0.33, f"{share * 100:.0f}%", va="bottom", ha="left", color="#2458c6", fontsize=8,
+                    weight="bold")
+        if hi * 100 < 90:
+            ax.text(98.5, y, f"{(1 - share) * 100:.0f}%", va="center", ha="right", color="#222", fontsize=8)
+        else:
+            ax.text(98.5, y + 0.33, f"{(1 - share) * 100:.0f}%", va="bottom", ha="right", color="#555", fontsize=8)
     ax.axvline(50, color="#444", ls="--", lw=0.8)
+    ax.set_ylim(-0.5, len(rows) - 0.2)  # room above the top bar for a share printed over it
     if len(comps) == 1:
         from matplotlib.patches import Patch
 
