@@ -173,9 +173,14 @@ class Layer:
         return h
 
     def label(self, box: Box, text: str, px: int, color: RGB | None) -> None:
-        """One line under a cell: a colour swatch (the method's colour) and the label, centred."""
+        """One line under a cell: a colour swatch (the method's colour) and the label, centred. A label
+        wider than its cell is set smaller first (down to 70 % of `px`), cut with an ellipsis only then."""
         if not text:
             return
+        for p in range(px, max(8, int(px * 0.7)) - 1, -1):
+            px = p
+            if get_font(p).getlength(text) <= box.w - (p + p // 3 if color is not None else 0):
+                break
         font = get_font(px)
         sw = px if color is not None else 0
         gap = px // 3 if sw else 0

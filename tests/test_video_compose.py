@@ -192,7 +192,12 @@ def test_plays_in_chromium_and_seeks_to_a_chapter(built, tmp_path):
     page = tmp_path / "seek.html"
     page.write_text(_SEEK_PAGE.format(src=mp4.as_uri(), w=W, h=H, colors=json.dumps([list(c) for c in COLORS]),
                                       seeks=json.dumps([grid_start + 2 / FPS, text_start + 2 / FPS])))
-    res = extract_result(dump_dom(page, virtual_time_budget_ms=8000, extra_args=("--allow-file-access-from-files",)))
+    res = None
+    for _ in range(3):   # on a loaded machine chromium may dump the page before its media events ran
+        res = extract_result(dump_dom(page, virtual_time_budget_ms=30000, timeout_s=240,
+                                      extra_args=("--allow-file-access-from-files",)))
+        if res is not None:
+            break
     assert res is not None and "error" not in res, res
     assert res["readyState"] == 4 and abs(res["duration"] - rec_duration(refs)) <= 2 / FPS
     grid, text = res["t0"], res["t1"]
