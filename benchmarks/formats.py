@@ -165,7 +165,8 @@ def main() -> int:
             feats.append(tmp / f"f{k:03d}.npy")
         run_format(joints[:2], "humanml3d", tmp)  # imports and first-call costs out of the timings
         res = {"clip": f"{SECONDS:g} s at {FPS:g} fps ({T} frames, 22 joints)",
-               "humanml3d": run_format(joints, "humanml3d", tmp), "humanml3d-263": run_format(feats, "humanml3d-263", tmp)}
+               "humanml3d": run_format(joints, "humanml3d", tmp),
+               "humanml3d-263": run_format(feats, "humanml3d-263", tmp)}
         res["bvh_same_ms"] = bvh_read_ms(tmp / "humanml3d_000.bvh", 20)
         bandai = bandai_10s(tmp)
         res["bvh_bandai_ms"] = bvh_read_ms(bandai, 10, topology="flowreel22") if bandai else None
@@ -182,7 +183,8 @@ def main() -> int:
     print(f"BVH read, the same clip (22 joints, {T} frames): {res['bvh_same_ms']:.1f} ms")
     if res["bvh_bandai_ms"] is not None:
         r = res["humanml3d"]
-        print(f"BVH read, 10 s of Bandai capture (full rig -> flowreel22, 10 s at 30 fps): {res['bvh_bandai_ms']:.1f} ms; "
+        print("BVH read, 10 s of Bandai capture (full rig -> flowreel22, 10 s at 30 fps): "
+              f"{res['bvh_bandai_ms']:.1f} ms; "
               f"read -> fit -> write / this = {1000.0 * r['per_clip_s'] / res['bvh_bandai_ms']:.2f}")
     worst = max(res[n]["fit_ms_max"] for n in ("humanml3d", "humanml3d-263")) / 1000.0
     print(f"goal (fitting a 10-s clip under 1 s): {'met' if worst < 1.0 else 'NOT met'} (slowest fit {worst:.3f} s)")

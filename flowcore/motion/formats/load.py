@@ -85,7 +85,8 @@ def read_motion(path: str | Path, format: str = "auto", options: ReadOptions | N
     if member is None:
         if len(items) > 1:
             raise InputError(f"holds {len(items)} motions ({', '.join(i.name for i in items[:6])}...); "
-                             "expected one here: render them all or pick one with `member`", path)
+                             "expected one here: render them all, convert them into a folder (flowreel convert FILE "
+                             "DIR/) or pick one with the job key `member`", path)
         return items[0]
     if isinstance(member, int) or (isinstance(member, str) and member.isdigit()):
         k = int(member)
