@@ -7,6 +7,7 @@
 #   bandai2: the existing figures (Bandai-2's 10 contents x 7 styles, canonical phrasings): no regression
 #   new:     Bandai-1's contents x five styles (canonical phrasings; some content+style pairs are in no data)
 #   turns:   the turn prompts in phrasings held out of training, 2 seeds (turn 45-135 deg the asked way)
+# NO_NN=1 skips the nearest-neighbour retrieval rows (the same for every model: run them once).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 name=${1:?usage: eval_model.sh NAME [CHECKPOINT]}
@@ -14,7 +15,7 @@ ck=()
 [ $# -ge 2 ] && ck=(--checkpoint "$2")
 out=runs/eval_model/$name
 data=${DATA:-cache/data_v3}
-fr=(.venv/bin/flowreel eval judge --data "$data" "${ck[@]}" --quiet)
+fr=(.venv/bin/flowreel eval judge --data "$data" "${ck[@]}" --quiet ${NO_NN:+--no-nn})
 B2C=walk,walk-turn-left,walk-turn-right,run,wave-both-hands,wave-left-hand,wave-right-hand,raise-up-both-hands,raise-up-left-hand,raise-up-right-hand
 B2S=active,elderly,exhausted,feminine,masculine,normal,youthful
 NEWC=walk-back,walk-left,walk-right,dash,bow,bye,byebye,guide,call,respond,punch,kick,slash,dance-short
