@@ -58,6 +58,10 @@ def test_flowreel_run_imports_humanml3d_and_263_files(job_run):
     m = task_motion(tmp, "joints")
     assert (m.n_frames, m.fps) == (60, 20.0) and m.meta["format"] == "humanml3d"
     assert m.meta["fit_error_mm"]["mean_mm"] < FIT_TOL_MM  # the fit's error travels with the motion
+    met = json.loads((tmp / "out" / "fmt" / "tasks" / "joints" / "metrics.json").read_text())
+    run = json.loads((tmp / "out" / "fmt" / "run.json").read_text())
+    assert met["fit error mean (mm)"] == pytest.approx(m.meta["fit_error_mm"]["mean_mm"])
+    assert run["tasks"]["joints"]["fit_error_mm"]["max_mm"] == pytest.approx(met["fit error max (mm)"])
     # motion.npz is float32: 1.5 m coordinates round by 1.5 * 2^-24 m
     assert np.abs(smpl22_joints_m(m) - j).max() < FIT_TOL_MM / 1000 + 1e-6
     f = task_motion(tmp, "feats")

@@ -222,13 +222,19 @@ class Runner:
         save_motion(m, self.layout.motion_bvh(t.id))
         pos = m.positions()
         foot = m.skeleton.contact_joints() if m.skeleton.has_contact_joints() else None
-        write_json_atomic(self.layout.metrics(t.id), motion_metrics(pos, m.contacts, m.fps, foot))
+        metrics = motion_metrics(pos, m.contacts, m.fps, foot)
+        fit = m.meta.get("fit_error_mm")  # a position-only source's IK fit (flowcore.motion.ikfit), issue 22
+        if isinstance(fit, dict):
+            metrics.update({f"fit error {k.removesuffix('_mm')} (mm)": float(v) for k, v in fit.items()
+                            if k in ("mean_mm", "max_mm")})
+        write_json_atomic(self.layout.metrics(t.id), metrics)
         # Dependants read the saved file (float32), exactly as a later run or another cluster member
         # does, so a task's output never depends on where or when its source was made.
         self._motions.pop(t.id, None)
         rec.model_s = time.perf_counter() - t0 + self._batch_share.pop(t.id, 0.0)
         rec.frames, rec.fps = m.n_frames, m.fps
         rec.prompt_check = m.meta.get("prompt_check")  # issue 25: the prompt outside the vocabulary, on pages
+        rec.fit_error_mm = fit if isinstance(fit, dict) else None
         rec.files = {n: sha256_file(self.layout.task_dir(t.id) / n) for n in motion_files(t)}
 
     def _prefetch(self, t: PlannedTask, bar) -> None:
@@ -293,7 +299,7 @@ class Runner:
             rec.status = "cached"
             rec.files = {n: old["files"][n] for n in names}
             rec.frames, rec.fps, rec.model_s = old.get("frames"), old.get("fps"), old.get("model_s")
-            rec.prompt_check = old.get("prompt_check")
+            rec.prompt_check, rec.fit_error_mm = old.get("prompt_check"), old.get("fit_error_mm")
             rec.render_key = self.render_key(t, rec.motion_key)
             rnames = render_files(t)
             if old.get("render_key") == rec.render_key and has_files(self.layout, t.id, old, rnames):
