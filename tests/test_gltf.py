@@ -276,3 +276,56 @@ def test_bad_glb_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert main(["convert", str(good), str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "x.glb" in err[0], err
+
+
+BLENDER_SCRIPT = r"""
+import bpy, json, sys
+import numpy
+if not hasattr(numpy, "bool"):  # Debian 12's Blender 3.4 glTF add-on uses numpy.bool, gone in numpy 1.24 (back in 2.0)
+    numpy.bool = bool
+glb, out, fps = sys.argv[sys.argv.index("--") + 1:]
+bpy.ops.wm.read_factory_settings(use_empty=True)  # no default cube, camera, light
+scene = bpy.context.scene
+scene.render.fps, scene.render.fps_base = int(round(float(fps))), 1.0
+bpy.ops.import_scene.gltf(filepath=glb)
+arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+arm = arms[0]
+act = arm.animation_data.action
+f0, f1 = (int(round(f)) for f in act.frame_range)
+res = {"armatures": len(arms), "meshes": sum(o.type == "MESH" for o in bpy.data.objects),
+       "names": [b.name for b in arm.pose.bones], "frames": [f0, f1], "pos": []}
+for f in range(f0, f1 + 1):
+    scene.frame_set(f)
+    res["pos"].append([list(arm.matrix_world @ b.head) for b in arm.pose.bones])
+json.dump(res, open(out, "w"))
+"""
+
+
+def test_blender_imports_an_armature_that_moves_like_the_source(bandai_files: list[Path], tmp_path: Path) -> None:
+    """Blender's own glTF importer (io_scene_gltf2; run headless): one armature with the skeleton's bones
+    and the bones mesh, one key per frame, and every bone head (Blender: Z up, so glTF (x, y, z) is
+    (x, -z, y)) where the source's joint is. Blender keeps keys and bone matrices in float32 and composes
+    each bone's rest and inverse rest beside its key (3 float32 products per joint instead of 1): 3 x TOL."""
+    exe = shutil.which("blender")
+    if exe is None:
+        pytest.skip("Blender is not installed (Debian package blender)")
+    src = bandai_files[5]
+    ref = load_motion(src)
+    glb = tmp_path / "clip.glb"
+    assert main(["convert", str(src), str(glb)]) == 0
+    script, out = tmp_path / "imp.py", tmp_path / "blender.json"
+    script.write_text(BLENDER_SCRIPT)
+    res = subprocess.run([exe, "-b", "--factory-startup", "--python", str(script), "--", str(glb), str(out),
+                          str(ref.fps)], capture_output=True, text=True, timeout=600)
+    assert out.exists(), (res.stdout[-1500:], res.stderr[-1500:])
+    rep = json.loads(out.read_text())
+    assert rep["armatures"] == 1 and rep["meshes"] == 1
+    names = list(ref.skeleton.joint_names)
+    assert sorted(rep["names"]) == sorted(names)
+    got = np.array(rep["pos"])  # [T, J, 3] Blender world, Z up
+    assert got.shape == (ref.n_frames, len(names), 3), (got.shape, rep["frames"])
+    gl_xyz = np.stack([got[..., 0], got[..., 2], -got[..., 1]], axis=-1)  # back to glTF / flowreel axes
+    order = [names.index(n) for n in rep["names"]]
+    err = np.linalg.norm(gl_xyz - ref.positions()[:, order] / 100.0, axis=-1)
+    print(f"blender: {got.shape[0]} frames, {got.shape[1]} bones, max bone-head error {err.max():.2e} m")
+    assert err.max() < 3 * TOL, float(err.max())
