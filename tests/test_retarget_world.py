@@ -69,8 +69,9 @@ def test_zero_transport_is_copy_on_real_pairs(engine, data_root):
         # on the floor: the lowest foot joint sits where Copy puts it (not at the source's height)
         feet = [gt.skeleton.index(r) for r in CONTACT_ROLES]
         assert abs(np.median(zero.positions()[:, feet, 1].min(1)) - np.median(cp.positions()[:, feet, 1].min(1))) < 0.5
-        # with the floor step (the default) zero transport is Copy + floor
-        zf = api.retarget(engine, src, gt.skeleton, steps=0, postprocess=False)
+        # with the source-floor step zero transport is Copy + floor (the default floor step, the build
+        # rule, gives the rule baseline: tests/test_retarget_rule.py)
+        zf = api.retarget(engine, src, gt.skeleton, steps=0, postprocess=False, floor_rule=False)
         assert _mse(zf.positions(), copy_floor_retarget(src, gt.skeleton).positions(), H) < 0.01, (a, b, motion)
 
 
@@ -92,7 +93,9 @@ def test_flowedit_fades_out_to_the_zero_transport_decode(engine, data_root):
 @pytest.mark.data
 def test_outputs_stay_in_the_source_world(engine, bandai_files):
     """A clip starting at (300, 0, -200) cm facing 135 degrees: retargets start there, travel the
-    source's path scaled as Copy scales it and keep the facing; edits start there and keep the facing."""
+    source's path scaled as Copy scales it (by the build rule's scale with RETARGET.floor_rule) and
+    keep the facing; edits start there and keep the facing."""
+    from flowcore.base.defaults import RETARGET
     from flowcore.motion.presets import skeleton_preset
 
     walk = next(p for p in bandai_files if p.name.startswith("dataset-2_walk_normal_"))
@@ -101,6 +104,10 @@ def test_outputs_stay_in_the_source_world(engine, bandai_files):
     for preset in ("tall", "child"):
         tgt = skeleton_preset(preset, src.skeleton)
         k = tgt.hip_height() / src.skeleton.hip_height()
+        if RETARGET.floor_rule:  # the build rule's floor step scales the path by (hip width + leg length)
+            from flowcore.motion.retarget_rule import build_scale
+
+            k = build_scale(src.skeleton, tgt)
         out = api.retarget(engine, src, tgt, steps=6)
         assert out.n_frames == src.n_frames
         assert np.allclose(out.root_pos[0, [0, 2]], [300.0, -200.0], atol=0.01)

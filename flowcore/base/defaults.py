@@ -142,7 +142,7 @@ class RetargetDefaults(TransportDefaults):
     # leg length) ratio, height from ankle contact, legs re-solved) instead of keep_source_floor;
     # chosen on leave-characters-out validation folds (scripts/retarget_folds.py, docs/RESULTS.md
     # "Retargeting across builds")
-    floor_rule: bool = False
+    floor_rule: bool = True
 
 
 GENERATE = GenerateDefaults()

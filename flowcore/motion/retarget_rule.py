@@ -1,5 +1,6 @@
 """The build rule: a model-free retarget that places the root and the legs the way Mixamo's own
-retargeter does (../shared/docs/mixamo-retarget-notes.md; docs/RESULTS.md "Retargeting across builds").
+retargeter does (../shared/docs/mixamo-retarget-notes.md; leave-one-character-out folds:
+scripts/retarget_folds.py, docs/results/retarget_folds.md).
 
 Copy (flowcore.motion.baselines) puts the source's local rotations on the target and scales the root
 by the hip-height ratio. Measured against Mixamo's retargets of one animation onto six characters,
@@ -61,10 +62,11 @@ class RuleSettings:
     sit_lo: float = 0.5
     sit_hi: float = 0.8
     smooth_s: float = 0.25
-    # the path is scaled about the world origin, as Mixamo's retargets are (hips error, no alignment,
-    # on every leave-one-character-out fold's validation pairs: 4.2-5.0 cm vs 5.4-6.1 about the
-    # first frame; MSE-neutral); "start": about the first frame, the output starting where `out` does
-    anchor: str = "origin"
+    # the path is scaled about the first frame, so the output starts where `out` (Copy, the model's
+    # output) starts: flowreel's world-frame convention (tests/test_retarget_world.py). Mixamo's own
+    # retargets scale about the world origin ("origin"): same MSE (the score aligns the first-frame
+    # root x/z), ~1 cm lower hips error without alignment on the folds' validation pairs
+    anchor: str = "start"
     # how the two legs' root heights combine: their mean (stance_cm = 0), or weighted toward the
     # leg whose source foot is lower above its rest height (softmin with this temperature, cm)
     stance_cm: float = 2.0
@@ -73,8 +75,13 @@ class RuleSettings:
     # ankle stands over the target's toe by the target's own foot at the foot's world orientation)
     contact: str = "foot"
     pivot_cm: float = 1.0  # softmin temperature between the ankle and the toe pivot (contact "foot")
-    # defaults (contact, stance_cm, anchor) chosen on leave-one-character-out validation folds:
-    # scripts/retarget_folds.py, docs/results/retarget_folds.md
+    # share of the root height taken from the leg chain; the rest is the retarget's own root height
+    # (Copy's hip-height ratio, or the model's); the legs are re-solved to the contact heights either way.
+    # The chain alone overshoots where the source's leg pose sits differently on the target's legs
+    # (kneeling onto BigVegas, 27-cm ankles: +11..+15 cm)
+    chain_weight: float = 0.6
+    # contact, stance_cm and chain_weight: the setting chosen on the most leave-one-character-out
+    # validation folds (3 of 6; scripts/retarget_folds.py, docs/results/retarget_folds.md)
 
 
 def _leg_index(sk: Skeleton) -> dict[str, tuple[int, ...]]:
@@ -229,7 +236,8 @@ def place_by_rule(out: Motion, source: Motion, settings: RuleSettings = RuleSett
     from_leg = want - np.stack([rel[:, lt[side][2], 1] for side in SIDES], -1)  # root y each leg asks for
     w = sitting_weight(ps, ls, source.fps, settings)  # [T]
     legw = _softmin_weights(lift, settings.stance_cm) if settings.stance_cm > 0 else np.full_like(lift, 0.5)
-    root[:, 1] = w * (legw * from_leg).sum(-1) + (1.0 - w) * out.root_pos[:, 1]
+    chain = settings.chain_weight * (legw * from_leg).sum(-1) + (1.0 - settings.chain_weight) * out.root_pos[:, 1]
+    root[:, 1] = w * chain + (1.0 - w) * out.root_pos[:, 1]
     if settings.ik:
         now = root[:, 1:2] + np.stack([rel[:, lt[side][2], 1] for side in SIDES], -1)  # ankle y after the root move
         local = _solve_ankles(local, root, T, lt, now + w[:, None] * (want - now))
