@@ -6,7 +6,7 @@
 #                                  slurmctld and slurmd (no systemd, no cgroups), wait until `sinfo`
 #                                  shows the node idle. Idempotent: a running cluster is left alone.
 #   bash scripts/cluster.sh down   stop the daemons it started (by their pid files).
-#   bash scripts/cluster.sh status one line: the node's state, or why there is none.
+#   bash scripts/cluster.sh status one line: the node's state (exit 0), or "no node" (exit 1).
 #
 # Accounting (slurmdbd, sacct) is not set up: flowreel asks squeue and `scontrol show job` instead.
 # A slurm.conf that this script did not write is never replaced.
@@ -114,7 +114,8 @@ start_munge() {
     die "munged started but does not answer"
 }
 
-node_state() { sinfo -h -N -n "$NODE" -o '%T' 2>/dev/null | head -1; }
+# (no controller answering yet: empty, not an error that set -e would stop on)
+node_state() { sinfo -h -N -n "$NODE" -o '%T' 2>/dev/null | head -1 || true; }
 
 up() {
     install_packages
@@ -149,6 +150,6 @@ down() {
 case "${1:-}" in
     up) up ;;
     down) down ;;
-    status) command -v sinfo >/dev/null || die "slurm is not installed"; s=$(node_state); echo "${s:-no node}" ;;
+    status) command -v sinfo >/dev/null || die "slurm is not installed"; s=$(node_state); echo "${s:-no node}"; [ -n "$s" ] ;;
     *) echo "usage: bash scripts/cluster.sh up|down|status" >&2; exit 2 ;;
 esac
