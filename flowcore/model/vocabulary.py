@@ -16,8 +16,6 @@ is chosen on phrasings held out of training and prompts of things the data does 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -120,25 +118,16 @@ def load_vocabulary(model_dir: str | Path) -> tuple[Vocabulary, np.ndarray] | No
 
 
 def save_vocabulary(vocab: Vocabulary, vectors: np.ndarray, model_dir: str | Path) -> None:
-    """Write vocabulary.json and vocabulary.safetensors into `model_dir` atomically (each file)."""
-    from safetensors.numpy import save_file
+    """Write vocabulary.json and vocabulary.safetensors into `model_dir` atomically (each file,
+    flowcore.base.atomic)."""
+    from safetensors.numpy import save
+
+    from flowcore.base.atomic import atomic_write_bytes
 
     d = Path(model_dir)
     text = json.dumps(asdict(vocab), indent=1, ensure_ascii=False) + "\n"
-    _atomic_write(d / VOCABULARY_FILE, lambda p: Path(p).write_text(text, encoding="utf-8"))
-    arr = np.ascontiguousarray(vectors, dtype=np.float16)
-    _atomic_write(d / VECTORS_FILE, lambda p: save_file({"captions": arr}, p))
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(d / VOCABULARY_FILE, text.encode("utf-8"))
+    atomic_write_bytes(d / VECTORS_FILE, save({"captions": np.ascontiguousarray(vectors, dtype=np.float16)}))
 
 
 def check_vectors(prompts: Sequence[str], vectors: np.ndarray, vocab: Vocabulary,

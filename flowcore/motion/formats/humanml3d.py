@@ -59,20 +59,10 @@ def _write(motion: Any, path: Path, opt: Mapping[str, Any]) -> dict:
 
 
 def save_npy(path: Path, arr: np.ndarray) -> None:
-    """np.save to a temporary file in the same folder, then an atomic rename."""
-    import os
-    import tempfile
+    """np.save through flowcore.base.atomic (temporary file, fsync, rename; the usual file mode)."""
+    from flowcore.base.atomic import atomic_write
 
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, arr, allow_pickle=False)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: np.save(f, arr, allow_pickle=False))
 
 
 register(Format("humanml3d", (".npy",), "HumanML3D joints .npy [T, 22, 3] (or [1, T, 22, 3]), metres, Y up, "
