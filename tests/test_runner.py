@@ -96,6 +96,7 @@ def test_run_writes_outputs_and_reruns_from_cache(tmp_path, data_root):
     assert m["frames"] == 60 and m["root speed (cm/s)"] > 50  # 60 fps source; clearly moving
     manifest = json.loads(lay.run_json.read_text())
     assert manifest["tasks"]["walk"]["status"] == "done" and manifest["resolved_job"]["name"] == "rt"
+    assert manifest["tasks"]["walk"]["backend"] in ("gl", "raster")  # which renderer drew the video
     assert set(manifest["code"]) == set(code_versions()) and len(manifest["code"]["model_code"]) == 16
     page = (lay.root / "compare" / "both.html").read_text()
     assert "../tasks/walk/video.mp4" in page and "plots/both-r0-" in page
@@ -104,6 +105,8 @@ def test_run_writes_outputs_and_reruns_from_cache(tmp_path, data_root):
     before = {t: mtimes(lay, t) for t in ("walk", "run")}
     res2 = run(job, out)
     assert {r.status for r in res2.records.values()} == {"cached"}
+    again = json.loads(lay.run_json.read_text())
+    assert again["tasks"]["walk"]["backend"] == manifest["tasks"]["walk"]["backend"]
     assert {t: {k: v for k, v in mtimes(lay, t).items() if k != "task.json"} for t in before} == \
            {t: {k: v for k, v in before[t].items() if k != "task.json"} for t in before}
 

@@ -49,6 +49,7 @@ class TaskRecord:
     files: dict[str, str] = field(default_factory=dict)  # name -> sha256
     # the prompt's check against the model's vocabulary (flowcore.model.vocabulary.PromptCheck.to_json)
     prompt_check: dict | None = None
+    backend: str | None = None  # the renderer that drew the video (renderer.backend: gl / raster)
     fit_error_mm: dict | None = None  # a position-only source's IK fit error (mean_mm, max_mm), issue 22
 
 
@@ -151,7 +152,7 @@ def write_task_json(layout: Layout, t: PlannedTask, rec: TaskRecord, codes: Mapp
         "motion_key": rec.motion_key, "render_key": rec.render_key, "files": rec.files,
         "frames": rec.frames, "fps": rec.fps, "video_frames": rec.video_frames, "video_fps": rec.video_fps,
         "model_s": rec.model_s, "render_s": rec.render_s, "prompt_check": rec.prompt_check,
-        "fit_error_mm": rec.fit_error_mm, "code": dict(codes), "checkpoint": checkpoint,
+        "fit_error_mm": rec.fit_error_mm, "backend": rec.backend, "code": dict(codes), "checkpoint": checkpoint,
         "written": datetime.now(timezone.utc).isoformat(timespec="seconds")})
 
 
@@ -175,6 +176,7 @@ def load_unselected(job: Job, layout: Layout, records: Mapping[str, TaskRecord])
             rec.frames, rec.fps = old.get("frames"), old.get("fps")
             rec.model_s, rec.render_s = old.get("model_s"), old.get("render_s")
             rec.video_frames, rec.video_fps = old.get("video_frames"), old.get("video_fps")
+            rec.backend = old.get("backend")
             rec.prompt_check, rec.fit_error_mm = old.get("prompt_check"), old.get("fit_error_mm")
         else:
             rec.status = "missing"
@@ -205,7 +207,8 @@ def write_manifest(job: Job, layout: Layout, records: Mapping[str, TaskRecord], 
                         "motion_key": r.motion_key, "render_key": r.render_key, "files": r.files,
                         "model_s": r.model_s, "render_s": r.render_s, "floor": floors(tid),
                         **({"prompt_check": r.prompt_check} if r.prompt_check is not None else {}),
-                        **({"fit_error_mm": r.fit_error_mm} if r.fit_error_mm is not None else {})}
+                        **({"fit_error_mm": r.fit_error_mm} if r.fit_error_mm is not None else {}),
+                        **({"backend": r.backend} if r.backend is not None else {})}
                   for tid, r in records.items() if r.status != "pending"},
         "resolved_job": job.to_dict(),
     }

@@ -306,6 +306,7 @@ class Runner:
                 rec.files.update({n: old["files"][n] for n in rnames})
                 rec.render_s = old.get("render_s")
                 rec.video_frames, rec.video_fps = old.get("video_frames"), old.get("video_fps")
+                rec.backend = old.get("backend")
             else:
                 rec.render_key = None  # needs rendering
             return
@@ -324,6 +325,7 @@ class Runner:
     def _finish_render(self, t: PlannedTask, rec: TaskRecord, result: dict) -> None:
         rec.render_s = float(result.get("seconds", 0.0))
         rec.video_frames, rec.video_fps = result.get("frames"), result.get("fps")
+        rec.backend = result.get("backend")  # which renderer drew it (gl / raster), issue 26
         for n in render_files(t):
             rec.files[n] = sha256_file(self.layout.task_dir(t.id) / n)
         rec.render_key = self.render_key(t, rec.motion_key)
