@@ -206,7 +206,7 @@ def test_eval_commands_end_to_end(tiny_cache, tiny_checkpoint, data_root, tmp_pa
         if "error" not in row:
             assert {"fk", "post"} <= set(row) and row["fk"]["frames_out"] >= row["frames"] - 2
     if not u["ours_failed"]:
-        assert set(u["ours_subset"]) == {"copy", "copy_ik", "copy_floor", "fk", "post"}
+        assert set(u["ours_subset"]) == {"copy", "copy_ik", "copy_floor", "rule", "fk", "post"}
         assert 0.0 <= u["ours_subset"]["fk"]["win_vs_copy"]["win"] <= 1.0 and u["cost"]["fk"]["s_per_pair"] > 0
     assert "tau_min sweep" in (out / "retarget.md").read_text()
 
@@ -350,7 +350,7 @@ def test_eval_retarget_user_baselines_cli(data_root, tmp_path, capsys):
                  "--out", str(out), "--threads", "1", "--quiet"]) == 0
     r = json.loads((out / "retarget.json").read_text())
     assert r["protocol"] == "user" and r["pairs"] == 6 and len(r["rows"]) == 6 and r["pairs_total"] > 600
-    assert set(r["all_pairs"]) == {"copy", "copy_ik", "copy_floor"} and r["ours_pairs"] == 0
+    assert set(r["all_pairs"]) == {"copy", "copy_ik", "copy_floor", "rule"} and r["ours_pairs"] == 0
     for row in r["rows"]:
         assert row["copy"]["frames_out"] == row["frames"] and row["copy"]["mse_old"] is not None
     c = r["all_pairs"]["copy"]["metrics"]["mse"]
