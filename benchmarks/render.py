@@ -5,6 +5,7 @@ count, one process run (pyrender runs in a throwaway virtual environment, see --
 
     python benchmarks/render.py                       # 512 and 1024, 120 frames, Bandai walk clip
     python benchmarks/render.py --sizes 512 --frames 60 --json out/bench_render.json
+    python benchmarks/render.py --sizes 512 --stills docs/screenshots   # one frame, GL | raster, as PNG
 
 Variants (--repeat runs of every measurement, the fastest kept)
   flowreel         renderer.render_video with all its defaults: FrameStream (instanced moderngl on
