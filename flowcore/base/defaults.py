@@ -140,8 +140,8 @@ class RetargetDefaults(TransportDefaults):
     floor: bool = True
     # the floor step is the build rule (flowcore.motion.retarget_rule.place_by_rule: path x (hip width +
     # leg length) ratio, height from ankle contact, legs re-solved) instead of keep_source_floor;
-    # chosen on leave-characters-out validation folds (scripts/retarget_folds.py, docs/RESULTS.md
-    # "Retargeting across builds")
+    # chosen on leave-characters-out validation folds (scripts/retarget_folds.py,
+    # docs/results/retarget_folds.md; docs/RESULTS.md "Retargeting across builds")
     floor_rule: bool = True
 
 
