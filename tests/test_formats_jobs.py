@@ -159,3 +159,29 @@ tasks:
         assert (m.n_frames, m.fps) == (T, 20.0), tid
         floor = run["tasks"][tid]["floor"]
         assert floor["status"] == "ok", (tid, floor)  # the lowest foot within the floor check's tolerance
+
+
+def test_an_import_of_a_whole_results_file_expands_into_one_task_per_sample(tmp_path):
+    """No `member`: one task per motion of the file (like `samples`), each with the file's own text as
+    its prompt unless the task gives one, labelled by the member's name; the run writes every one."""
+    d = mdm_results(tmp_path / "results.npy", num_samples=3, num_repetitions=1, tmax=40)
+    (tmp_path / "j.yaml").write_text("""name: mdm
+defaults: {render: {video: false}}
+tasks:
+  - {id: mdm, kind: import, source: results.npy}
+  - {id: named, kind: import, source: results.npy, prompt: the same words for all}
+comparisons:
+  - {id: all, rows: [{cells: ["mdm[sample01_rep00]", "named[sample02_rep00]"]}]}
+""")
+    job = load_job(tmp_path / "j.yaml")
+    mdm = [t for t in job.tasks.values() if t.group == "mdm"]
+    assert len(mdm) == 3
+    assert [t.params["prompt"] for t in mdm] == list(d["text"])
+    assert [t.label for t in mdm] == ["sample00_rep00", "sample01_rep00", "sample02_rep00"]
+    assert {t.params["prompt"] for t in job.tasks.values() if t.group == "named"} == {"the same words for all"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InputWarning)
+        assert main(["run", str(tmp_path / "j.yaml"), "--out-root", str(tmp_path / "out")]) == 0
+    for k, t in enumerate(mdm):
+        m = Motion.load(tmp_path / "out" / "mdm" / "tasks" / t.id / "motion.npz")
+        assert m.n_frames == int(d["lengths"][k])  # each sample cropped to its own length

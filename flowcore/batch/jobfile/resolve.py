@@ -257,8 +257,11 @@ class Resolver(PathResolver):
             if key in raw:
                 raise self.err(f"'{key}' is given both as a value and in sweep; keep one",
                                base + ("sweep", key), key=True)
-        # Count the members before building any: a product of sweeps, samples and source members.
         src = getattr(task, "source", None)
+        file_prompts = self._file_members(task, raw, sweep, base)
+        if file_prompts:  # an import of a whole multi-motion file: one member per motion, like a sweep
+            sweep = {**sweep, "member": list(file_prompts)}
+        # Count the members before building any: a product of sweeps, samples and source members.
         factors = [(f"sweep {k}", len(v)) for k, v in sweep.items()]
         factors.append(("samples", getattr(task, "samples", 1)))
         sel = SELECTOR_RE.match(src) if isinstance(src, str) else None
@@ -286,6 +289,8 @@ class Resolver(PathResolver):
         for suf, ov in combos:
             d = {k: v for k, v in raw.items() if k != "sweep"}
             d.update(ov)
+            if file_prompts and "prompt" not in raw and file_prompts.get(ov.get("member")):
+                d["prompt"] = file_prompts[ov["member"]]  # the member's own text (MDM `text`)
             try:
                 variants.append((suf, model_cls.model_validate(d)))
             except ValidationError as exc:
@@ -347,6 +352,24 @@ class Resolver(PathResolver):
                     label = member_label(t.label, t.id, own, extra)
                     out.append(self._resolve_task(i, t, d, tid, k, ref, label, where))
         return out
+
+    def _file_members(self, task: Any, raw: dict, sweep: dict, base: tuple) -> dict[str, str | None]:
+        """{member name: its text} when `task` imports a whole multi-motion file (no `member` given or
+        swept; flowcore.motion.formats.load.file_members), else {}."""
+        if task.kind != "import" or "member" in raw or "member" in sweep:
+            return {}
+        from flowcore.base.errors import InputError
+        from flowcore.motion.formats.load import file_members
+
+        fmt = raw.get("format", "auto")
+        if fmt not in ("auto", "mdm"):
+            return {}
+        f = self.file_path(task.source, base + ("source",), "source", suffixes=MOTION_SUFFIXES)
+        try:
+            members = file_members(f, fmt)
+        except InputError:  # an unreadable file fails its own task at run time, naming the file
+            return {}
+        return dict(members) if len(members) > 1 else {}
 
     def _resolve_task(self, i: int, t: Any, d: Defaults, tid: str, sample: int, ref: MotionRef | None,
                       label: str, swept: Mapping[str, tuple] | None = None) -> PlannedTask:

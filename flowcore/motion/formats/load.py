@@ -78,6 +78,19 @@ def read_motions(path: str | Path, format: str = "auto", options: ReadOptions | 
     return [_to_loaded(m, fmt, path) for m in members]
 
 
+def file_members(path: str | Path, format: str = "auto") -> list[tuple[str, str | None]]:
+    """(name, text) of each motion of a multi-motion file (an MDM results.npy), without fitting them:
+    what a job's import of the whole file expands into. [] for every other format (one motion per
+    file; nothing is read beyond the format's detection)."""
+    path = Path(path)
+    if suffix_of(path) != ".npy" or not path.is_file():
+        return []
+    fmt = choose_format(path, format)
+    if fmt.name != "mdm":
+        return []
+    return [(m.name, m.prompt) for m in fmt.read(path, ReadOptions())]  # type: ignore[misc]
+
+
 def read_motion(path: str | Path, format: str = "auto", options: ReadOptions | None = None,
                 member: int | str | None = None) -> Loaded:
     """The one motion of `path` (or member `member`, an index or name, of a multi-motion file)."""
