@@ -93,7 +93,7 @@ BAD = [
     ("  - {id: e, kind: edit, source: x.bvh, prompt: p, source_prompt: s, start: soon}\n", "soon",
      r"tasks\[0\]\.start: Input should be a valid number"),
     ("  - {id: r, kind: retarget, source: x.bvh, target_skeleton: tall, method: copyik}\n", "copyik",
-     r"tasks\[0\]\.method: Input should be 'flow', 'copy', 'copy_ik' or 'copy_floor' \(got 'copyik'\)"),
+     r"tasks\[0\]\.method: Input should be 'flow', 'copy', 'copy_ik', 'copy_floor' or 'rule' \(got 'copyik'\)"),
     ("  - {id: r, kind: edit_retarget, source: x.bvh, prompt: p, target_skeleton: tall, seconds: -2}\n", "-2",
      r"tasks\[0\]\.seconds: Input should be greater than 0"),
 ]
@@ -249,4 +249,4 @@ def test_retarget_help_shows_defaults_and_imports_no_torch():
     assert "torch" not in proc.stderr
     help_text = " ".join(proc.stdout.split())
     assert f"(default {D.RETARGET.steps}" in help_text and "--no-postprocess" in help_text
-    assert "{flow,copy,copy_ik,copy_floor}" in help_text and "--no-floor" in help_text
+    assert "{flow,copy,copy_ik,copy_floor,rule}" in help_text and "--no-floor" in help_text
