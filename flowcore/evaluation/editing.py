@@ -71,13 +71,19 @@ def edit_specs(view: CacheView, split: str, limit: int | None, families: Sequenc
                ) -> list[EditSpec]:
     """One edit per (clip, family) for non-mirrored Bandai clips of the split; hash order, families
     interleaved; `limit` first."""
-    styles = _bandai_styles()
+    from flowcore.training.data import BANDAI_STYLES, clip_corpus
+
+    order = _bandai_styles()
     per: dict[str, list[EditSpec]] = {f: [] for f in families}
     for c in view.clips(split, ["bandai"]):
         lab = view.bandai_label(int(c))
         if lab is None or view.mirrored[c] or view.clip_len[c] < 3:
             continue
         content, style = lab
+        # the candidates: the styles of the clip's own dataset (Bandai 2 and 1 have their own sets;
+        # mixing them would add near-synonyms such as elderly / old as wrong answers)
+        own = BANDAI_STYLES.get(clip_corpus(str(view.source[c]), str(view.name[c])), ())
+        styles = [s for s in order if s in own]
         h = eval_hash(f"edit/{view.name[c]}")
         if "style" in per and style in styles:
             cands = [label_prompt(content, st) for st in styles]

@@ -267,6 +267,12 @@ _BANDAI_RE = re.compile(r"^dataset-(?P<ds>[12])_(?P<content>.+)_(?P<style>[a-z-]
 #: names. Dataset 1's takes are named "b1-NNN" so that they never collide with dataset 2's (both have
 #: walk/normal/001, ...); labels are one vocabulary (prompts/bandai.yaml).
 BANDAI_DATASETS = {"bandai2": "2", "bandai1": "1"}
+#: Each dataset's styles (its cfg/style_label.txt), for evaluations that choose among one dataset's styles.
+BANDAI_STYLES = {
+    "bandai2": ("active", "elderly", "exhausted", "feminine", "masculine", "normal", "youthful"),
+    "bandai1": ("normal", "happy", "sad", "angry", "proud", "not-confident", "masculinity", "feminine", "childish",
+                "old", "tired", "active", "musical", "giant", "chimpira"),
+}
 
 
 def _read_label_list(path: Path, prefix: str = "dataset-2_") -> list[str]:
