@@ -10,12 +10,13 @@ count, one process run (pyrender runs in a throwaway virtual environment, see --
 Variants (--repeat runs of every measurement, the fastest kept)
   flowreel         renderer.render_video with all its defaults: FrameStream (instanced moderngl on
                    EGL; shadows, analytic edge AA) into renderer.encode.VideoWriter, pipelined (a
-                   writer thread feeds ffmpeg while the next frame renders), x264 settings from
+                   writer thread feeds ffmpeg, converting each frame to yuv420p with OpenCV, while the
+                   next frame renders), x264 settings from
                    renderer.settings (H264_PRESET ultrafast, H264_TUNE animation, CRF 20, yuv420p,
                    +faststart)
   flowreel_raster  render_video with backend="raster" (numpy + OpenCV, no GL context; renderer/raster.py),
                    otherwise the defaults; flowreel_raster_*: unpipelined, x264 superfast / veryfast,
-                   no shadows; flowreel_raster_grid4 / flowreel_grid4: a 4-character grid (render_grid,
+                   no shadows, rgb24_input (raw RGB into ffmpeg, its swscale converting: the previous writer); flowreel_raster_grid4 / flowreel_grid4: a 4-character grid (render_grid,
                    2x2 cells of size/2, so the same frame size; mpl_best draws one character)
   flowreel_*       one lever changed: unpipelined (blocking writes), veryfast[_unpipelined] (the
                    previous default: x264 veryfast, no tune, blocking), superfast, ultrafast without
@@ -32,6 +33,8 @@ Variants (--repeat runs of every measurement, the fastest kept)
                    (medium, CRF 23), only to compare with the 16 fps of the reference notes
   mpl_best         matplotlib with artists created once and updated per frame (set_data_3d)
   mpl_best_flowreel_x264  mpl_best encoded with flowreel's x264 settings (not used for ratios)
+  mpl_best_yuv_input  mpl_best piping yuv420p (OpenCV-converted, as flowreel's writer) instead of
+                   RGB (not used for ratios: matplotlib's own writers pipe RGB(A))
   pyrender         pyrender 0.1.45 with its stock settings (OffscreenRenderer on EGL, MSAA 4x by
                    default), one node per sphere/cylinder, directional light with shadows
 
@@ -65,10 +68,11 @@ MPL_X264 = ["-preset", "veryfast", "-crf", "20"]   # the matplotlib variants' en
 
 
 def _ffmpeg_cmd(ffmpeg: str, w: int, h: int, fps: float, out: str, preset: str = "veryfast",
-                tune: str | None = None) -> list[str]:
+                tune: str | None = None, pix: str = "rgb24") -> list[str]:
     """H.264 CRF 20, yuv420p, +faststart, like renderer.encode.VideoWriter; the matplotlib variants
-    always use preset veryfast without tune (as before), flowreel variants their own settings."""
-    return [ffmpeg, "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+    always use preset veryfast without tune (as before), flowreel variants their own settings.
+    pix: what goes into the pipe (rgb24, or yuv420p as the VideoWriter sends by default)."""
+    return [ffmpeg, "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", pix,
             "-s", f"{w}x{h}", "-framerate", f"{fps:g}", "-i", "-", "-an", "-c:v", "libx264", "-preset", preset,
             *(["-tune", tune] if tune else []),
             "-crf", "20", "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4", out]
@@ -86,17 +90,20 @@ def cpu_clock() -> tuple[float, float]:
 
 
 def _timed_encode(frames_iter, ffmpeg: str, w: int, h: int, fps: float, preset: str = "veryfast",
-                  tune: str | None = None):
+                  tune: str | None = None, pix: str = "rgb24"):
     """Pipe frames into ffmpeg (blocking writes, no writer thread); returns (wall seconds, frames,
-    CPU seconds of this process while producing the frames, CPU seconds of ffmpeg)."""
+    CPU seconds of this process while producing (and, pix yuv420p, converting) the frames, CPU
+    seconds of ffmpeg)."""
     fd, out = tempfile.mkstemp(suffix=".mp4")
     os.close(fd)
     c0, k0 = cpu_clock()
     t0 = time.perf_counter()
-    proc = subprocess.Popen(_ffmpeg_cmd(ffmpeg, w, h, fps, out, preset, tune), stdin=subprocess.PIPE)
+    proc = subprocess.Popen(_ffmpeg_cmd(ffmpeg, w, h, fps, out, preset, tune, pix), stdin=subprocess.PIPE)
     n = 0
+    if pix == "yuv420p":
+        import cv2
     for f in frames_iter:
-        proc.stdin.write(f.tobytes())
+        proc.stdin.write((cv2.cvtColor(f, cv2.COLOR_RGB2YUV_I420) if pix == "yuv420p" else f).tobytes())
         n += 1
     proc.stdin.close()
     rc = proc.wait()
@@ -443,12 +450,15 @@ def _best(fn, repeat: int):
 
 
 def flowreel_variant(ch, size: int, ffmpeg: str, *, repeat: int = 3, pipelined: bool = True,
-                     tune: str | None | bool = True, api: bool = False, **settings) -> dict:
+                     tune: str | None | bool = True, api: bool = False, input_format: str = "yuv420p",
+                     **settings) -> dict:
     """render only: FrameStream frames to arrays; encode only: the pre-rendered frames piped into
     the same ffmpeg command (blocking writes); render+encode: FrameStream into
     renderer.encode.VideoWriter (pipelined: writer thread + bounded queue, else blocking writes),
     or with api=True renderer.render_video itself (the real API with all its defaults).
-    tune=True: the renderer's default x264 tune (renderer.settings.H264_TUNE)."""
+    tune=True: the renderer's default x264 tune (renderer.settings.H264_TUNE). input_format: what
+    the VideoWriter pipes into ffmpeg (its default yuv420p, converted by OpenCV; or rgb24). Encode
+    alone counts ffmpeg's CPU and this process's (the conversion and the pipe writes)."""
     from renderer import FrameStream, RenderSettings, Scene, render_video
     from renderer.encode import VideoWriter
     from renderer.settings import H264_TUNE
@@ -467,8 +477,9 @@ def flowreel_variant(ch, size: int, ffmpeg: str, *, repeat: int = 3, pipelined: 
 
     render_s, render_cpu = _best(render_only, repeat)
     n = len(frames)
-    enc_only, _, _, enc_cpu = _best(lambda: _timed_encode(iter(frames), ffmpeg, size, size, fs.fps, s.preset, tune),
-                                    repeat)
+    enc_only, _, enc_py, enc_ff = _best(lambda: _timed_encode(iter(frames), ffmpeg, size, size, fs.fps, s.preset,
+                                                              tune, input_format), repeat)
+    enc_cpu = enc_py + enc_ff
     frames.clear()
     fs.close()
 
@@ -481,7 +492,8 @@ def flowreel_variant(ch, size: int, ffmpeg: str, *, repeat: int = 3, pipelined: 
             else:
                 with FrameStream(Scene([ch]), s) as f2, VideoWriter(Path(d) / "bench.mp4", f2.width, f2.height, f2.fps,
                                                                    crf=s.crf, preset=s.preset, tune=tune,
-                                                                   pipelined=pipelined) as vw:
+                                                                   pipelined=pipelined,
+                                                                   input_format=input_format) as vw:
                     for img in f2:
                         vw.write(img)
             dt = time.perf_counter() - t0
@@ -493,7 +505,8 @@ def flowreel_variant(ch, size: int, ffmpeg: str, *, repeat: int = 3, pipelined: 
             "render_cpu_ms": 1e3 * render_cpu / n, "encode_cpu_ms": 1e3 * enc_cpu / n,
             "total_cpu_ms": 1e3 * total_cpu / n,
             "render_ms_per_frame": 1e3 * render_s / n, "encode_ms_per_frame": 1e3 * enc_only / n, "frames": n,
-            "pipelined": bool(pipelined or api), "x264": f"{s.preset}" + (f" tune {tune}" if tune else ""),
+            "pipelined": bool(pipelined or api), "input": input_format,
+            "x264": f"{s.preset}" + (f" tune {tune}" if tune else ""),
             "settings": {k: v for k, v in settings.items()}}
 
 
@@ -534,8 +547,9 @@ def grid_variant(ch, size: int, ffmpeg: str, *, repeat: int = 3, cells: int = 4,
 
     render_s, render_cpu = _best(render_only, repeat)
     h, w = frames[0].shape[:2]
-    enc_only, _, _, enc_cpu = _best(lambda: _timed_encode(iter(frames), ffmpeg, w, h, ch.fps, s.preset, H264_TUNE),
-                                    repeat)
+    enc_only, _, enc_py, enc_ff = _best(lambda: _timed_encode(iter(frames), ffmpeg, w, h, ch.fps, s.preset,
+                                                              H264_TUNE, "yuv420p"), repeat)
+    enc_cpu = enc_py + enc_ff
     frames.clear()
     for f in streams:
         f.close()
@@ -591,7 +605,7 @@ def flowreel_worker(npz: str, size: int, kw: dict) -> dict:
 
 
 def mpl_variant(gen, P, parents, size: int, ffmpeg: str, fps: float, repeat: int = 3, save=None,
-                preset: str = "veryfast", tune: str | None = None) -> dict:
+                preset: str = "veryfast", tune: str | None = None, pix: str = "rgb24") -> dict:
     """render only: the generator's frames to arrays; encode only: those frames piped into ffmpeg
     (x264 veryfast CRF 20, as before); render+encode: the generator piped into the same command
     (blocking writes: matplotlib draws while ffmpeg encodes the previous frame, as in
@@ -607,16 +621,20 @@ def mpl_variant(gen, P, parents, size: int, ffmpeg: str, fps: float, repeat: int
     render_s, render_cpu = _best(render_only, repeat)
     h, w = frames[0].shape[:2]
     n = len(frames)
-    enc_only, _, _, enc_cpu = _best(lambda: _timed_encode(iter(frames), ffmpeg, w, h, fps, preset, tune), repeat)
+    enc_only, _, enc_py, enc_cpu = _best(lambda: _timed_encode(iter(frames), ffmpeg, w, h, fps, preset, tune, pix),
+                                         repeat)
+    if pix != "rgb24":
+        enc_cpu += enc_py    # the conversion, counted as for the flowreel rows
     frames.clear()
     if save is not None:
         enc_s, n, c, k = _best(lambda: save(P, parents, size, ffmpeg, fps), repeat)
     else:
-        enc_s, n, c, k = _best(lambda: _timed_encode(gen(P, parents, size), ffmpeg, w, h, fps, preset, tune), repeat)
+        enc_s, n, c, k = _best(lambda: _timed_encode(gen(P, parents, size), ffmpeg, w, h, fps, preset, tune, pix),
+                               repeat)
     return {"render_fps": n / render_s, "render_encode_fps": n / enc_s, "encode_only_fps": n / enc_only,
             "render_cpu_ms": 1e3 * render_cpu / n, "encode_cpu_ms": 1e3 * enc_cpu / n,
             "total_cpu_ms": 1e3 * (c + k) / n, "render_ms_per_frame": 1e3 * render_s / n, "frames": n,
-            "size": [w, h], "pipelined": False, "x264": preset + (f" tune {tune}" if tune else "")}
+            "size": [w, h], "pipelined": False, "input": pix, "x264": preset + (f" tune {tune}" if tune else "")}
 
 
 def quality_check(ch, size: int, ffmpeg: str, out_dir: Path | None, backend: str = "gl",
@@ -714,6 +732,9 @@ def _one_round(ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
     # draws it, then its encoder levers (x264 presets re-measured on raster frames)
     res["flowreel_raster"] = flowreel_variant(ch, size, ffmpeg, api=True, backend="raster", **fr)
     if "raster_levers" not in skip:
+        # the previous writer input: raw RGB, ffmpeg's swscale converting to yuv420p
+        res["flowreel_raster_rgb24_input"] = flowreel_variant(ch, size, ffmpeg, input_format="rgb24",
+                                                              backend="raster", **fr)
         res["flowreel_raster_unpipelined"] = flowreel_variant(ch, size, ffmpeg, pipelined=False, backend="raster",
                                                               **fr)
         res["flowreel_raster_superfast"] = flowreel_variant(ch, size, ffmpeg, preset="superfast", backend="raster",
@@ -772,6 +793,8 @@ def _mpl_rounds(res: dict, ch, P, parents, size: int, ffmpeg: str, skip: set, ar
         from renderer.settings import H264_PRESET, H264_TUNE
         res["mpl_best_flowreel_x264"] = mpl_variant(mpl_best_frames, P, parents, size, ffmpeg, ch.fps, 1,
                                                     preset=H264_PRESET, tune=H264_TUNE)
+        # also not for the ratios: mpl_best given flowreel's writer input too (OpenCV yuv420p into the pipe)
+        res["mpl_best_yuv_input"] = mpl_variant(mpl_best_frames, P, parents, size, ffmpeg, ch.fps, 1, pix="yuv420p")
     if "pyrender" not in skip:
         if Path(args.pyrender_python).exists():
             res["pyrender"] = pyrender_variant(args.pyrender_python, ch, size, True, ffmpeg)

@@ -84,11 +84,14 @@ class Camera:
     def project(self, points: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """World points [..., 3] -> (pixels [..., 2] (x right, y down), camera-space depth [...] cm)."""
         p = np.asarray(points, dtype=np.float64)
-        hom = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1)
-        clip = hom @ self.view_proj(width / height).T
-        ndc = clip[..., :3] / clip[..., 3:4]
-        px = np.stack([(ndc[..., 0] + 1.0) * 0.5 * width, (1.0 - ndc[..., 1]) * 0.5 * height], axis=-1)
-        depth = -(hom @ self.view().T)[..., 2]
+        view = self.view()                      # once: the raster backend projects every frame
+        vp = self.proj(width / height) @ view
+        clip = p @ vp[:, :3].T + vp[:, 3]
+        w = clip[..., 3:4]
+        px = np.empty(p.shape[:-1] + (2,))
+        px[..., 0] = (clip[..., 0] / w[..., 0] + 1.0) * 0.5 * width
+        px[..., 1] = (1.0 - clip[..., 1] / w[..., 0]) * 0.5 * height
+        depth = -(p @ view[2, :3] + view[2, 3])
         return px, depth
 
     def direction(self) -> np.ndarray:

@@ -1,6 +1,10 @@
 """Video and image output through the ffmpeg binary shipped in imageio-ffmpeg.
 
-Frames are streamed as raw RGB into ffmpeg's stdin, so memory stays flat in the number of frames.
+Frames are streamed raw into ffmpeg's stdin, so memory stays flat in the number of frames. They go
+in as yuv420p, converted by OpenCV (BT.601 limited range, what ffmpeg's own rgb24 -> yuv420p
+conversion gives: flat colours decode to the same values): half the bytes through the pipe and no
+swscale pass in ffmpeg, which was about 40 % of ffmpeg's CPU time at 512x512 with x264 ultrafast
+(`python benchmarks/render.py`, the flowreel_rgb24_input row).
 Browser-safe H.264: `-c:v libx264 -pix_fmt yuv420p -movflags +faststart` (even sizes; without
 yuv420p x264 writes 4:4:4, which browsers refuse). WebM uses VP9. Files are written to a temporary
 name beside the target and renamed when ffmpeg has finished (atomic). Also: GIF / animated WebP
@@ -76,6 +80,9 @@ def encoder_args(codec: str, crf: int | None, preset: str = H264_PRESET, threads
     return args
 
 
+INPUT_FORMATS = ("yuv420p", "rgb24")   # what VideoWriter pipes into ffmpeg
+
+
 class VideoWriter:
     """Context manager: `with VideoWriter(path, w, h, fps) as vw: vw.write(frame)`.
 
@@ -89,17 +96,21 @@ class VideoWriter:
 
     def __init__(self, path: str | Path, width: int, height: int, fps: float, codec: str = "h264",
                  crf: int | None = None, preset: str = H264_PRESET, threads: int = 0,
-                 tune: str | None = H264_TUNE, pipelined: bool = True, queue_frames: int = 2):
+                 tune: str | None = H264_TUNE, pipelined: bool = True, queue_frames: int = 2,
+                 input_format: str = "yuv420p"):
         if width % 2 or height % 2:
             raise RenderInputError(f"video size {width}x{height} must be even for yuv420p")
         self.path = Path(path)
         self.width, self.height, self.fps = width, height, fps
         self.frames = 0
+        if input_format not in INPUT_FORMATS:
+            raise RenderInputError(f"input_format={input_format!r}; expected one of {', '.join(INPUT_FORMATS)}")
+        self.input_format = input_format
         suffix = ".mp4" if codec == "h264" else ".webm"
         self._tmp = tmp_beside(self.path, suffix)
         self._log = tempfile.TemporaryFile()
         cmd = [ffmpeg_exe(), "-y", "-hide_banner", "-loglevel", "error", "-f", "rawvideo",
-               "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-framerate", f"{fps:.6g}", "-i", "-", "-an",
+               "-pix_fmt", input_format, "-s", f"{width}x{height}", "-framerate", f"{fps:.6g}", "-i", "-", "-an",
                *encoder_args(codec, crf, preset, threads, tune), str(self._tmp)]
         self.cmd = cmd
         self.pipelined = bool(pipelined)
@@ -127,7 +138,7 @@ class VideoWriter:
                 return
             if self._error is None:
                 try:
-                    self._proc.stdin.write(item)
+                    self._proc.stdin.write(self._raw(item))
                 except Exception as exc:   # BrokenPipe/OSError when ffmpeg died; never let the thread die
                     self._error = exc
 
@@ -151,16 +162,25 @@ class VideoWriter:
         if self._queue is not None:
             if self._error is not None:
                 self._fail(self._error)
-            # a copy: the caller may reuse or change its array once write() has returned
-            self._queue.put(memoryview(np.array(frame, order="C", copy=True)).cast("B"))
+            # a copy: the caller may reuse or change its array once write() has returned; the
+            # conversion runs in the writer thread (OpenCV releases the GIL), beside the renderer
+            self._queue.put(np.array(frame, order="C", copy=True))
             self.frames += 1
             return
         try:
             assert self._proc.stdin is not None
-            self._proc.stdin.write(memoryview(np.ascontiguousarray(frame)).cast("B"))
+            self._proc.stdin.write(self._raw(frame))
         except (BrokenPipeError, OSError) as exc:
             self._fail(exc)
         self.frames += 1
+
+    def _raw(self, frame: np.ndarray) -> memoryview:
+        """The bytes of one RGB frame [H, W, 3] in the input format (yuv420p: H * W * 3 / 2 bytes)."""
+        if self.input_format == "yuv420p":
+            import cv2
+
+            return memoryview(cv2.cvtColor(frame, cv2.COLOR_RGB2YUV_I420)).cast("B")
+        return memoryview(np.ascontiguousarray(frame)).cast("B")
 
     def _stderr_tail(self) -> str:
         self._log.seek(0)

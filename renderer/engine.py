@@ -105,6 +105,7 @@ class DrawList:
     meshes: list[MeshDraw] = field(default_factory=list)
     ghost_meshes: list[MeshDraw] = field(default_factory=list)
     bounds: tuple[np.ndarray, np.ndarray] | None = None   # world AABB of the figure layer (padded)
+    source: int | None = None             # the FrameStream that made it (look-ahead caches key on it)
 
 
 @dataclass

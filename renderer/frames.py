@@ -8,6 +8,8 @@ access for posters, filmstrips and golden checks.
 
 from __future__ import annotations
 
+import itertools
+
 from typing import Iterator
 
 import numpy as np
@@ -23,6 +25,7 @@ from renderer.settings import RenderSettings
 from renderer.text import TextOverlay
 
 CHUNK = 64
+_STREAM_IDS = itertools.count(1)
 LODS = (8, 12, 16, 24, 32)
 _engines: dict[tuple, Engine] = {}
 
@@ -108,6 +111,7 @@ class FrameStream:
                              frame_counter=s.show_frame_counter, n_frames=prep.n_frames, font_size=s.font_size)
             self.overlay = None if ov.empty else ov
         self._chunk: tuple[int, int, list[tuple[str, int, np.ndarray]]] | None = None
+        self._token = next(_STREAM_IDS)   # names this stream's DrawLists (DrawList.source)
         cam0 = self.cameras[0]
         if cam0.projection == "orthographic":
             self._px_per_cm = self.height / cam0.ortho_height
@@ -193,14 +197,21 @@ class FrameStream:
                         focus=self._centres[k].copy(),
                         shadow_radius=self._shadow_radius, floor_y=self.prepared.floor_y, frame=k,
                         trails=self._trails, meshes=meshes, ghost_meshes=ghost_meshes,
-                        bounds=(self._lo[k], self._hi[k]))
+                        bounds=(self._lo[k], self._hi[k]), source=self._token)
 
     def frame(self, k: int, text: bool = True) -> np.ndarray:
         """Output frame k as uint8 RGB [H, W, 3], top row first."""
         if not 0 <= k < self.n_frames:
             raise RenderInputError(f"frame {k} out of range 0..{self.n_frames - 1}")
         self.engine.configure(self.settings, self.prepared.height)  # no-op unless another stream ran
-        img = self.engine.render(self.draw_list(k))
+        dl = self.draw_list(k)
+        ahead = getattr(self.engine, "ahead", 0)
+        if ahead and not self.engine.has_prepared(dl):
+            # the raster engine builds the next frames' shapes in one pass (renderer/raster_batch.py),
+            # up to the end of the instance chunk that draw_list(k) computed
+            end = min(k + ahead, self._chunk[1] if self._chunk is not None else k + 1)
+            self.engine.prepare([dl] + [self.draw_list(j) for j in range(k + 1, end)])
+        img = self.engine.render(dl)
         if text and self.overlay is not None:
             self.overlay.apply(img, k)
         return img
@@ -210,6 +221,9 @@ class FrameStream:
             yield self.frame(k)
 
     def close(self) -> None:
+        forget = getattr(self.engine, "forget", None)
+        if forget is not None:
+            forget(self._token)
         for tr in self._trails:
             tr.release()
         self._trails = []

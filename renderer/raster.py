@@ -23,9 +23,10 @@ import numpy as np
 
 from renderer.camera import Camera
 from renderer.engine import DrawList
+from renderer.raster_batch import AHEAD, Prepared, prepare_frames
 from renderer.raster_floor import FloorRaster
-from renderer.raster_shadows import apply_shadows, _px_per_cm
-from renderer.raster_shapes import Shapes, build_shapes, shade
+from renderer.raster_shadows import _px_per_cm, draw_shadows
+from renderer.raster_shapes import Shapes
 from renderer.settings import RenderSettings
 
 SUPERSAMPLE = 2
@@ -59,14 +60,20 @@ class RasterEngine:
     """Renders DrawLists to uint8 RGB arrays [H, W, 3] (top row first), like renderer.engine.Engine."""
 
     kind = "raster"
+    ahead = AHEAD          # FrameStream hands this many upcoming DrawLists to `prepare`
 
     def __init__(self, width: int, height: int):
+        # OpenCV on one thread: its images here are small, and parallel_for cost more CPU than it
+        # saved (10.2 vs 5.8 ms per 512x512 frame) while ffmpeg needs the other core; render
+        # workers parallelise across clips instead. Process-wide, like every cv2.setNumThreads.
+        cv2.setNumThreads(1)
         self.width, self.height = width, height
         self.floor = FloorRaster(width, height)
         self.settings = RenderSettings()
         self.figure_height = 170.0
         self.light_dir = np.array([0.0, 1.0, 0.0])
         self.profile: dict[str, float] | None = None
+        self._ahead: dict[tuple, Prepared] = {}
 
     def configure(self, settings: RenderSettings, figure_height: float) -> None:
         s = self.settings = settings
@@ -79,21 +86,43 @@ class RasterEngine:
                    span_frames: float) -> RasterTrail:
         return RasterTrail(np.asarray(points, dtype=np.float64), float(width_cm), color, float(span_frames))
 
+    # -- look-ahead (renderer/raster_batch.py) ------------------------------------------------------
+    def prepare(self, dls: list[DrawList]) -> None:
+        """Build the draws of these frames together; `render` then takes them (keyed by the DrawList's
+        source stream and frame). Streams of one size share the engine (render_grid interleaves
+        four); past 16 streams' worth of entries all are dropped (memory stays bounded, ~70 kB each)."""
+        if len(self._ahead) > 16 * AHEAD:
+            self._ahead.clear()
+        for dl, p in zip(dls, prepare_frames(dls, self.width, self.height, self.light_dir, self.settings)):
+            self._ahead[(dl.source, dl.frame)] = p
+
+    def forget(self, source: int) -> None:
+        """Drop what was prepared for stream `source` and not drawn (the stream closed)."""
+        for key in [k for k in self._ahead if k[0] == source]:
+            del self._ahead[key]
+
+    def has_prepared(self, dl: DrawList) -> bool:
+        return dl.source is not None and (dl.source, dl.frame) in self._ahead
+
+    def _prepared(self, dl: DrawList) -> Prepared:
+        p = self._ahead.pop((dl.source, dl.frame), None) if dl.source is not None else None
+        return p if p is not None else prepare_frames([dl], self.width, self.height, self.light_dir, self.settings)[0]
+
     # -- the frame ---------------------------------------------------------------------------------
     def render(self, dl: DrawList) -> np.ndarray:
         s, cam, W, H = self.settings, dl.camera, self.width, self.height
         flat = s.shading == "flat"
         out = np.empty((H, W, 3), dtype=np.uint8)
         self._t = _clock() if self.profile is not None else 0.0
+        prep = self._prepared(dl)
+        self._mark("shapes")
         if s.floor:
             f4 = self.floor.draw(out, cam, dl.floor_y, fixed=s.camera == "fixed")
             self._mark("floor")
             if s.shadows and not flat:
-                cast = [inst for kind, _, inst in dl.groups if kind != "marker" and len(inst)]
-                if cast:
+                if prep.shadow_px is not None:
                     pen = 4.0 * 2.0 * dl.shadow_radius / float(s.shadow_map_size or 512)
-                    apply_shadows(out, f4, np.concatenate(cast), cam, self.light_dir, dl.floor_y,
-                                  float(s.shadow_strength), pen)
+                    draw_shadows(out, f4, prep.shadow_px, prep.shadow_scale, float(s.shadow_strength), pen)
                 self._mark("floor_shadow")
             for tr in dl.trails:
                 if isinstance(tr, RasterTrail):
@@ -101,7 +130,7 @@ class RasterEngine:
             self._mark("trails")
         else:
             out[:] = np.clip(np.rint(np.asarray(s.background) * 255.0), 0, 255).astype(np.uint8)
-        self._figures(out, dl, flat)
+        self._figures(out, prep.shapes)
         self._mark("figures")
         return out
 
@@ -137,13 +166,9 @@ class RasterEngine:
             c = (a_i * col + (1.0 - a_i) * floor).tolist()
             cv2.polylines(out, [np.ascontiguousarray(pts[i0:i1 + 1])], False, c, thick, cv2.LINE_AA, 4)
 
-    def _figures(self, out: np.ndarray, dl: DrawList, flat: bool) -> None:
+    def _figures(self, out: np.ndarray, shapes: dict[str, Shapes | None]) -> None:
         """Contact discs, opaque instances (far to near), ghosts: 2x supersampled in their box."""
-        cam, W, H, L = dl.camera, self.width, self.height, self.light_dir
-        shapes = _split_shapes(dl, cam, W, H, L, flat)
-        markers = shapes["marker"]
-        if markers is not None and len(markers):
-            self._marker_colors(markers, cam, flat)
+        W, H = self.width, self.height
         boxes = [sh.bounds() for sh in shapes.values() if sh is not None and len(sh)]
         if not boxes:
             return
@@ -157,7 +182,7 @@ class RasterEngine:
             return
         roi = out[y0:y1, x0:x1]
         w, h = x1 - x0, y1 - y0
-        big = roi if ss == 1 else cv2.resize(roi, (w * ss, h * ss), interpolation=cv2.INTER_NEAREST)
+        big = roi if ss == 1 else cv2.resize(roi, (w * ss, h * ss), interpolation=cv2.INTER_NEAREST_EXACT)
         origin = np.array([x0, y0], dtype=np.float64)
         for key in ("marker", "opaque"):
             if shapes[key] is not None:
@@ -172,38 +197,6 @@ class RasterEngine:
             np.copyto(big, blend, where=(mask > 0)[..., None])
         if ss > 1:
             cv2.resize(big, (w, h), dst=roi, interpolation=cv2.INTER_AREA)
-
-    def _marker_colors(self, markers: Shapes, cam: Camera, flat: bool) -> None:
-        """Contact discs: lit as the floor-facing disc they are, 0.9 opaque over the floor (blended
-        with the floor's mean colour: the discs are small)."""
-        n = np.broadcast_to(np.array([0.0, 1.0, 0.0]), (len(markers), 3))
-        base = markers.colors[:, 0] / 255.0
-        if not flat:
-            back = np.asarray(cam.eye, float) - np.asarray(cam.target, float)
-            V = np.broadcast_to(back / np.linalg.norm(back), (len(markers), 3))
-            col = shade(base, np.full(len(markers), 0.6), n, V, self.light_dir)
-        else:
-            col = base * 255.0
-        floor = np.asarray(self.settings.floor_colors).mean(axis=0) * 255.0
-        a = markers.alpha[:, None]
-        markers.colors[:, 0] = np.clip(a * col + (1 - a) * floor, 0, 255)
-        markers.n_layers[:] = 1
-
-
-def _split_shapes(dl: DrawList, cam: Camera, W: int, H: int, L: np.ndarray, flat: bool) -> dict:
-    """{"marker" | "opaque" | "ghost": Shapes or None} of the frame, built in one vectorised call
-    (the kind rides along in the record's unused float 22: 0 marker, 1 opaque, 2 ghost)."""
-    code = {"marker": 0.0, "opaque": 1.0, "ghost": 2.0}
-    parts = []
-    for kind, _, g in dl.groups:
-        if len(g):
-            g = np.array(g, dtype=np.float64)
-            g[:, 22] = code[kind]
-            parts.append(g)
-    if not parts:
-        return {k: None for k in code}
-    sh = build_shapes(np.concatenate(parts), cam, W, H, L, flat)
-    return {k: sh.select(sh.kind == v) for k, v in code.items()}
 
 
 def _fill(img: np.ndarray, sh: Shapes, origin: np.ndarray, ss: int, mask: np.ndarray | None = None) -> None:

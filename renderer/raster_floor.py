@@ -78,6 +78,7 @@ class FloorRaster:
         self._cfg: tuple | None = None
         self._fixed: tuple[tuple, np.ndarray] | None = None
         self.bg = np.zeros(3, dtype=np.uint8)
+        self._bg_frame = np.zeros((height, width, 3), dtype=np.uint8)
 
     def configure(self, s: RenderSettings, figure_height: float) -> None:
         """Colours, tile size and fog of `s` (tile: `checker_size` or 0.3 x the figure height, as GL)."""
@@ -98,6 +99,10 @@ class FloorRaster:
         col = (c0 * (1 - chk) + c1 * chk) * (1 - fade) + bg * fade
         self._lut3[:, 0, :] = np.clip(np.rint(col), 0, 255).astype(np.uint8)
         self.bg = np.clip(np.rint(bg), 0, 255).astype(np.uint8)
+        # a whole frame of background: rows above the floor are copied from it (a memcpy; numpy's
+        # broadcast of a 3-vector into [rows, W, 3] took 0.5 ms of a 5 ms frame at 512x512)
+        self._bg_frame = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        self._bg_frame[:] = self.bg
         self._views.clear()
         self._fixed = None
 
@@ -201,7 +206,7 @@ class FloorRaster:
             np.copyto(out, self._fixed[1])
             return v.f4
         y0 = v.first
-        out[:y0] = self.bg
+        np.copyto(out[:y0], self._bg_frame[:y0])
         if y0 < self.height:
             ta, tb, idx = (t[y0:] for t in self._tmp)
             np.add(v.a8[y0:], np.uint8(du), out=ta)

@@ -15,13 +15,13 @@ import cv2
 import numpy as np
 
 from renderer.camera import Camera
-from renderer.raster_shapes import capsule_outline
+from renderer.raster_shapes import FrameCams, capsule_outline, project_rows
 
 
 def shadow_outlines(inst: np.ndarray, light_dir: np.ndarray, floor_y: float) -> np.ndarray:
     """Floor-plane outlines [N, P, 3] (world cm, y = floor_y) of the shadows of instance records [N, 24]."""
     inst = np.asarray(inst, dtype=np.float64)
-    inst = inst[np.linalg.norm(inst[:, 0:3], axis=1) > 1e-9]
+    inst = inst[np.einsum("ij,ij->i", inst[:, 0:3], inst[:, 0:3]) > 1e-18]   # zero-radius records dropped
     if not len(inst):
         return np.zeros((0, 0, 3))
     L = np.asarray(light_dir, float)
@@ -40,20 +40,49 @@ def shadow_outlines(inst: np.ndarray, light_dir: np.ndarray, floor_y: float) -> 
 
 def apply_shadows(out: np.ndarray, f4: np.ndarray, inst: np.ndarray, cam: Camera, light_dir: np.ndarray,
                   floor_y: float, strength: float, penumbra_cm: float) -> None:
-    """Darken the floor in `out` [H, W, 3] uint8 (in place) under the casters `inst` [N, 24]:
-    pixel *= 1 - strength * shadow * (1 - fade), shadow in [0, 1] after the blur."""
+    """Darken the floor in `out` [H, W, 3] uint8 (in place) under the casters `inst` [N, 24] of one
+    frame: pixel *= 1 - strength * shadow * (1 - fade), shadow in [0, 1] after the blur."""
     H, W = out.shape[:2]
+    inst = np.asarray(inst, dtype=np.float64)
+    px, scale = shadow_pixels_rows(inst, np.zeros(len(inst), dtype=np.intp), FrameCams.of([cam], W, H), 1,
+                                   light_dir, floor_y, W, H)
+    draw_shadows(out, f4, px[0], float(scale[0]), strength, penumbra_cm)
+
+
+def shadow_pixels_rows(inst: np.ndarray, frame: np.ndarray, cams: FrameCams, n_frames: int,
+                       light_dir: np.ndarray, floor_y: float, W: int, H: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """The shadow outlines of casters `inst` [N, 24] of several frames (record i in frame[i]) in
+    screen pixels: per frame an array [n, P, 2] (outlines with a point behind the camera left out),
+    and per frame the screen scale in px per cm at the shadows' centre [F] (for the blur)."""
+    keep = np.einsum("ij,ij->i", inst[:, 0:3], inst[:, 0:3]) > 1e-18 if len(inst) else np.zeros(0, bool)
     outl = shadow_outlines(inst, light_dir, floor_y)
+    frame = frame[keep]
+    empty = [np.zeros((0, 1, 2)) for _ in range(n_frames)]
     if not len(outl):
+        return empty, np.ones(n_frames)
+    px, depth = project_rows(cams, frame, outl, W, H)
+    ok = (depth > cams.near[frame][:, None]).all(axis=1)
+    counts = np.bincount(frame, minlength=n_frames).astype(float)
+    centre = np.stack([np.bincount(frame, outl.mean(axis=1)[:, i], minlength=n_frames) for i in range(3)], axis=1)
+    centre /= np.maximum(counts, 1.0)[:, None]
+    d = np.linalg.norm(cams.eye - centre, axis=1)
+    scale = 0.5 * H * cams.p11 if cams.ortho else 0.5 * H * cams.p11 / np.maximum(d, 1e-6)
+    order = np.argsort(frame, kind="stable")
+    bounds = np.searchsorted(frame[order], np.arange(n_frames + 1))
+    out = []
+    for i in range(n_frames):
+        rows = order[bounds[i]:bounds[i + 1]]
+        out.append(px[rows[ok[rows]]])
+    return out, scale
+
+
+def draw_shadows(out: np.ndarray, f4: np.ndarray, px: np.ndarray, scale: float, strength: float,
+                 penumbra_cm: float) -> None:
+    """Fill the shadow outlines px [n, P, 2] (frame pixels) into a mask around them, blur it by the
+    penumbra (penumbra_cm at `scale` px per cm) and multiply it into `out` (fading with F4 `f4`)."""
+    H, W = out.shape[:2]
+    if not len(px):
         return
-    px, depth = cam.project(outl, W, H)
-    if (depth <= cam.near).any():
-        keep = (depth > cam.near).all(axis=1)
-        px = px[keep]
-        if not len(px):
-            return
-    # blur radius: the penumbra at the casters' distance, in pixels
-    scale = _px_per_cm(cam, W, H, outl.reshape(-1, 3).mean(axis=0))
     sigma = float(np.clip(0.5 * penumbra_cm * scale, 0.6, 6.0))
     pad = int(np.ceil(3 * sigma)) + 2
     x0 = max(0, int(np.floor(px[..., 0].min())) - pad)
@@ -62,11 +91,17 @@ def apply_shadows(out: np.ndarray, f4: np.ndarray, inst: np.ndarray, cam: Camera
     y1 = min(H, int(np.ceil(px[..., 1].max())) + pad)
     if x1 <= x0 or y1 <= y0:
         return
-    mask = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
-    pts = np.rint((px - 0.5 - np.array([x0, y0])) * 16.0).astype(np.int32)
+    # wide penumbrae (sigma >= 2.5 px, e.g. at 1024x1024) are filled and blurred at half
+    # resolution, then scaled up: a quarter of the pixels and half the kernel
+    f = 2 if sigma >= 2.5 else 1
+    h, w = -(-(y1 - y0) // f), -(-(x1 - x0) // f)
+    mask = np.zeros((h, w), dtype=np.uint8)
+    pts = np.rint(((px - np.array([x0, y0])) / f - 0.5) * 16.0).astype(np.int32)
     for poly in pts:   # one call per outline: fillPoly's even-odd rule would punch holes into overlaps
         cv2.fillConvexPoly(mask, poly, 255, cv2.LINE_8, 4)
-    mask = cv2.GaussianBlur(mask, (0, 0), sigma)
+    mask = cv2.GaussianBlur(mask, (0, 0), sigma / f)
+    if f > 1:
+        mask = cv2.resize(mask, (w * f, h * f), interpolation=cv2.INTER_LINEAR)[:y1 - y0, :x1 - x0]
     # factor = 1 - strength * m * (1 - f4 / 15) as uint8 (255 = 1)
     live = f4[y0:y1, x0:x1]
     if live.any():
@@ -74,7 +109,7 @@ def apply_shadows(out: np.ndarray, f4: np.ndarray, inst: np.ndarray, cam: Camera
         keep = (255 - k).astype(np.uint8)
     else:
         lut = np.clip(np.rint(255.0 - strength * np.arange(256)), 0, 255).astype(np.uint8)
-        keep = cv2.LUT(mask, lut)
+        keep = cv2.LUT(np.ascontiguousarray(mask), lut)
     roi = out[y0:y1, x0:x1]
     cv2.multiply(roi, cv2.cvtColor(keep, cv2.COLOR_GRAY2RGB), dst=roi, scale=1.0 / 255.0)
 

@@ -17,6 +17,7 @@ figures themselves.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -41,10 +42,12 @@ class Shapes:
     alpha: np.ndarray
     radius_px: np.ndarray
     kind: np.ndarray | None = None     # [N] the record's float 22 (the compositor's group code)
+    frame: np.ndarray | None = None    # [N] row of FrameCams each shape was built with
 
-    def select(self, sel: np.ndarray) -> "Shapes":
+    def select(self, sel: np.ndarray | slice) -> "Shapes":
         return Shapes(self.polys[sel], self.colors[sel], self.n_layers[sel], self.depth[sel], self.alpha[sel],
-                      self.radius_px[sel], None if self.kind is None else self.kind[sel])
+                      self.radius_px[sel], None if self.kind is None else self.kind[sel],
+                      None if self.frame is None else self.frame[sel])
 
     def __len__(self) -> int:
         return int(self.depth.shape[0])
@@ -58,7 +61,7 @@ class Shapes:
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    return v / np.maximum(np.sqrt(np.einsum("...i,...i->...", v, v))[..., None], 1e-12)
 
 
 def shade(base: np.ndarray, emissive: np.ndarray, n: np.ndarray, V: np.ndarray, L: np.ndarray) -> np.ndarray:
@@ -78,10 +81,20 @@ def shade(base: np.ndarray, emissive: np.ndarray, n: np.ndarray, V: np.ndarray, 
     return np.sqrt(np.clip(col, 0.0, None)) * 255.0
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of [N, 3] arrays (np.cross's axis handling costs more than the maths
+    at the ~50 rows of a frame)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def _any_perp(v: np.ndarray) -> np.ndarray:
     """Unit vectors perpendicular to unit vectors v [N, 3]."""
     a = np.where(np.abs(v[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    return _unit(np.cross(v, a))
+    return _unit(_cross(v, a))
 
 
 _G = 7
@@ -95,7 +108,7 @@ def _layer_colors(M: np.ndarray, w: np.ndarray, uview: np.ndarray, capsule: np.n
     """Mean GL shading [N, K, 3] (0..255) of the visible part of each layer (see build_shapes)."""
     N, K = cen.shape
     q = np.where(capsule[:, None, None], _LINE[None], _DISC[None])             # [N, G, 2] screen offsets
-    wperp = _unit(np.cross(uview, w))
+    wperp = _unit(_cross(uview, w))
     qz = np.sqrt(np.clip(1.0 - np.sum(q * q, axis=-1), 0.0, 1.0))
     u = q[..., :1] * w[:, None] + q[..., 1:] * wperp[:, None] + qz[..., None] * uview[:, None]
     inv_r2 = 1.0 / np.maximum(np.sum(M * M, axis=1), 1e-20)                   # [N, 3] 1 / radius^2
@@ -114,20 +127,63 @@ def _layer_colors(M: np.ndarray, w: np.ndarray, uview: np.ndarray, capsule: np.n
     return np.where((wsum.T > 0)[..., None], mean, fallback)
 
 
-def _jacobian(cam: Camera, c_cam: np.ndarray, W: int, H: int) -> np.ndarray:
-    """d(pixel)/d(camera-space point) [N, 2, 3] at camera-space points c_cam [N, 3]."""
-    P = cam.proj(W / H)
+@dataclass
+class FrameCams:
+    """The cameras of F frames as arrays, so that the shapes of many frames are built in one
+    vectorised pass (numpy's per-call cost, not arithmetic, dominated a frame's ~50 instances):
+    view, vp (proj @ view) [F, 4, 4], eye and back (unit, target -> eye) [F, 3], the projection's
+    scales p00, p11 and the near planes [F] (cm); all of one projection kind."""
+
+    view: np.ndarray
+    vp: np.ndarray
+    eye: np.ndarray
+    back: np.ndarray
+    p00: np.ndarray
+    p11: np.ndarray
+    near: np.ndarray
+    ortho: bool
+
+    @classmethod
+    def of(cls, cams: Sequence[Camera], W: int, H: int) -> "FrameCams":
+        kinds = {c.projection for c in cams}
+        if len(kinds) != 1:
+            raise ValueError(f"FrameCams: one projection kind expected, got {sorted(kinds)}")
+        view = np.stack([c.view() for c in cams])
+        proj = np.stack([c.proj(W / H) for c in cams])
+        eye = np.stack([np.asarray(c.eye, float) for c in cams])
+        back = eye - np.stack([np.asarray(c.target, float) for c in cams])
+        back /= np.linalg.norm(back, axis=1, keepdims=True)
+        near = np.array([float(c.near) for c in cams])
+        return cls(view, proj @ view, eye, back, proj[:, 0, 0], proj[:, 1, 1], near, kinds == {"orthographic"})
+
+
+def project_rows(cams: FrameCams, f: np.ndarray, pts: np.ndarray, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """World points pts [N, ..., 3] seen by camera row f [N] -> (pixels [N, ..., 2], depth [N, ...] cm),
+    as Camera.project."""
+    vp, view = cams.vp[f], cams.view[f]
+    lead = (len(f),) + (1,) * (pts.ndim - 2)                                    # broadcast over the middle axes
+    clip = np.einsum("nij,n...j->n...i", vp[:, :, :3], pts) + vp[:, :, 3].reshape(lead + (4,))
+    px = np.empty(pts.shape[:-1] + (2,))
+    px[..., 0] = (clip[..., 0] / clip[..., 3] + 1.0) * 0.5 * W
+    px[..., 1] = (1.0 - clip[..., 1] / clip[..., 3]) * 0.5 * H
+    v2 = view[:, 2]
+    depth = -(np.einsum("nj,n...j->n...", v2[:, :3], pts) + v2[:, 3].reshape(lead))
+    return px, depth
+
+
+def _jacobian(cams: FrameCams, f: np.ndarray, c_cam: np.ndarray, W: int, H: int) -> np.ndarray:
+    """d(pixel)/d(camera-space point) [N, 2, 3] at camera-space points c_cam [N, 3] of camera rows f."""
     N = c_cam.shape[0]
     J = np.zeros((N, 2, 3))
-    if cam.projection == "orthographic":
-        J[:, 0, 0] = 0.5 * W * P[0, 0]
-        J[:, 1, 1] = -0.5 * H * P[1, 1]
+    a, b = 0.5 * W * cams.p00[f], -0.5 * H * cams.p11[f]
+    if cams.ortho:
+        J[:, 0, 0], J[:, 1, 1] = a, b
         return J
     d = np.maximum(-c_cam[:, 2], 1e-6)
-    J[:, 0, 0] = 0.5 * W * P[0, 0] / d
-    J[:, 0, 2] = 0.5 * W * P[0, 0] * c_cam[:, 0] / d ** 2
-    J[:, 1, 1] = -0.5 * H * P[1, 1] / d
-    J[:, 1, 2] = -0.5 * H * P[1, 1] * c_cam[:, 1] / d ** 2
+    J[:, 0, 0] = a / d
+    J[:, 0, 2] = a * c_cam[:, 0] / d ** 2
+    J[:, 1, 1] = b / d
+    J[:, 1, 2] = b * c_cam[:, 1] / d ** 2
     return J
 
 
@@ -156,15 +212,28 @@ def capsule_outline(p0: np.ndarray, p1: np.ndarray, C: np.ndarray, half: int = H
 
 def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.ndarray,
                  flat: bool = False) -> Shapes:
-    """Shapes for instance records [N, 24] (zero-radius records, e.g. contacts that are off, dropped)."""
+    """Shapes for instance records [N, 24] of one frame (zero-radius records, e.g. contacts that are
+    off, dropped), sorted far to near."""
     inst = np.asarray(inst, dtype=np.float64)
+    return build_shapes_rows(inst, np.zeros(len(inst), dtype=np.intp), FrameCams.of([cam], W, H), W, H,
+                             light_dir, flat)
+
+
+def build_shapes_rows(inst: np.ndarray, frame: np.ndarray, cams: FrameCams, W: int, H: int,
+                      light_dir: np.ndarray, flat: bool = False) -> Shapes:
+    """Shapes for instance records [N, 24] of several frames, record i seen by camera row frame[i];
+    sorted by frame, then far to near (Shapes.frame says which)."""
+    inst = np.asarray(inst, dtype=np.float64)
+    frame = np.asarray(frame, dtype=np.intp)
     if len(inst):
-        inst = inst[np.linalg.norm(inst[:, 0:3], axis=1) > 1e-9]
+        keep = np.einsum("ij,ij->i", inst[:, 0:3], inst[:, 0:3]) > 1e-18
+        inst, frame = inst[keep], frame[keep]
     N = len(inst)
     K = len(LAYERS)
     if N == 0:
         z = np.zeros((0,))
-        return Shapes(np.zeros((0, K, 2 * (HALF + 1), 2)), np.zeros((0, K, 3)), z.astype(int), z, z, z, z)
+        return Shapes(np.zeros((0, K, 2 * (HALF + 1), 2)), np.zeros((0, K, 3)), z.astype(int), z, z, z, z,
+                      z.astype(np.intp))
     M = np.stack([inst[:, 0:3], inst[:, 4:7], inst[:, 8:11]], axis=-1)        # [N, 3, 3] columns
     rz = np.linalg.norm(inst[:, 8:11], axis=1)
     zhat = inst[:, 8:11] / np.maximum(rz, 1e-12)[:, None]
@@ -172,19 +241,17 @@ def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.nd
     length = inst[:, 20]
     e = s + length[:, None] * zhat
     c = 0.5 * (s + e)
-    view = cam.view()
-    Rv, tv = view[:3, :3], view[:3, 3]
-    c_cam = c @ Rv.T + tv
-    A = _jacobian(cam, c_cam, W, H) @ Rv @ M                                  # [N, 2, 3] local ball -> px
+    view = cams.view[frame]
+    Rv = view[:, :3, :3]
+    c_cam = np.einsum("nij,nj->ni", Rv, c) + view[:, :3, 3]
+    A = _jacobian(cams, frame, c_cam, W, H) @ Rv @ M                          # [N, 2, 3] local ball -> px
     C = A @ np.transpose(A, (0, 2, 1))
-    px, _ = cam.project(np.concatenate([s, e]), W, H)
-    p0, p1 = px[:N], px[N:]
+    px, _ = project_rows(cams, frame, np.stack([s, e], axis=1), W, H)        # [N, 2, 2]
+    p0, p1 = px[:, 0], px[:, 1]
 
-    eye = np.asarray(cam.eye, float)
-    back = eye - np.asarray(cam.target, float)
-    back /= np.linalg.norm(back)
-    depth = c @ back
-    V = _unit(eye - c) if cam.projection == "perspective" else np.broadcast_to(back, c.shape)
+    eye, back = cams.eye[frame], cams.back[frame]
+    depth = np.einsum("ij,ij->i", c, back)
+    V = back if cams.ortho else _unit(eye - c)
     L = np.asarray(light_dir, float)
     # brightest visible point: normal along L + V (across the axis for capsules longer than their caps)
     nstar = _unit(L[None, :] + V)
@@ -223,6 +290,7 @@ def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.nd
         colors = _layer_colors(M, w, uview, long_[:, 0], cen, n_layers, base, em, V, L)
     if flat:
         n_layers = np.ones(N, dtype=int)
-    order = np.argsort(depth, kind="stable")                                   # far to near
+    order = np.lexsort((depth, frame))                                         # per frame, far to near
     return Shapes(polys=polys[order], colors=np.clip(colors[order], 0, 255), n_layers=n_layers[order],
-                  depth=depth[order], alpha=inst[order, 19], radius_px=r_px[order], kind=inst[order, 22])
+                  depth=depth[order], alpha=inst[order, 19], radius_px=r_px[order], kind=inst[order, 22],
+                  frame=frame[order])

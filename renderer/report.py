@@ -125,6 +125,7 @@ class IndexTask:
     links: Mapping[str, str] = field(default_factory=dict)
     seconds: float | None = None  # run time
     warnings: list[str] = field(default_factory=list)
+    backend: str | None = None  # which renderer drew its clip: "raster", "egl", "osmesa"
 
 
 @dataclass
@@ -143,6 +144,15 @@ class IndexPage:
     tasks: list[IndexTask] = field(default_factory=list)
     info: Mapping[str, Any] = field(default_factory=dict)  # run facts: versions, date, timings
     manifest_href: str | None = "run.json"
+
+    @property
+    def backends(self) -> list[tuple[str, list[str]]]:
+        """(backend, ids of the tasks whose clip it drew), for the footer; tasks without a clip left out."""
+        out: dict[str, list[str]] = {}
+        for t in self.tasks:
+            if t.backend:
+                out.setdefault(t.backend, []).append(t.id)
+        return sorted(out.items())
 
 
 # --------------------------------------------------------------------------------------------------

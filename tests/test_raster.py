@@ -72,6 +72,32 @@ def test_raster_matches_gl_on_a_real_clip(data_root, style):
 
 
 @pytest.mark.data
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_look_ahead_draws_what_one_frame_at_a_time_draws(projection):
+    """FrameStream hands the raster engine 16 frames at a time (renderer/raster_batch.py: shapes,
+    contact discs and shadows of all of them in one vectorised pass, each record with its own
+    frame's camera); drawing each DrawList alone must give the same pixels, under a moving follow
+    camera, with a ghost character and contact discs."""
+    walk = walking_character(n_frames=40, label="w")
+    ghost = dataclasses.replace(walking_character(n_frames=40, label="g"), opacity=0.5,
+                                positions=walking_character(n_frames=40).positions + np.array([60.0, 0.0, -30.0]))
+    s = PLAIN.replace(backend="raster", projection=projection, camera="follow")
+    with FrameStream(Scene([walk, ghost]), s, text=False) as fs:
+        ahead = [fs.frame(k) for k in range(fs.n_frames)]           # prepared 16 at a time
+        assert fs.engine.ahead > 1 and not [k for k in fs.engine._ahead if k[0] == fs._token]  # all drawn
+        alone = []
+        for k in range(fs.n_frames):
+            dl = dataclasses.replace(fs.draw_list(k), source=None)   # no look-ahead for this one
+            alone.append(fs.engine.render(dl))
+    for k, (a, b) in enumerate(zip(ahead, alone)):
+        assert np.array_equal(a, b), f"frame {k}: {np.abs(a.astype(int) - b).max()} levels apart"
+    # and the discs and the ghost were there to compare: the ghost's pixels differ from the walk-only picture
+    with FrameStream(Scene([walk]), s, text=False) as one:
+        assert not np.array_equal(one.frame(20), ahead[20])
+        token, engine = one._token, one.engine
+    assert not [k for k in engine._ahead if k[0] == token]          # a closed stream leaves nothing behind
+
+
 def test_raster_against_the_project_goldens(data_root):
     """The GL goldens of tests/golden, drawn by the raster backend with the same reference settings."""
     from PIL import Image

@@ -101,6 +101,11 @@ def test_run_writes_outputs_and_reruns_from_cache(tmp_path, data_root):
     page = (lay.root / "compare" / "both.html").read_text()
     assert "../tasks/walk/video.mp4" in page and "plots/both-r0-" in page
     assert res.index == lay.index and "compare/both.html" in lay.index.read_text()
+    # the index's footer names the backend that drew each clip (issue 26)
+    index = lay.index.read_text()
+    backend = manifest["tasks"]["walk"]["backend"]
+    footer = index[index.index('<footer class="backends">'):]
+    assert f"<strong>{backend}</strong> (2: walk, run)" in footer.replace("run, walk", "walk, run")
 
     before = {t: mtimes(lay, t) for t in ("walk", "run")}
     res2 = run(job, out)

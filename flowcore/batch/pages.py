@@ -257,6 +257,7 @@ class Pages:
                                           prompt=t.params.get("prompt") or None, status=status,
                                           poster=rel(lay.poster(tid)) if "poster.png" in rec.files else None,
                                           links=tl, seconds=secs,
+                                          backend=rec.backend if "video.mp4" in rec.files else None,
                                           warnings=_warnings(floor, t, rec)))
         counts: dict[str, int] = {}
         for rec in self.records.values():

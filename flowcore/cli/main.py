@@ -57,11 +57,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def _input_warning_printer(command: str, fallback):
     """warnings.showwarning that prints InputWarning (suspicious input files) as one line
-    "flowreel CMD: warning: FILE: ..." on stderr and leaves other warnings to `fallback`."""
+    "flowreel CMD: warning: FILE: ..." on stderr, each text once per command (a job's three samples of
+    one prompt warn once), and leaves other warnings to `fallback`."""
+    seen: set[str] = set()
 
     def show(message, category, filename, lineno, file=None, line=None):
         if issubclass(category, InputWarning):
-            print(f"flowreel {command}: warning: {message}", file=sys.stderr)
+            text = str(message)
+            if text not in seen:
+                seen.add(text)
+                print(f"flowreel {command}: warning: {text}", file=sys.stderr)
         else:
             fallback(message, category, filename, lineno, file, line)
 
