@@ -854,10 +854,10 @@ def main(argv: list[str] | None = None) -> int:
             for aa, be in (("edge", "gl"), ("msaa", "gl"), ("edge", "raster")):
                 with FrameStream(Scene([ch]), RenderSettings(width=size, height=size, aa=aa, backend=be),
                                  text=False) as fs:
-                    fs.engine.render(fs.draw_list(0))
+                    fs.frame(0)
                     fs.engine.profile = {}
                     for k in range(fs.n_frames):
-                        fs.engine.render(fs.draw_list(k))
+                        fs.frame(k, text=False)     # as render_video draws them (raster: look-ahead)
                     prof, fs.engine.profile = fs.engine.profile, None
                 total = 1e3 * sum(prof.values()) / fs.n_frames
                 stages = "  ".join(f"{k} {1e3 * v / fs.n_frames:.2f}" for k, v in prof.items())

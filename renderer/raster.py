@@ -93,8 +93,11 @@ class RasterEngine:
         four); past 16 streams' worth of entries all are dropped (memory stays bounded, ~70 kB each)."""
         if len(self._ahead) > 16 * AHEAD:
             self._ahead.clear()
+        t0 = _clock() if self.profile is not None else 0.0
         for dl, p in zip(dls, prepare_frames(dls, self.width, self.height, self.light_dir, self.settings)):
             self._ahead[(dl.source, dl.frame)] = p
+        if self.profile is not None:
+            self.profile["shapes"] = self.profile.get("shapes", 0.0) + _clock() - t0
 
     def forget(self, source: int) -> None:
         """Drop what was prepared for stream `source` and not drawn (the stream closed)."""

@@ -67,17 +67,24 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def shade(base: np.ndarray, emissive: np.ndarray, n: np.ndarray, V: np.ndarray, L: np.ndarray) -> np.ndarray:
     """GL LIT_FS without shadows: sRGB colours [..., 3] in 0..255 for base sRGB [..., 3], emissive [...],
     unit normals n [..., 3], unit directions to the eye V [..., 3] and to the light L [3]."""
+    dt = n.dtype                                           # float32 from _layer_colors, else float64
+    ground, sky, key = GROUND.astype(dt), SKY.astype(dt), KEY.astype(dt)
+    L = np.asarray(L, dtype=dt)
     lin = base * base
-    hemi = GROUND + (SKY - GROUND) * (0.5 + 0.5 * n[..., 1:2])
-    fill_dir = _unit(np.array([-L[0], 0.3, -L[2]]))
+    hemi = ground + (sky - ground) * (0.5 + 0.5 * n[..., 1:2])
+    fill_dir = _unit(np.array([-L[0], 0.3, -L[2]], dtype=dt))
     fill = 0.18 * np.maximum(n @ fill_dir, 0.0)[..., None]
     ndl = np.maximum(n @ L, 0.0)[..., None]
     Hh = _unit(L + V)
-    x = np.maximum(np.sum(n * Hh, axis=-1), 0.0)
-    spec = 0.16 * x ** 48
-    r = 1.0 - np.maximum(np.sum(n * V, axis=-1), 0.0)
-    rim = 0.10 * r ** 3
-    col = lin * (hemi + fill + KEY * ndl) + (spec + rim)[..., None] + lin * emissive[..., None]
+    x = np.maximum(np.einsum("...i,...i->...", n, np.broadcast_to(Hh, n.shape)), 0.0)
+    x2 = x * x
+    x16 = x2 * x2
+    x16 *= x16
+    x16 *= x16
+    spec = 0.16 * (x16 * x16 * x16)                        # x ** 48, by squaring
+    r = 1.0 - np.maximum(np.einsum("...i,...i->...", n, np.broadcast_to(V, n.shape)), 0.0)
+    rim = 0.10 * r * r * r
+    col = lin * (hemi + fill + key * ndl) + (spec + rim)[..., None] + lin * emissive[..., None]
     return np.sqrt(np.clip(col, 0.0, None)) * 255.0
 
 
@@ -105,26 +112,30 @@ _LINE = np.stack([np.linspace(-0.97, 0.97, len(_DISC)), np.zeros(len(_DISC))], a
 def _layer_colors(M: np.ndarray, w: np.ndarray, uview: np.ndarray, capsule: np.ndarray, cen: np.ndarray,
                   n_layers: np.ndarray, base: np.ndarray, em: np.ndarray, V: np.ndarray,
                   L: np.ndarray) -> np.ndarray:
-    """Mean GL shading [N, K, 3] (0..255) of the visible part of each layer (see build_shapes)."""
+    """Mean GL shading [N, K, 3] (0..255) of the visible part of each layer (see build_shapes).
+    In float32: [N, G] samples of 16 frames are ~25k per array, where float64 bandwidth showed, and
+    the means differ from float64 by far less than the 0.5 of a colour level."""
     N, K = cen.shape
-    q = np.where(capsule[:, None, None], _LINE[None], _DISC[None])             # [N, G, 2] screen offsets
+    f32 = np.float32
+    M, w, uview, base, em, V, L = (np.asarray(a, dtype=f32) for a in (M, w, uview, base, em, V, L))
+    q = np.where(capsule[:, None, None], _LINE.astype(f32)[None], _DISC.astype(f32)[None])  # [N, G, 2]
     wperp = _unit(_cross(uview, w))
     qz = np.sqrt(np.clip(1.0 - np.sum(q * q, axis=-1), 0.0, 1.0))
     u = q[..., :1] * w[:, None] + q[..., 1:] * wperp[:, None] + qz[..., None] * uview[:, None]
     inv_r2 = 1.0 / np.maximum(np.sum(M * M, axis=1), 1e-20)                   # [N, 3] 1 / radius^2
     n = _unit(np.einsum("nij,ngj->ngi", M, u * inv_r2[:, None]))              # ellipsoid normals [N, G, 3]
     col = shade(base[:, None], em[:, None], n, V[:, None], L)                  # [N, G, 3]
-    scales = np.asarray(LAYERS)
-    dx = q[None, :, :, 0] - cen.T[:, :, None]                                  # [K, N, G]
+    scales = np.asarray(LAYERS, dtype=f32)
+    dx = q[None, :, :, 0] - cen.T.astype(f32)[:, :, None]                      # [K, N, G]
     dist2 = np.where(capsule[None, :, None], dx * dx, dx * dx + q[None, :, :, 1] ** 2)
     inside = dist2 <= (scales * scales)[:, None, None]
     drawn = np.arange(K)[:, None] < n_layers[None, :]                          # [K, N]
     covered = np.concatenate([inside[1:] & drawn[1:, :, None], np.zeros_like(inside[:1])])
-    vis = (inside & ~covered).astype(np.float64)                               # [K, N, G]
+    vis = (inside & ~covered).astype(f32)                                      # [K, N, G]
     wsum = vis.sum(axis=2)
     mean = np.einsum("kng,ngc->nkc", vis, col) / np.maximum(wsum.T, 1.0)[..., None]
     fallback = col.mean(axis=1)[:, None, :]
-    return np.where((wsum.T > 0)[..., None], mean, fallback)
+    return np.where((wsum.T > 0)[..., None], mean, fallback).astype(np.float64)
 
 
 @dataclass
