@@ -103,7 +103,7 @@ def run_format(files: list[Path], fmt: str, out: Path) -> dict:
 
 
 def bvh_read_ms(path: Path, repeats: int, **kw) -> float:
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     xs = []
     for _ in range(repeats):
@@ -122,7 +122,8 @@ def bandai_10s(tmp: Path) -> Path | None:
     if not root.is_dir():
         return None
     from flowcore.motion.formats import write_motion
-    from flowcore.motion.motion import Motion, load_motion
+    from flowcore.motion.motion import Motion
+    from flowcore.motion.loading import load_motion
 
     for p in sorted(root.glob("*.bvh.gz")):
         head = {}

@@ -24,7 +24,8 @@ from pathlib import Path
 import torch
 
 from flowcore.model import api
-from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.motion import Motion
+from flowcore.motion.loading import load_motion
 
 DATA = Path(os.environ.get("FLOWREEL_DATA_ROOT", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

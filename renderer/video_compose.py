@@ -143,6 +143,23 @@ def grid_layout(width: int, height: int, rows: int, cols: int, aspect: float, he
     return GridLayout(width, height, cw, chh, cells, labels, rls, head, cap, fp)
 
 
+def best_wrap(n: int, width: int, height: int, aspect: float, heading: bool, caption: bool) -> tuple[int, int]:
+    """(rows, cols) for n cells of `aspect` that gives the largest cells in the frame: a sweep or a
+    gallery of nine characters in one row of a 16:9 frame would leave each a ninth of the width."""
+    best, best_w = (1, max(1, n)), -1
+    for rows in range(1, max(1, n) + 1):
+        cols = -(-n // rows)
+        if (rows - 1) * cols >= n:          # a whole empty row
+            continue
+        try:
+            g = grid_layout(width, height, rows, cols, aspect, heading, caption, False)
+        except RenderInputError:
+            continue
+        if g.cell_w > best_w:
+            best, best_w = (rows, cols), g.cell_w
+    return best
+
+
 # --------------------------------------------------------------------------------------------------
 # Static text layers
 # --------------------------------------------------------------------------------------------------
@@ -157,9 +174,15 @@ class Layer:
 
     def text_centered(self, box: Box, text: str, px: int, color: RGB = INK, bold: bool = False,
                       max_lines: int = 3, valign: str = "middle") -> int:
-        """Wrapped, centred text in `box`; returns the height used."""
+        """Wrapped, centred text in `box`; returns the height used. A word wider than the box (a
+        task id as a row label) sets the text smaller first, down to 60 % of `px`."""
         if not text:
             return 0
+        widest = max(text.split(), key=len, default="")
+        for p in range(px, max(8, int(px * 0.6)) - 1, -1):
+            px = p
+            if get_font(p, bold).getlength(widest) <= box.w:
+                break
         font = get_font(px, bold)
         lines = wrap(text, font, box.w, max_lines)
         lh = int(px * 1.25)

@@ -25,7 +25,7 @@ import numpy as np
 
 from flowcore.base.atomic import atomic_write_json
 from flowcore.model.features import REPRESENTATION, FeatureLayout, floor_height, length_mask
-from flowcore.motion.motion import load_motion
+from flowcore.motion.loading import load_motion
 from flowcore.motion.skeleton import Skeleton
 
 

@@ -48,7 +48,7 @@ def source_bvh(data_root: Path, content: str, style: str) -> Path:
 def make(data_root: Path, out: Path) -> dict:
     """Write the fixtures under `out`; returns a manifest {method: {prompt slug: file or member}}."""
     from flowcore.motion.formats import write_motion
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     out.mkdir(parents=True, exist_ok=True)
     manifest: dict = {"prompts": {s: p for s, _, p in PROMPTS}, "methods": {}}

@@ -20,7 +20,8 @@ import torch
 
 from flowcore.model import api
 from flowcore.motion.baselines import copy_retarget
-from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.motion import Motion
+from flowcore.motion.loading import load_motion
 
 
 def main() -> int:

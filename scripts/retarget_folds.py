@@ -86,7 +86,7 @@ class Data:
         self._s: dict[str, Any] = {}
 
     def motion(self, char: str, name: str) -> Any:
-        from flowcore.motion.motion import load_motion
+        from flowcore.motion.loading import load_motion
 
         k = (char, name)
         if k not in self._m:

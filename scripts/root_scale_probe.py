@@ -18,7 +18,7 @@ import collections
 import numpy as np
 
 from flowcore.evaluation.retargeting import user_pairs
-from flowcore.motion.motion import load_motion
+from flowcore.motion.loading import load_motion
 from flowcore.training.data import find_mixamo
 
 

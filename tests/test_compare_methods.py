@@ -77,7 +77,7 @@ def test_the_shipped_job_validates_with_the_generated_files(fixtures, data_root:
 
 def test_mdm_results_become_six_rows_in_chromium(fixtures, run_out: Path) -> None:
     from flowcore.motion.formats import read_motions
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     tmp, man = fixtures
     results = tmp / man["methods"]["method-a"]["results"]
@@ -168,7 +168,7 @@ def test_humanml3d_joints_onto_a_mixamo_character_keep_frames_and_floor(fixtures
     T frames at 20 fps out, and the feet on the floor (median lowest foot joint on contact frames within
     the bounds derived in _floor_bounds_cm, never under the floor by more than 1 cm)."""
     from flowcore.motion.grounding import floor_check
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     tmp, man = fixtures
     src = tmp / man["methods"]["method-b"]["files"]["walk"]

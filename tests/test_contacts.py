@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from flowcore.motion.contacts import foot_contacts
-from flowcore.motion.motion import load_motion
+from flowcore.motion.loading import load_motion
 
 torch.set_num_threads(1)
 

@@ -14,7 +14,7 @@ import torch
 
 from flowcore.motion.bvh import read_bvh
 from flowcore.cli.main import main
-from flowcore.motion.motion import load_motion
+from flowcore.motion.loading import load_motion
 from flowcore.motion.topology import load_map, source_rig
 
 torch.set_num_threads(1)

@@ -20,7 +20,8 @@ from flowcore.base import defaults as D
 from flowcore.cli.main import build_parser, main
 from flowcore.base.errors import InputError, JobError
 from flowcore.batch.jobs import Defaults, parse_job
-from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.motion import Motion
+from flowcore.motion.loading import load_motion
 
 pytestmark = pytest.mark.data
 REPO = Path(__file__).resolve().parents[1]

@@ -110,7 +110,7 @@ def test_splits_are_deterministic_hashes():
 
 
 def _load(path: Path):
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     return load_motion(path, topology="flowreel22")
 

@@ -241,7 +241,7 @@ def mixamo_specs(data_root):
 def user_pair(data_root, mixamo_specs):
     """(Copy output, ground truth, target T-pose skeleton) of one real test pair, as a user loads them."""
     from flowcore.model.api import resolve_skeleton
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     pairs, _ = retargeting.user_pairs(mixamo_specs, "test")
     p = next(q for q in pairs if q.frames <= 200)
@@ -272,7 +272,7 @@ def test_user_pairs_come_from_the_bvh_files(mixamo_specs):
 
 def test_user_copy_onto_its_own_character_scores_exactly_zero(data_root, mixamo_specs):
     from flowcore.model.api import resolve_skeleton
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     spec = next(s for s in mixamo_specs if s.split == "test")
     src = load_motion(spec.path, topology="flowreel22")

@@ -227,7 +227,7 @@ def test_decoders_accept_batches_and_tensors():
 
 
 def _load(path: Path):
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     return load_motion(path, topology="flowreel22")
 

@@ -6,9 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowcore.motion.baselines import baseline_retarget, copy_floor_retarget, copy_retarget, keep_source_floor
+from flowcore.motion.baselines import copy_floor_retarget, copy_retarget, keep_source_floor
+from flowcore.motion.retarget_methods import baseline_retarget
 from flowcore.motion.grounding import floor_check, floor_correction, lowest_foot
-from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.motion import Motion
+from flowcore.motion.loading import load_motion
 
 
 def _mixamo(root, character: str, motion: str) -> Motion:

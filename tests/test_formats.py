@@ -219,7 +219,7 @@ def test_round_trip_joints_263_joints_on_processed_joints():
 
 def test_round_trip_on_real_capture(data_root):
     """A real Bandai walk, put in HumanML3D's processed form, survives joints -> 263 -> joints."""
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     clips = sorted((data_root / "bandai2" / "data").glob("*walk*.bvh.gz"))[:2]
     for p in clips:
@@ -403,7 +403,7 @@ def test_fit_error_is_reported_and_warns_above_a_centimetre(tmp_path, capsys):
 
 @pytest.mark.parametrize("units", ["cm", "m"])
 def test_bvh_export_import_within_a_millimetre(tmp_path, units):
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     np.save(tmp_path / "j.npy", processed(smpl_clip(60, seed=10)))
     m = quiet_read(tmp_path / "j.npy").motion

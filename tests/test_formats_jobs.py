@@ -135,7 +135,7 @@ def test_humanml3d_clip_retargets_onto_a_mixamo_character(tmp_path, data_root):
     """Issue 22's 'done when': a HumanML3D-joints clip (here a real Bandai walk written by the humanml3d
     writer, in HumanML3D's layout) retargets onto a Mixamo character, T frames in and out, feet on the floor."""
     from flowcore.motion.formats import write_motion
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     walk = sorted((data_root / "bandai2" / "data").glob("*walk*.bvh.gz"))[0]
     write_motion(load_motion(walk, topology="flowreel22"), tmp_path / "walk.npy")

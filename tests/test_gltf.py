@@ -21,7 +21,7 @@ import pytest
 import torch
 
 from flowcore.cli.main import main
-from flowcore.motion.motion import load_motion
+from flowcore.motion.loading import load_motion
 
 torch.set_num_threads(1)
 pygltflib = pytest.importorskip("pygltflib")

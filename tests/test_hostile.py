@@ -404,7 +404,7 @@ def test_zero_frames_are_refused_where_motion_is_needed(tmp_path, capsys):
     rc, err = cli(["convert", str(p), str(tmp_path / "out.npz")], capsys)
     assert rc == 2 and "m.bvh: the motion has no frames" in err and not (tmp_path / "out.npz").exists()
     from flowcore.cli.common import load_source
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     load_motion(p).save(tmp_path / "z.npz")  # a 0-frame motion file (as older versions wrote)
     with pytest.raises(InputError, match="z.npz: the motion has no frames"):
@@ -419,7 +419,8 @@ def test_zero_frames_are_refused_where_motion_is_needed(tmp_path, capsys):
                                            ("fps", 1e-300, "expected 1 to 1000 frames per second"),
                                            ("root_pos", 1e300, "key 'root_pos' holds non-finite values")])
 def test_motion_files_with_absurd_values_are_refused(tmp_path, key, value, msg):
-    from flowcore.motion.motion import Motion, load_motion
+    from flowcore.motion.motion import Motion
+    from flowcore.motion.loading import load_motion
 
     load_motion(_bvh(tmp_path)).save(tmp_path / "m.npz")
     with np.load(tmp_path / "m.npz") as z:
@@ -594,7 +595,7 @@ def test_killed_study_build_leftovers_are_removed(tmp_path, data_root):
 
 
 def test_zero_frame_import_fails_naming_the_file(tmp_path):
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
     from flowcore.batch.runner import Runner
 
     load_motion(_bvh(tmp_path, frames=0, rows=[])).save(tmp_path / "z.npz")

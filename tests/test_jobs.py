@@ -352,8 +352,32 @@ def test_there_are_example_jobs():
     assert {"demo", "supplementary", "retarget-gallery", "user-study", "ci-render-check"} <= names
 
 
+#: example jobs whose input files are generated, not committed (CC BY-NC derived): the script that
+#: makes them (`make(data_root, out_dir)`), run into a temporary copy where the repo has none
+GENERATED_INPUTS = {"compare-methods": "make_compare_fixtures.py"}
+
+
+def _with_generated_inputs(path: Path, data_root: Path, tmp: Path) -> Path:
+    script = GENERATED_INPUTS.get(path.stem)
+    made = path.parent / path.stem
+    if script is None or (made.is_dir() and any(p.name != ".gitignore" for p in made.iterdir())):
+        return path
+    import importlib.util
+
+    if not (data_root / "bandai2").is_dir():
+        pytest.skip(f"{path.name} needs inputs made from {data_root / 'bandai2'}, which is absent")
+    spec = importlib.util.spec_from_file_location(path.stem, REPO / "scripts" / script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.make(data_root, tmp / path.stem)
+    copy = tmp / path.name
+    copy.write_text(path.read_text())
+    return copy
+
+
 @pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
-def test_example_jobs_validate(path, data_root):
+def test_example_jobs_validate(path, data_root, tmp_path):
+    path = _with_generated_inputs(path, data_root, tmp_path)
     job = load_job(path, data_root=data_root)
     assert job.tasks
     for t in job.tasks.values():

@@ -29,7 +29,7 @@ def specs():
 
 
 def _load(spec) -> J.Clip:
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     m = load_motion(spec.path, topology="flowreel22")
     return J.Clip(m.positions(), m.skeleton, m.fps, spec.labels["content"], spec.labels["style"], spec.name)

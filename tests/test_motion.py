@@ -12,7 +12,8 @@ import torch
 
 from flowcore.motion.bvh import read_bvh
 from flowcore.base.errors import InputError
-from flowcore.motion.motion import FORMAT_VERSION, NPZ_KEYS, Motion, load_motion, save_motion
+from flowcore.motion.motion import FORMAT_VERSION, NPZ_KEYS, Motion, save_motion
+from flowcore.motion.loading import load_motion
 from flowcore.motion.topology import default_skeleton, source_rig
 
 torch.set_num_threads(1)

@@ -49,7 +49,8 @@ def test_render_bvh_to_mp4_with_poster_and_manifest(clip, tmp_path):
 
 @pytest.mark.data
 def test_render_npz_grid_of_two_motions(clip, tmp_path):
-    from flowcore.motion.motion import load_motion, save_motion
+    from flowcore.motion.motion import save_motion
+    from flowcore.motion.loading import load_motion
 
     m = load_motion(clip, topology="flowreel22")
     npz = tmp_path / "walk22.npz"

@@ -238,7 +238,8 @@ def flowreel(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def prompted_npz(tmp_path_factory, data_root) -> Path:
-    from flowcore.motion.motion import load_motion, save_motion
+    from flowcore.motion.motion import save_motion
+    from flowcore.motion.loading import load_motion
 
     m = load_motion(data_root / "bandai2" / "data" / "dataset-2_walk_normal_001.bvh.gz")
     m = m.cropped(0.0, 0.4)

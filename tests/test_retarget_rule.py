@@ -12,8 +12,10 @@ import torch
 
 from flowcore.base.errors import InputError
 from flowcore.model.api import resolve_skeleton
-from flowcore.motion.baselines import baseline_retarget, copy_retarget
-from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.baselines import copy_retarget
+from flowcore.motion.retarget_methods import baseline_retarget
+from flowcore.motion.motion import Motion
+from flowcore.motion.loading import load_motion
 from flowcore.motion.retarget_rule import (LEG_ROLES, RuleSettings, build_scale, bvh_rest_root_height, place_by_rule,
                                            rest_ankle_heights, rest_foot_heights, rule_retarget, sitting_weight)
 from flowcore.motion.skeleton import Skeleton

@@ -15,7 +15,8 @@ import torch
 from flowcore.model import api
 from flowcore.motion.baselines import copy_floor_retarget, copy_retarget
 from flowcore.model.features import facing_directions
-from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.motion import Motion
+from flowcore.motion.loading import load_motion
 from flowcore.motion.rotations import axis_angle_to_matrix
 from flowcore.motion.skeleton import CONTACT_ROLES
 
@@ -135,7 +136,10 @@ def test_any_length_without_seams(engine, data_root):
     slow = Motion(slow.skeleton, slow.local_rot, slow.root_pos, src.fps, {})  # 60 s at 60 fps
     assert slow.duration > 59
     tgt = _mixamo(data_root, "Goblin_m", "Catwalk Walk").skeleton
-    out = api.retarget(engine, slow, tgt, tau_min=0.8, steps=2, postprocess=False)
+    # the windows' seams alone: without the floor rule, a per-frame post step independent of the
+    # windows (on this 4x-slowed walk it raises the 99.5th percentile of joint acceleration from 0.14
+    # to 0.24 cm/frame^2 anywhere in the clip, as the model-free `rule` baseline does: 0.24)
+    out = api.retarget(engine, slow, tgt, tau_min=0.8, steps=2, postprocess=False, floor_rule=False)
     assert out.n_frames == slow.n_frames and out.fps == slow.fps
     assert out.meta["windows"] > 10
     acc = _accel(out.positions())

@@ -15,9 +15,10 @@ import pytest
 
 from flowcore.base.errors import InputError, InputWarning
 from flowcore.motion.bvh import read_bvh, write_bvh
-from flowcore.motion.motion import load_motion
+from flowcore.motion.loading import load_motion
 from flowcore.motion.rigmap import auto_map, tokens
-from flowcore.motion.topology import apply_topology, load_map, load_topology, resolve_map
+from flowcore.motion.map_choice import resolve_map
+from flowcore.motion.topology import apply_topology, load_map, load_topology
 
 FRAMES = 40  # the clips are cut to their first frames: the map depends on the hierarchy and frame 0 only
 

@@ -23,9 +23,9 @@ from flowcore.motion.topology import (
     measure_pruning_error,
     prune,
     reference_pose_from_frame,
-    resolve_map,
     source_rig,
 )
+from flowcore.motion.map_choice import resolve_map
 
 torch.set_num_threads(1)
 

@@ -15,7 +15,8 @@ import pytest
 
 from flowcore.motion.bvh import BVH, read_bvh, write_bvh
 from flowcore.base.errors import InputError, InputWarning
-from flowcore.motion.motion import Motion, load_motion
+from flowcore.motion.motion import Motion
+from flowcore.motion.loading import load_motion
 from flowcore.motion.topology import source_rig
 from flowcore.motion.upaxis import HEIGHT_RANGE_CM, Z_TO_Y, detect_up, orient_bvh, rotate_bvh
 

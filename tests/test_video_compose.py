@@ -279,6 +279,37 @@ def test_layout_stays_in_safe_area_with_even_cells():
             assert safe.x <= b.x and b.x + b.w <= safe.x + safe.w and safe.y <= b.y and b.y + b.h <= safe.y + safe.h
 
 
+def test_strips_wrap_into_the_rows_that_give_the_largest_cells():
+    """A gallery or sweep of n cells is laid out rows x cols (best_wrap), not as one row: nine 4:3
+    cells in a 1920x1080 frame get cells over 1.5x wider on two rows than on one, with one row left
+    short, and every cell of the chosen layout still fits the safe area."""
+    from renderer.video_compose import best_wrap
+
+    rows, cols = best_wrap(9, 1920, 1080, 4 / 3, True, True)
+    assert rows > 1 and (rows - 1) * cols < 9 <= rows * cols
+    wrapped = grid_layout(1920, 1080, rows, cols, 4 / 3, True, True, False)
+    strip = grid_layout(1920, 1080, 1, 9, 4 / 3, True, True, False)
+    assert wrapped.cell_w > 1.5 * strip.cell_w
+    for r2 in range(1, 10):   # no other wrap of nine cells gives larger ones
+        c2 = -(-9 // r2)
+        assert grid_layout(1920, 1080, r2, c2, 4 / 3, True, True, False).cell_w <= wrapped.cell_w
+    assert best_wrap(2, 1920, 1080, 4 / 3, True, True) == (1, 2)     # two cells stay side by side
+
+
+def test_long_row_labels_are_set_smaller_to_fit():
+    """A row label that is one long word (a task id) is set smaller until it fits its box."""
+    from renderer.text import get_font
+    from renderer.video_compose import Box, Layer
+
+    lay = Layer(400, 200)
+    box, px = Box(0, 0, 120, 60), 24
+    assert get_font(px).getlength("gen-walk-circle") > box.w
+    lay.text_centered(box, "gen-walk-circle", px)
+    ink = np.asarray(lay.img)[..., 3] > 0
+    cols = np.nonzero(ink.any(axis=0))[0]
+    assert len(cols) and cols.max() < box.x + box.w                  # nothing drawn past the box
+
+
 def test_text_escaping_and_rate_ladder():
     vtt = webvtt([(0.0, 1.5, "a <b> & c\n\nnext")])
     assert "a &lt;b&gt; &amp; c\nnext" in vtt and "00:00:00.000 --> 00:00:01.500" in vtt

@@ -180,7 +180,7 @@ def _clips_for_browser() -> tuple[list[dict], str]:
     """Two clips of one walk on characters of different size: real Mixamo data (Vampire_m and Kaya,
     60 fps) when ../shared/data is there, else the synthetic walk and a 0.6-scaled copy (30 fps)."""
     if (DATA_ROOT / "mixamo" / "Kaya").is_dir() and (DATA_ROOT / "mixamo" / "Vampire_m").is_dir():
-        from flowcore.motion.motion import load_motion
+        from flowcore.motion.loading import load_motion
 
         out = []
         for ch in ("Vampire_m", "Kaya"):

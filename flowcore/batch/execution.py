@@ -124,7 +124,8 @@ def import_motion(t: Any):
     flowreel22 topology (or the task's `topology`: a name, a map file or `full`), their up axis
     detected unless given; other formats keep the skeleton they come with (SMPL-22 joints are fitted
     onto flowreel22, KIT onto kit21)."""
-    from flowcore.motion.motion import load_motion, require_frames
+    from flowcore.motion.motion import require_frames
+    from flowcore.motion.loading import load_motion
 
     p = t.params
     f = str(t.source.file)
@@ -156,7 +157,8 @@ def _format_kwargs(params: dict) -> dict[str, Any]:
 
 def source_file_motion(t: Any):
     """A model task's source read from a file: any format (flowcore.motion.formats), on flowreel22."""
-    from flowcore.motion.motion import load_motion, require_frames
+    from flowcore.motion.motion import require_frames
+    from flowcore.motion.loading import load_motion
 
     return require_frames(load_motion(t.source.file, topology="flowreel22"), t.source.file)
 
@@ -198,9 +200,9 @@ def baseline_motion(t: Any, source: Any) -> Any:
     """A model-free retarget (flowcore.motion.baselines: copy, copy_ik). Preset targets scale the
     checkpoint's default skeleton, read from its JSON sidecar, as `flow` retargets do, so the two
     sit on the same target; the weights are never loaded."""
-    from flowcore.motion import baselines
+    from flowcore.motion.retarget_methods import baseline_retarget
 
     target = baseline_target(t.skeleton, t.model or "default")
-    m = baselines.baseline_retarget(t.params["method"], source, target)
+    m = baseline_retarget(t.params["method"], source, target)
     m.meta["method"] = t.params["method"]
     return m

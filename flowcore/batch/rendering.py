@@ -91,7 +91,7 @@ def render_task(req: dict) -> dict:
     settings = render_settings(spec, req.get("camera_distance"), req.get("camera_target_y"))
     if spec.get("style") == "mesh":  # skinned to the motion's rotations: needs the skeleton (flowcore)
         from flowcore.batch.character import motion_to_character
-        from flowcore.motion.motion import load_motion
+        from flowcore.motion.loading import load_motion
         from renderer.skinning import MeshBinding
 
         m = load_motion(req["motion"])

@@ -203,7 +203,7 @@ class SectionBuilder:
         return hex_rgb(spec.get("color"))
 
     def build(self, v: PlannedVideo, s: PlannedSection):
-        from renderer.video_compose import Cell, Section
+        from renderer.video_compose import Cell, Section, best_wrap
         from renderer.video_compose_build import ClipRef, SectionJob, file_sha256
 
         W, H, fps = v.width, v.height, v.fps
@@ -235,8 +235,14 @@ class SectionBuilder:
         else:
             lengths = [round(c.n_frames * fps / c.fps) for c in clips if c is not None]
             n = max(1, int(-(-max(lengths) * s.repeat // s.speed))) if lengths else round(DEFAULT_MEDIA_SECONDS * fps)
+        rows, cols = s.rows, s.cols
+        if s.kind in ("sweep", "gallery") and rows == 1 and cols > 1:
+            # a strip wraps into the rows that give the largest cells (a comparison keeps its rows)
+            rows, cols = best_wrap(cols, W, H, aspect or 1.0, bool(s.title), bool(s.caption))
+            cells = cells + [None] * (rows * cols - len(cells))
+            clips = clips + [None] * (rows * cols - len(clips))
         sec = Section(kind="grid", width=W, height=H, fps=fps, n_frames=n, heading=s.title, caption=s.caption,
-                      rows=s.rows, cols=s.cols, aspect=aspect or 1.0, cells=cells, row_labels=list(s.row_labels),
+                      rows=rows, cols=cols, aspect=aspect or 1.0, cells=cells, row_labels=list(s.row_labels),
                       speed=s.speed, transition=v.transition)
         return SectionJob(sec, clips, s.title, s.caption)
 

@@ -104,7 +104,8 @@ def load_source(path: str, what: str = "--source", start: float = 0.0, seconds: 
     a flowreel .npz motion file, cropped to [start, start + seconds) seconds when a crop is given
     (errors name the option and the clip length)."""
     from flowcore.base.errors import InputError
-    from flowcore.motion.motion import load_motion, require_frames
+    from flowcore.motion.motion import require_frames
+    from flowcore.motion.loading import load_motion
 
     p = Path(path)
     if not p.exists():

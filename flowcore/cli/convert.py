@@ -111,7 +111,8 @@ def _read(src: Path, args: argparse.Namespace) -> list:
     from flowcore.base.errors import InputError
     from flowcore.motion.formats import read_motions
     from flowcore.motion.formats.load import read_options
-    from flowcore.motion.motion import load_motion, require_frames
+    from flowcore.motion.motion import require_frames
+    from flowcore.motion.loading import load_motion
 
     if args.format == "auto" and _kind(src) not in _readable():
         raise InputError(f"unsupported input type {_kind(src)!r}; expected one of {', '.join(_readable())}", src)

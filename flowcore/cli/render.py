@@ -229,7 +229,8 @@ def load_motion_checked(path: str, topology: str | None = None, topology_map: st
                         up: str = "auto", scale: float = 1.0) -> Any:
     """flowcore.motion.motion.load_motion with file checks and every read failure as InputError."""
     from flowcore.base.errors import FlowreelError, InputError
-    from flowcore.motion.motion import load_motion, require_frames
+    from flowcore.motion.motion import require_frames
+    from flowcore.motion.loading import load_motion
 
     p = Path(path)
     if not p.exists():

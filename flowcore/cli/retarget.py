@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     src, tgt = check_inputs(args)
     if args.method != "flow":  # a baseline: the model is never loaded
-        from flowcore.motion.baselines import baseline_retarget
+        from flowcore.motion.retarget_methods import baseline_retarget
 
         m = baseline_retarget(args.method, src, tgt)
     else:

@@ -519,7 +519,7 @@ class _Store:
         self._s: dict[str, Any] = {}
 
     def motion(self, path: str) -> Any:
-        from flowcore.motion.motion import load_motion
+        from flowcore.motion.loading import load_motion
 
         if path not in self._m:
             self._m[path] = load_motion(path, topology="flowreel22")
@@ -540,7 +540,7 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
 
 
 def _baseline_row(store: _Store, p: UserPair, s: UserRetargetSettings, cost: dict[str, float]) -> dict[str, Any]:
-    from flowcore.motion.baselines import baseline_retarget
+    from flowcore.motion.retarget_methods import baseline_retarget
 
     src, gt = store.motion(p.source_path), store.motion(p.target_path)
     tpose = store.skeleton(p.target, src.skeleton)

@@ -94,7 +94,7 @@ def resolve_skeleton(spec: str | Path | Skeleton | None, base: Skeleton) -> Skel
 
         return character_skeleton(p)
     if p.is_file():
-        from flowcore.motion.motion import load_motion
+        from flowcore.motion.loading import load_motion
 
         topo = None if p.suffix == ".npz" else "flowreel22"
         return load_motion(p, topology=topo).skeleton
@@ -521,7 +521,7 @@ def retarget(engine: Engine | None, source: Motion, target_skeleton: Skeleton, t
     flowcore.motion.retarget_rule). `method` "copy" / "copy_ik" / "copy_floor" / "rule" returns the model-free
     baselines (flowcore.motion.baselines; `engine` may then be None)."""
     if method != "flow":
-        from flowcore.motion.baselines import baseline_retarget
+        from flowcore.motion.retarget_methods import baseline_retarget
 
         return baseline_retarget(method, source, target_skeleton)
     if engine is None:

@@ -81,15 +81,3 @@ def copy_floor_retarget(source: Motion, target: Skeleton) -> Motion:
     out = keep_source_floor(copy_retarget(source, target), source)
     out.meta["method"] = "copy_floor"
     return out
-
-
-def baseline_retarget(method: str, source: Motion, target: Skeleton) -> Motion:
-    """Dispatch `copy` / `copy_ik` / `copy_floor` / `rule` (the model-free entries of
-    defaults.RETARGET_METHODS; `rule`: flowcore.motion.retarget_rule, root and legs placed by build)."""
-    from flowcore.motion.retarget_rule import rule_retarget
-
-    fns = {"copy": copy_retarget, "copy_ik": copy_ik_retarget, "copy_floor": copy_floor_retarget,
-           "rule": rule_retarget}
-    if method not in fns:
-        raise InputError(f"unknown baseline retarget method {method!r}; expected one of {', '.join(fns)}")
-    return fns[method](source, target)

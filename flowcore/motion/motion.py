@@ -310,7 +310,9 @@ def motion_from_bvh(bvh: Any, topology: str | None = None, topology_map: str | P
         if info["warnings"]:
             meta["warnings"] = info["warnings"]
     else:
-        tmap = topo.resolve_map(bvh, topology, topology_map)
+        from flowcore.motion.map_choice import resolve_map
+
+        tmap = resolve_map(bvh, topology, topology_map)
         name = char if (char and tmap.name == "mixamo") else tmap.name
         skel, local, root, how = topo.apply_topology_info(bvh, tmap, tpose, name=name)
         meta.update({"rig": tmap.name, "topology": tmap.topology, "topology_map": tmap.path, "tpose": how})
@@ -324,36 +326,6 @@ def require_frames(motion: Motion, path: str | Path) -> Motion:
     if motion.n_frames < 1:
         raise InputError("the motion has no frames (Frames: 0); expected at least 1 frame of motion", path)
     return motion
-
-
-def load_motion(path: str | Path, topology: str | None = None, topology_map: str | Path | None = None,
-                up: str = "auto", scale: float = 1.0, format: str = "auto", fps: float | None = None,
-                body_model: str | None = None, mean: str | None = None, std: str | None = None,
-                member: int | str | None = None) -> Motion:
-    """Read one motion from any registered format (flowcore.motion.formats: flowreel .npz, BVH,
-    HumanML3D joints / 263 features .npy, KIT-ML, MDM results.npy (pick `member`), SMPL-family .npz, ...).
-
-    `format` "auto" detects from content and shape (a shape-based guess warns). `fps` overrides a
-    format's frame-rate convention, `body_model` is the SMPL model folder, `mean` / `std` undo a
-    model's 263-feature normalisation. BVH files take the fast path below (load_native_motion);
-    position-only formats come back with fitted rotations (flowcore.motion.ikfit), on flowreel22 for
-    SMPL-22 joints. A `topology` the result is not on raises InputError."""
-    if format == "auto" and _suffix(path) in BVH_SUFFIXES and fps is None:
-        return load_native_motion(path, topology, topology_map, up, scale)
-    from flowcore.motion.formats import read_motion
-    from flowcore.motion.formats.load import read_options
-
-    check = Path(path)
-    if check.exists() and not check.is_file():  # a FIFO would block, a device never end
-        what = "a folder" if check.is_dir() else "not a regular file (a FIFO or device?)"
-        raise InputError(f"is {what}; expected a motion file", path)
-    opt = read_options(fps=fps, up=up, scale=None if scale == 1.0 else scale, body_model=body_model, mean=mean,
-                       std=std, topology=topology, topology_map=None if topology_map is None else str(topology_map))
-    m = read_motion(path, format, opt, member).motion
-    if topology is not None and m.skeleton.joint_names != _topology_names(topology):
-        raise InputError(f"motion is on joints {list(m.skeleton.joint_names)[:6]}..., not on topology {topology}; "
-                         "render or convert it as it is", path)
-    return m
 
 
 def _topology_names(topology: str) -> tuple[str, ...]:

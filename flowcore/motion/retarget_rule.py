@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from flowcore.base.errors import InputError
+from flowcore.motion.baselines import copy_retarget
 from flowcore.motion.motion import Motion
 from flowcore.motion.skeleton import Skeleton
 
@@ -250,8 +251,6 @@ def rule_retarget(source: Motion, target: Skeleton, settings: RuleSettings = Rul
                   source_root_height: float | None = None, target_root_height: float | None = None) -> Motion:
     """The `rule` baseline: Copy (the source's local rotations, root x hip-height ratio), then
     `place_by_rule`. Same topology required (InputError otherwise)."""
-    from flowcore.motion.baselines import copy_retarget
-
     out = place_by_rule(copy_retarget(source, target), source, settings, source_root_height, target_root_height)
     out.meta["method"] = "rule"
     return out

@@ -523,7 +523,7 @@ def write_map_yaml(text: str, path: Path) -> tuple[str, bool]:
 
 
 def resolve_auto(bvh: "BVH", topology: str | None, not_matched: str) -> TopologyMap:
-    """The hook of topology.resolve_map for rigs no built-in map matches: the automatic map, reported
+    """The hook of map_choice.resolve_map for rigs no built-in map matches: the automatic map, reported
     by an InputWarning and written beside the BVH; a non-humanoid rig raises InputError (message
     starting "rig not recognised", `not_matched` says what was tried) with a started map file."""
     path = map_path_for(bvh)

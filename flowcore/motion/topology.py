@@ -287,24 +287,6 @@ def detect_rig(bvh_or_names: "BVH | Sequence[str]", topology: str | None = None)
     return None
 
 
-def resolve_map(bvh: "BVH", topology: str | None = None, map_file: str | Path | None = None) -> TopologyMap:
-    """The map to use: `map_file` if given, else the built-in map detected for `bvh` (targeting
-    `topology`). Raises InputError naming the file when the rig is not recognised."""
-    if map_file is not None:
-        tmap = load_map(map_file)
-        if topology is not None and load_topology(topology).name != load_topology(tmap.topology).name:
-            raise InputError(f"map targets topology {tmap.topology}, not {topology}", map_file)
-        return tmap
-    name = detect_rig(bvh, topology)
-    if name is None:  # any humanoid: the automatic map (flowcore.motion.rigmap), or a clear refusal
-        from flowcore.motion.rigmap import resolve_auto
-
-        names = _bvh_names(bvh)
-        return resolve_auto(bvh, topology, f"no built-in map ({', '.join(BUILTIN_MAPS)}) matches its joints "
-                                           f"({', '.join(names[:12])}{', ...' if len(names) > 12 else ''})")
-    return load_map(name)
-
-
 # ====================================================================== numeric helpers
 from flowcore.motion.kinematics import fk_numpy, global_to_local_numpy  # noqa: E402
 

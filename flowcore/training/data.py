@@ -404,7 +404,7 @@ def mirror_motion(motion: "Motion") -> "Motion":
 
 
 def _load_clip(spec: ClipSpec) -> "Motion":
-    from flowcore.motion.motion import load_motion
+    from flowcore.motion.loading import load_motion
 
     return load_motion(spec.path, topology=TOPOLOGY)
 

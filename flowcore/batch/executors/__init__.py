@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
-from flowcore.batch.executors.base import JobExecutor, Outcome, RunOptions, get_executor
+from flowcore.batch.executors.base import JobExecutor, Outcome, RunOptions
+from flowcore.batch.executors.registry import get_executor
 
 __all__ = ["JobExecutor", "Outcome", "RunOptions", "get_executor"]

@@ -56,16 +56,3 @@ class JobExecutor(ABC):
     @abstractmethod
     def run(self, job: Any, out_root: Path, options: RunOptions) -> Outcome:
         """Run `job` (flowcore.batch.jobs.Job) into `out_root` as `options` say."""
-
-
-def get_executor(kind: str) -> JobExecutor:
-    """The executor called `kind` ('local' or 'slurm')."""
-    if kind == "local":
-        from flowcore.batch.executors.local import LocalExecutor
-
-        return LocalExecutor()
-    if kind == "slurm":
-        from flowcore.batch.executors.slurm import SlurmExecutor
-
-        return SlurmExecutor()
-    raise InputError(f"--executor: expected one of {', '.join(EXECUTOR_KINDS)}, got {kind!r}")
