@@ -4,7 +4,7 @@ Model tasks run in the runner's process, dependencies first; the callables come 
 (by default `api_executor`: flowcore.model.api, one Engine per checkpoint, loaded on first use). A
 task's parameters reach the API as one typed object (flowcore.base.defaults.TASK_PARAMS: the classes
 the job schema resolves `params` with), so no parameter name is spelled here. `import` tasks
-(flowcore.motion.motion.load_motion + crop) and the model-free retarget baselines run here too.
+(flowcore.motion.loading.load_motion + crop) and the model-free retarget baselines run here too.
 
 This module's import closure is part of the model-code version in every motion key
 (flowcore.batch.planning.MODEL_CODE): it imports nothing of the job schema, the pages or the

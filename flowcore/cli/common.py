@@ -100,7 +100,7 @@ def add_source_options(p: argparse.ArgumentParser) -> None:
 
 def load_source(path: str, what: str = "--source", start: float = 0.0, seconds: float | None = None,
                 up: str = "auto", scale: float = 1.0):
-    """A BVH (mapped onto the canonical topology; `up` / `scale` as in flowcore.motion.motion.load_motion) or
+    """A BVH (mapped onto the canonical topology; `up` / `scale` as in flowcore.motion.loading.load_motion) or
     a flowreel .npz motion file, cropped to [start, start + seconds) seconds when a crop is given
     (errors name the option and the clip length)."""
     from flowcore.base.errors import InputError

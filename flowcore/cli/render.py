@@ -227,7 +227,7 @@ def _flowreel_npz(path: str) -> bool:
 # -- motion -> renderer.Character ---------------------------------------------------------------------
 def load_motion_checked(path: str, topology: str | None = None, topology_map: str | None = None,
                         up: str = "auto", scale: float = 1.0) -> Any:
-    """flowcore.motion.motion.load_motion with file checks and every read failure as InputError."""
+    """flowcore.motion.loading.load_motion with file checks and every read failure as InputError."""
     from flowcore.base.errors import FlowreelError, InputError
     from flowcore.motion.motion import require_frames
     from flowcore.motion.loading import load_motion

@@ -1,7 +1,7 @@
 """Training data: BVH folders + labels -> a feature cache on disk, and windows from it.
 
 `build_cache(data_root, out)` reads the two shared datasets (Bandai-Namco 2 and the Mixamo
-character set), maps every clip onto the flowreel22 topology (flowcore.motion.motion.load_motion),
+character set), maps every clip onto the flowreel22 topology (flowcore.motion.loading.load_motion),
 resamples it to one model frame rate, encodes it as x = [x_gen ; x_ret] (flowcore.model.features),
 attaches prompts and a deterministic split, and writes (ARCHITECTURE.md, "flowcore/training/data.py"):
 
