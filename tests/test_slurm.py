@@ -269,7 +269,11 @@ def test_sigusr1_before_the_time_limit_requeues_the_member_which_then_finishes(t
         time.sleep(0.2)
     subprocess.run(["scontrol", "update", f"JobId={member}", "StartTime=now"], check=True)
     wait_gone([stage["job_id"]])
-    log = (lay.root / "slurm" / "logs" / "model-0-0.log").read_text()
+    logf = lay.root / "slurm" / "logs" / "model-0-0.log"
+    t0 = time.monotonic()   # under load squeue can drop the job a moment before its log's last line lands
+    while not logf.read_text().rstrip().endswith("done") and time.monotonic() - t0 < 60:
+        time.sleep(0.5)
+    log = logf.read_text()
     assert "SIGUSR1: finishing the current task" in log and "exit 75: requeued" in log
     assert "(restart 1)" in log and log.rstrip().endswith("done")
     assert all(lay.task_json(t).is_file() for t in job.tasks)
