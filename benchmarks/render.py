@@ -16,7 +16,9 @@ Variants (--repeat runs of every measurement, the fastest kept)
                    +faststart)
   flowreel_raster  render_video with backend="raster" (numpy + OpenCV, no GL context; renderer/raster.py),
                    otherwise the defaults; flowreel_raster_*: unpipelined, x264 superfast / veryfast,
-                   no shadows, rgb24_input (raw RGB into ffmpeg, its swscale converting: the previous writer); flowreel_raster_grid4 / flowreel_grid4: a 4-character grid (render_grid,
+                   no shadows, rgb24_input (raw RGB into ffmpeg, its swscale converting: the previous writer),
+                   cv_default_threads (OpenCV's own thread count instead of the engine's one);
+                   flowreel_raster_grid4 / flowreel_grid4: a 4-character grid (render_grid,
                    2x2 cells of size/2, so the same frame size; mpl_best draws one character)
   flowreel_*       one lever changed: unpipelined (blocking writes), veryfast[_unpipelined] (the
                    previous default: x264 veryfast, no tune, blocking), superfast, ultrafast without
@@ -742,6 +744,9 @@ def _one_round(ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
         res["flowreel_raster_veryfast"] = flowreel_variant(ch, size, ffmpeg, preset="veryfast", tune=None,
                                                            backend="raster", **fr)
         res["flowreel_raster_no_shadows"] = flowreel_variant(ch, size, ffmpeg, shadows=False, backend="raster", **fr)
+        # OpenCV's own thread count instead of the raster engine's one thread (renderer/raster.py)
+        res["flowreel_raster_cv_default_threads"] = _with_cv_threads(
+            size, lambda: flowreel_variant(ch, size, ffmpeg, backend="raster", **fr))
     # a 4-character grid (2x2 cells of size/2: the same frame size), raster and GL, through render_grid
     if "grid" not in skip:
         res["flowreel_raster_grid4"] = grid_variant(ch, size, ffmpeg, backend="raster", **fr)
@@ -772,6 +777,20 @@ def _one_round(ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
         except Exception as exc:  # OSMesa missing: report, keep going
             res["flowreel_osmesa"] = {"error": str(exc)}
     return _mpl_rounds(res, ch, P, parents, size, ffmpeg, skip, args)
+
+
+def _with_cv_threads(size: int, fn):
+    """fn() with OpenCV at its default thread count (-1), then back to the raster engine's 1."""
+    import cv2
+
+    from renderer.raster import get_raster_engine
+
+    get_raster_engine(size, size)   # made now, so that making it does not set 1 thread inside fn
+    cv2.setNumThreads(-1)
+    try:
+        return fn()
+    finally:
+        cv2.setNumThreads(1)
 
 
 def _mpl_rounds(res: dict, ch, P, parents, size: int, ffmpeg: str, skip: set, args) -> dict:
