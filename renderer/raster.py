@@ -64,8 +64,9 @@ class RasterEngine:
 
     def __init__(self, width: int, height: int):
         # OpenCV on one thread: its images here are small, and parallel_for cost more CPU than it
-        # saved (9.3 vs 6.0 ms per 512x512 frame, docs/RENDERING.md) while ffmpeg needs the other core; render
-        # workers parallelise across clips instead. Process-wide, like every cv2.setNumThreads.
+        # saved (6.3 vs 3.7 ms per 512x512 frame, docs/RENDERING.md) while ffmpeg needs the other
+        # core; render workers parallelise across clips instead. Process-wide, like every
+        # cv2.setNumThreads.
         cv2.setNumThreads(1)
         self.width, self.height = width, height
         self.floor = FloorRaster(width, height)
