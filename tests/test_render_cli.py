@@ -148,3 +148,15 @@ def test_user_mesh_is_skinned_to_a_bvh(clip, tmp_path):
     body = np.asarray(Image.open(tmp_path / "mesh.png").convert("L"))[:150] > 40
     assert body.sum() > 1.4 * stick.sum(), "the skinned body covers more than the stick figure"
     assert (stick & body).sum() > 0.8 * stick.sum(), "and it is where the skeleton is"
+
+
+@pytest.mark.parametrize("torch_first", [False, True])
+def test_set_threads_reaches_torch_whether_or_not_it_is_imported_yet(torch_first):
+    """set_threads does not import torch (1.8 s of a Slurm member's start); torch then starts with
+    that many intra-op threads, and one already imported is set directly."""
+    code = ("import sys\n" + ("import torch\n" if torch_first else "") +
+            "from flowcore.cli.common import set_threads\nset_threads(1)\n"
+            "print('torch' in sys.modules)\nimport torch\nprint(torch.get_num_threads())\n")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout.split()
+    assert out == [str(torch_first), "1"]

@@ -60,3 +60,39 @@ def test_a_new_lazy_import_joins_the_closure(tree):
     assert "flowcore/evaluation/metrics.py" not in names()
     _touch(tree, "flowcore/model/flow.py", "\ndef _late():\n    from flowcore.evaluation import metrics\n")
     assert "flowcore/evaluation/metrics.py" in names()
+
+
+def test_the_import_scan_agrees_with_ast_on_every_module():
+    """sources._parse_imports scans lines instead of parsing (0.06 vs 0.76 s over the packages):
+    on every module of flowcore and renderer it finds what ast finds, plus at most names that
+    only stand in docstrings (which can void a cache entry, never keep a stale one)."""
+    from flowcore.base import sources as S
+
+    files = [p for pkg in S.PACKAGES for p in (S.ROOT / pkg).rglob("*.py")]
+    assert len(files) > 100
+    for f in files:
+        scan = set(S._parse_imports(f, S.ROOT, 0, 0))
+        ast_found = set(S._parse_imports_ast(f, S.ROOT))
+        assert ast_found <= scan, (f, sorted(ast_found - scan))
+        extra = scan - ast_found
+        assert len(extra) <= 1, (f, sorted(extra))   # a docstring's example import, e.g. of the package itself
+
+
+
+def test_the_import_scan_reads_the_forms_imports_take(tmp_path):
+    """Parenthesised multi-line from-imports, aliases, several modules on one line, lazy imports in
+    functions, `from pkg import module`; relative and third-party imports are not followed."""
+    from flowcore.base import sources as S
+
+    for rel in ("flowcore/__init__.py", "flowcore/a.py", "flowcore/b.py", "flowcore/pkg/__init__.py",
+                "flowcore/pkg/mod.py", "renderer/__init__.py", "renderer/r.py"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("")
+    src = tmp_path / "flowcore" / "main.py"
+    src.write_text("import numpy as np, flowcore.a as fa\n"
+                   "from flowcore.pkg import (\n    mod,\n    thing as t,  # a comment\n)\n"
+                   "from . import b\n"
+                   "def f():\n    from renderer.r import draw\n    import flowcore.b\n")
+    assert S._parse_imports(src, tmp_path, 0, 0) == ("flowcore.a", "flowcore.b", "flowcore.pkg", "flowcore.pkg.mod",
+                                                     "renderer.r")
+    assert S._parse_imports(src, tmp_path, 0, 0) == S._parse_imports_ast(src, tmp_path)

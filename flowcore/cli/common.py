@@ -40,12 +40,20 @@ def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
 
 
 def set_threads(n: int | None) -> None:
-    """torch's intra-op thread count for this process (flowcore.base.defaults.THREADS unless given)."""
-    import torch
+    """torch's intra-op thread count for this process (flowcore.base.defaults.THREADS unless given).
+    Where torch is not imported yet it is not imported here (1.8 s: most of a Slurm member's start
+    for stages that never load the model): OMP_NUM_THREADS, which torch reads when it starts, says
+    the same to this process and to the workers it starts."""
+    import os
+    import sys
 
     from flowcore.base.defaults import THREADS
 
-    torch.set_num_threads(int(n or THREADS))
+    k = int(n or THREADS)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(k)
+    else:
+        os.environ["OMP_NUM_THREADS"] = str(k)
 
 
 def seed_value(value: str) -> int:
