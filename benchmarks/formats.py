@@ -34,40 +34,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 SECONDS, FPS = 10.0, 20.0
-#: An SMPL-like rest pose (metres, Y up, facing +Z), SMPL-22 order (as tests/test_formats.py).
-REST = np.array([
-    [0.0, 0.93, 0.0], [0.06, 0.84, 0.0], [-0.06, 0.84, 0.0], [0.0, 1.04, -0.02], [0.10, 0.46, 0.0],
-    [-0.10, 0.46, 0.0], [0.0, 1.18, 0.0], [0.09, 0.06, -0.04], [-0.09, 0.06, -0.04], [0.0, 1.23, 0.0],
-    [0.12, 0.0, 0.08], [-0.12, 0.0, 0.08], [0.0, 1.45, -0.01], [0.08, 1.36, 0.0], [-0.08, 1.36, 0.0],
-    [0.0, 1.53, 0.05], [0.19, 1.38, -0.01], [-0.19, 1.38, -0.01], [0.45, 1.36, -0.03], [-0.45, 1.36, -0.03],
-    [0.70, 1.36, -0.01], [-0.70, 1.36, -0.01]])
-
-
 def clip(seed: int, T: int) -> np.ndarray:
-    """[T, 22, 3] metres: SMPL forward kinematics of seeded smooth local rotations, walking and turning."""
-    from flowcore.motion.formats import hml_math as H
+    """[T, 22, 3] metres: a seeded walking, turning SMPL body (devkit/smpl22.py, as the tests use)."""
+    from devkit.smpl22 import smpl_clip
 
-    parents = H.SMPL22_PARENTS
-    offsets = REST - REST[[0, *parents[1:]]]
-    rng = np.random.default_rng(seed)
-    t = np.arange(T)[:, None, None] / FPS
-    aa = rng.uniform(0.1, 0.45, (22, 3)) * np.sin(2 * np.pi * rng.uniform(0.5, 1.5, (22, 3)) * t
-                                                 + rng.uniform(0, 2 * np.pi, (22, 3)))
-    yaw = 0.4 * t[:, 0, 0]
-    aa[:, 0] = 0.0
-    aa[:, 0, 1] = yaw
-    ang = np.linalg.norm(aa, axis=-1, keepdims=True)
-    q = np.concatenate([np.cos(ang / 2), aa / np.maximum(ang, 1e-12) * np.sin(ang / 2)], axis=-1)
-    root = np.cumsum(np.stack([np.sin(yaw), 0 * yaw, np.cos(yaw)], -1) * 1.2 / FPS, axis=0) + [0, 0.93, 0]
-    glob = np.zeros((T, 22, 4))
-    j = np.zeros((T, 22, 3))
-    glob[:, 0], j[:, 0] = q[:, 0], root
-    for c in range(1, 22):
-        p = parents[c]
-        glob[:, c] = H.qmul(glob[:, p], q[:, c])
-        j[:, c] = j[:, p] + H.qrot(glob[:, p], np.broadcast_to(offsets[c], (T, 3)))
-    j[..., 1] -= j[..., 1].min()
-    return j
+    return smpl_clip(T, seed=seed, fps=FPS)
 
 
 def median_ms(xs: list[float]) -> float:
