@@ -65,6 +65,21 @@ def imports(n: int, seconds: float) -> str:
             f'sweep: {{start: [{starts}]}}}}\n')
 
 
+def submit_imports(tmp_path: Path, name: str, n: int, seconds: float, executor: str, data_root: Path):
+    """A job of `n` imports of the walk with `executor` (the job file's block), submitted without
+    waiting and without pages: (job file, job, output root, layout, its one stage's record)."""
+    jf = tmp_path / f"{name}.yaml"
+    jf.write_text(f"name: {name}\ndefaults: {{render: {{video: false}}}}\ntasks:\n" + imports(n, seconds)
+                  + f"executor: {executor}\n")
+    job = load_job(jf, data_root)
+    out = tmp_path / "o"
+    res = flowreel("run", str(jf), "--out-root", str(out), "--data-root", str(data_root), "--no-pages")
+    assert res.returncode == 0 and "submitted to Slurm" in res.stdout, res.stderr
+    lay = Layout(job.output_dir(out))
+    (stage,) = read_submission(lay)["stages"]
+    return jf, job, out, lay, stage
+
+
 def wait_gone(ids: list[str], timeout: float = 600) -> None:
     t0 = time.monotonic()
     while any(v["state"] in ACTIVE for v in slurm_states(ids).values()):
@@ -159,15 +174,8 @@ def test_a_job_through_slurm_matches_a_local_run_and_reports_its_failure(tmp_pat
 
 
 def test_scancel_of_one_member_then_a_rerun_redoes_only_that_member(tmp_path, slurm, data_root):
-    jf = tmp_path / "sc.yaml"
-    jf.write_text("name: sc\ndefaults: {render: {video: false}}\ntasks:\n" + imports(4, 0.5)
-                  + "executor: {kind: slurm, members: 2, max_parallel: 1, retries: 0, cpus: 1}\n")
-    job = load_job(jf, data_root)
-    out = tmp_path / "o"
-    res = flowreel("run", str(jf), "--out-root", str(out), "--data-root", str(data_root), "--no-pages")
-    assert res.returncode == 0 and "submitted to Slurm" in res.stdout, res.stderr
-    lay = Layout(job.output_dir(out))
-    (stage,) = read_submission(lay)["stages"]
+    jf, job, out, lay, stage = submit_imports(tmp_path, "sc", 4, 0.5, "{kind: slurm, members: 2, max_parallel: 1, "
+                                              "retries: 0, cpus: 1}", data_root)
     subprocess.run(["scancel", f"{stage['job_id']}_1"], check=True)  # member 2 (waiting behind %1)
     wait_gone([stage["job_id"]])
     st = json.loads(flowreel("status", str(jf), "--out-root", str(out), "--data-root", str(data_root),
@@ -187,15 +195,8 @@ def test_scancel_of_one_member_then_a_rerun_redoes_only_that_member(tmp_path, sl
 
 
 def test_a_member_killed_mid_task_leaves_nothing_taken_as_done(tmp_path, slurm, data_root):
-    jf = tmp_path / "kl.yaml"
-    jf.write_text("name: kl\ndefaults: {render: {video: false}}\ntasks:\n" + imports(6, 1.5)
-                  + "executor: {kind: slurm, members: 1, retries: 2, cpus: 1}\n")
-    job = load_job(jf, data_root)
-    out = tmp_path / "o"
-    res = flowreel("run", str(jf), "--out-root", str(out), "--data-root", str(data_root), "--no-pages")
-    assert res.returncode == 0, res.stderr
-    lay = Layout(job.output_dir(out))
-    (stage,) = read_submission(lay)["stages"]
+    jf, job, out, lay, stage = submit_imports(tmp_path, "kl", 6, 1.5, "{kind: slurm, members: 1, retries: 2, cpus: 1}",
+                                              data_root)
     ws = job.groups["w"]
     t0 = time.monotonic()
     while not lay.task_dir(ws[1]).is_dir():  # the member is on its second task
@@ -243,15 +244,8 @@ def test_a_member_killed_mid_task_leaves_nothing_taken_as_done(tmp_path, slurm, 
 
 
 def test_sigusr1_before_the_time_limit_requeues_the_member_which_then_finishes(tmp_path, slurm, data_root):
-    jf = tmp_path / "rq.yaml"
-    jf.write_text("name: rq\ndefaults: {render: {video: false}}\ntasks:\n" + imports(6, 1.5)
-                  + "executor: {kind: slurm, members: 1, retries: 0, cpus: 1}\n")
-    job = load_job(jf, data_root)
-    out = tmp_path / "o"
-    res = flowreel("run", str(jf), "--out-root", str(out), "--data-root", str(data_root), "--no-pages")
-    assert res.returncode == 0, res.stderr
-    lay = Layout(job.output_dir(out))
-    (stage,) = read_submission(lay)["stages"]
+    jf, job, out, lay, stage = submit_imports(tmp_path, "rq", 6, 1.5, "{kind: slurm, members: 1, retries: 0, cpus: 1}",
+                                              data_root)
     member = f"{stage['job_id']}_0"
     t0 = time.monotonic()
     while not lay.task_json(job.groups["w"][0]).is_file():
