@@ -15,13 +15,13 @@ import cv2
 import numpy as np
 
 from renderer.camera import Camera
-from renderer.raster_shapes import FrameCams, capsule_outline, project_rows
+from renderer.raster_shapes import FrameCams, capsule_outline, drawn, project_rows
 
 
 def shadow_outlines(inst: np.ndarray, light_dir: np.ndarray, floor_y: float) -> np.ndarray:
     """Floor-plane outlines [N, P, 3] (world cm, y = floor_y) of the shadows of instance records [N, 24]."""
     inst = np.asarray(inst, dtype=np.float64)
-    inst = inst[np.einsum("ij,ij->i", inst[:, 0:3], inst[:, 0:3]) > 1e-18]   # zero-radius records dropped
+    inst = inst[drawn(inst)]
     if not len(inst):
         return np.zeros((0, 0, 3))
     L = np.asarray(light_dir, float)
@@ -38,28 +38,15 @@ def shadow_outlines(inst: np.ndarray, light_dir: np.ndarray, floor_y: float) -> 
     return out
 
 
-def apply_shadows(out: np.ndarray, f4: np.ndarray, inst: np.ndarray, cam: Camera, light_dir: np.ndarray,
-                  floor_y: float, strength: float, penumbra_cm: float) -> None:
-    """Darken the floor in `out` [H, W, 3] uint8 (in place) under the casters `inst` [N, 24] of one
-    frame: pixel *= 1 - strength * shadow * (1 - fade), shadow in [0, 1] after the blur."""
-    H, W = out.shape[:2]
-    inst = np.asarray(inst, dtype=np.float64)
-    px, scale = shadow_pixels_rows(inst, np.zeros(len(inst), dtype=np.intp), FrameCams.of([cam], W, H), 1,
-                                   light_dir, floor_y, W, H)
-    draw_shadows(out, f4, px[0], float(scale[0]), strength, penumbra_cm)
-
-
 def shadow_pixels_rows(inst: np.ndarray, frame: np.ndarray, cams: FrameCams, n_frames: int,
                        light_dir: np.ndarray, floor_y: float, W: int, H: int) -> tuple[list[np.ndarray], np.ndarray]:
     """The shadow outlines of casters `inst` [N, 24] of several frames (record i in frame[i]) in
     screen pixels: per frame an array [n, P, 2] (outlines with a point behind the camera left out),
     and per frame the screen scale in px per cm at the shadows' centre [F] (for the blur)."""
-    keep = np.einsum("ij,ij->i", inst[:, 0:3], inst[:, 0:3]) > 1e-18 if len(inst) else np.zeros(0, bool)
     outl = shadow_outlines(inst, light_dir, floor_y)
-    frame = frame[keep]
-    empty = [np.zeros((0, 1, 2)) for _ in range(n_frames)]
+    frame = frame[drawn(inst)]
     if not len(outl):
-        return empty, np.ones(n_frames)
+        return [np.zeros((0, 1, 2)) for _ in range(n_frames)], np.ones(n_frames)
     px, depth = project_rows(cams, frame, outl, W, H)
     ok = (depth > cams.near[frame][:, None]).all(axis=1)
     counts = np.bincount(frame, minlength=n_frames).astype(float)

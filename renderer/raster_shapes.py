@@ -60,6 +60,12 @@ class Shapes:
         return float(p[:, 0].min()), float(p[:, 1].min()), float(p[:, 0].max()), float(p[:, 1].max())
 
 
+def drawn(inst: np.ndarray) -> np.ndarray:
+    """[N] bool: the instance records [N, 24] with a radius (zero-radius ones, e.g. contact discs
+    that are off, draw nothing and cast no shadow)."""
+    return np.einsum("ij,ij->i", inst[:, 0:3], inst[:, 0:3]) > 1e-18
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.sqrt(np.einsum("...i,...i->...", v, v))[..., None], 1e-12)
 
@@ -112,7 +118,7 @@ _LINE = np.stack([np.linspace(-0.97, 0.97, len(_DISC)), np.zeros(len(_DISC))], a
 def _layer_colors(M: np.ndarray, w: np.ndarray, uview: np.ndarray, capsule: np.ndarray, cen: np.ndarray,
                   n_layers: np.ndarray, base: np.ndarray, em: np.ndarray, V: np.ndarray,
                   L: np.ndarray) -> np.ndarray:
-    """Mean GL shading [N, K, 3] (0..255) of the visible part of each layer (see build_shapes).
+    """Mean GL shading [N, K, 3] (0..255) of the visible part of each layer (see build_shapes_rows).
     In float32: [N, G] samples of 16 frames are ~25k per array, where float64 bandwidth showed, and
     the means differ from float64 by far less than the 0.5 of a colour level."""
     N, K = cen.shape
@@ -221,15 +227,6 @@ def capsule_outline(p0: np.ndarray, p1: np.ndarray, C: np.ndarray, half: int = H
     return out
 
 
-def build_shapes(inst: np.ndarray, cam: Camera, W: int, H: int, light_dir: np.ndarray,
-                 flat: bool = False) -> Shapes:
-    """Shapes for instance records [N, 24] of one frame (zero-radius records, e.g. contacts that are
-    off, dropped), sorted far to near."""
-    inst = np.asarray(inst, dtype=np.float64)
-    return build_shapes_rows(inst, np.zeros(len(inst), dtype=np.intp), FrameCams.of([cam], W, H), W, H,
-                             light_dir, flat)
-
-
 def build_shapes_rows(inst: np.ndarray, frame: np.ndarray, cams: FrameCams, W: int, H: int,
                       light_dir: np.ndarray, flat: bool = False) -> Shapes:
     """Shapes for instance records [N, 24] of several frames, record i seen by camera row frame[i];
@@ -237,7 +234,7 @@ def build_shapes_rows(inst: np.ndarray, frame: np.ndarray, cams: FrameCams, W: i
     inst = np.asarray(inst, dtype=np.float64)
     frame = np.asarray(frame, dtype=np.intp)
     if len(inst):
-        keep = np.einsum("ij,ij->i", inst[:, 0:3], inst[:, 0:3]) > 1e-18
+        keep = drawn(inst)
         inst, frame = inst[keep], frame[keep]
     N = len(inst)
     K = len(LAYERS)
