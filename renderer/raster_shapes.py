@@ -278,7 +278,6 @@ def build_shapes_rows(inst: np.ndarray, frame: np.ndarray, cams: FrameCams, W: i
     off = np.einsum("nij,nj->ni", A, ustar) - np.einsum("nij,nj->ni", A, uview) * np.sum(ustar * uview, axis=1)[:, None]
 
     scales = np.asarray(LAYERS)
-    nxt = np.append(scales[1:], 0.0)
     # layer i's outline (scale s_i) is centred at cen_i along w, the innermost on the brightest
     # point; each layer is coloured with the mean shading of the part of it that stays visible
     # (inside it, outside the next drawn layer), sampled at points of the unit disc (spheres) or

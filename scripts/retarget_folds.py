@@ -331,8 +331,6 @@ def summary(vals: list[float], ref: list[float] | None = None) -> dict[str, Any]
 def run_fold(held: str, base: dict[tuple, dict], ours: dict[tuple, dict], allbase: dict[tuple, dict]) -> dict[str, Any]:
     """Choose on the pairs without `held` (validation), report on the pairs onto `held` (test).
     base: the model-free pairs; ours: the model's pairs (Copy and Rule from allbase, on the same pairs)."""
-    from flowcore.base.defaults import RETARGET
-
     val_b = [p for p in base if held not in p[1:]]
     test_b = [p for p in base if p[2] == held]
     vm = {k: float(np.mean([base[p]["rule"][k]["mse"] for p in val_b])) for k in RULE_GRID}

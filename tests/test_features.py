@@ -129,7 +129,7 @@ def test_features_are_invariant_to_world_placement():
     local[:, 0] = R @ local[:, 0]
     moved = Motion(skeleton=m.skeleton, local_rot=local, root_pos=m.root_pos @ R.T + np.array([300.0, 0.0, -80.0]),
                    fps=m.fps, meta={})
-    (a, fa), (b, fb) = F.encode_with_frame(m), F.encode_with_frame(moved)
+    (a, _), (b, fb) = F.encode_with_frame(m), F.encode_with_frame(moved)
     assert np.abs(a - b).max() < 1e-3
     # the world frame comes back: placing the canonical decode of `moved` gives `moved`
     back = fb.place(F.decode_ret_fk(b[:, F.FeatureLayout(J22).ret], m.skeleton, x_gen=b[:, :F.FeatureLayout(J22).D_gen]))

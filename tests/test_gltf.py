@@ -109,7 +109,7 @@ def test_glb_world_positions_equal_the_source(clip, data_root: Path, bandai_file
     ref = load_motion(src, topology=extra[1] if extra else None)
     pos = ref.positions() / 100.0  # cm -> m (glTF: metres, Y up, like flowreel)
     ev = evaluate_glb(out)
-    J, T = ref.skeleton.num_joints, ref.n_frames
+    T = ref.n_frames
     # the user's frames: one key per source frame at the source's rate
     assert len(ev["times"]) == T
     np.testing.assert_allclose(ev["times"], np.arange(T) / ref.fps, atol=1e-6)

@@ -62,6 +62,23 @@ def test_a_new_lazy_import_joins_the_closure(tree):
     assert "flowcore/evaluation/metrics.py" in names()
 
 
+def _imports_by_ast(path: Path, root: Path) -> tuple[str, ...]:
+    """What sources._parse_imports must find, read with ast (the reference for its line scan)."""
+    import ast
+
+    from flowcore.base.sources import PACKAGES, module_path
+
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            for a in node.names:
+                sub = f"{node.module}.{a.name}"
+                found.add(sub if module_path(sub, root) is not None else node.module)
+    return tuple(sorted(m for m in found if m.split(".")[0] in PACKAGES))
+
+
 def test_the_import_scan_agrees_with_ast_on_every_module():
     """sources._parse_imports scans lines instead of parsing (0.06 vs 0.76 s over the packages):
     on every module of flowcore and renderer it finds what ast finds, plus at most names that
@@ -72,7 +89,7 @@ def test_the_import_scan_agrees_with_ast_on_every_module():
     assert len(files) > 100
     for f in files:
         scan = set(S._parse_imports(f, S.ROOT, 0, 0))
-        ast_found = set(S._parse_imports_ast(f, S.ROOT))
+        ast_found = set(_imports_by_ast(f, S.ROOT))
         assert ast_found <= scan, (f, sorted(ast_found - scan))
         extra = scan - ast_found
         assert len(extra) <= 1, (f, sorted(extra))   # a docstring's example import, e.g. of the package itself
@@ -95,4 +112,4 @@ def test_the_import_scan_reads_the_forms_imports_take(tmp_path):
                    "def f():\n    from renderer.r import draw\n    import flowcore.b\n")
     assert S._parse_imports(src, tmp_path, 0, 0) == ("flowcore.a", "flowcore.b", "flowcore.pkg", "flowcore.pkg.mod",
                                                      "renderer.r")
-    assert S._parse_imports(src, tmp_path, 0, 0) == S._parse_imports_ast(src, tmp_path)
+    assert S._parse_imports(src, tmp_path, 0, 0) == _imports_by_ast(src, tmp_path)

@@ -13,7 +13,6 @@ import pytest
 
 from devkit.browser import find_chromium
 from devkit.devtools import Chromium
-from flowcore.batch import study as S
 from test_study_server import PROLIFIC, Server, chooser, rows, study  # noqa: F401 (fixture)
 
 pytestmark = [pytest.mark.browser,

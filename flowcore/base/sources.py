@@ -3,13 +3,12 @@
 Why: a cached motion must be recomputed when code that shapes it changes, and only then. Hashing a
 whole package meant that editing an evaluation or a test helper voided every cached motion and video.
 Here the dependency set is the static import closure of the modules that produce the result (every
-`import` and `from ... import` in their source, lazy imports inside functions included), read with
-`ast` without importing anything, plus the data files those modules read.
+`import` and `from ... import` in their source, lazy imports inside functions included), read by
+a line scan without importing anything, plus the data files those modules read.
 """
 
 from __future__ import annotations
 
-import ast
 import hashlib
 import re
 from functools import lru_cache
@@ -37,7 +36,8 @@ def _direct_imports(path: Path, root: Path) -> tuple[str, ...]:
 # `import a.b as c, d` and `from a.b import (c, d as e)` at the start of a line (lazy imports inside
 # functions included). A scan, not ast.parse: parsing every module of the closure cost ~0.8 s of each
 # `flowreel run` (and of every Slurm member's start). A docstring line that reads like an import
-# only adds a dependency, which can void a cache entry but never keeps a stale one.
+# only adds a dependency, which can void a cache entry but never keeps a stale one (tests/test_sources.py
+# checks the scan against ast on every module).
 _IMPORT_RE = re.compile(r"^[ \t]*(?:from[ \t]+([A-Za-z_][\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[^\n#;]*)"
                         r"|import[ \t]+([A-Za-z_][\w., \t]*))", re.M)
 
@@ -58,19 +58,6 @@ def _parse_imports(path: Path, root: Path, mtime_ns: int, size: int) -> tuple[st
             for a in _names(names):  # `from pkg import mod` depends on pkg.mod when that is a module
                 sub = f"{module}.{a}"
                 found.add(sub if module_path(sub, root) is not None else module)
-    return tuple(sorted(m for m in found if m.split(".")[0] in PACKAGES))
-
-
-def _parse_imports_ast(path: Path, root: Path) -> tuple[str, ...]:
-    """The same read with ast (what the scan must agree with: tests/test_sources.py)."""
-    found: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
-        if isinstance(node, ast.Import):
-            found |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
-            for a in node.names:
-                sub = f"{node.module}.{a.name}"
-                found.add(sub if module_path(sub, root) is not None else node.module)
     return tuple(sorted(m for m in found if m.split(".")[0] in PACKAGES))
 
 

@@ -429,13 +429,13 @@ def auto_map(bvh: "BVH", topology: str | None = None) -> AutoMap:
     parents = [int(j.parent) for j in bvh.joints]
     rest = _rest_positions(bvh)
     try:
-        found, pose, pos = analyse(names, parents, rest), "rest", rest
+        found, pose = analyse(names, parents, rest), "rest"
     except NotHumanoid as exc_rest:
         if bvh.n_frames < 1:
             raise InputError(f"rig is not humanoid: {exc_rest}", getattr(bvh, "path", None)) from None
         f0 = _frame0_positions(bvh)
         try:
-            found, pose, pos = analyse(names, parents, f0), "frame 0", f0
+            found, pose = analyse(names, parents, f0), "frame 0"
         except NotHumanoid as exc:
             raise InputError(f"rig is not humanoid (rest pose: {exc_rest}; frame 0: {exc})",
                              getattr(bvh, "path", None)) from None

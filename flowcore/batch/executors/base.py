@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from flowcore.base.errors import InputError
 
 EXECUTOR_KINDS = ("local", "slurm")
 

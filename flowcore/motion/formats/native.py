@@ -39,14 +39,12 @@ def _write_npz(motion: Any, path: Path, opt: Mapping[str, Any]) -> dict:
 def _sniff_bvh(pr: Probe) -> Guess | None:
     head = pr.head
     if head[:2] == b"\x1f\x8b":
-        import gzip
         import zlib
 
         try:
             head = zlib.decompressobj(16 + zlib.MAX_WBITS).decompress(pr.head, 64)
         except zlib.error:
             return None
-        del gzip
     if head.lstrip(b"\xef\xbb\xbf \t\r\n")[:9].upper() == b"HIERARCHY":
         return Guess(1.0, "a BVH file (starts with HIERARCHY)")
     return None
