@@ -51,6 +51,8 @@ THREADS = 1
 #: while the model runs and the comparison rows render two at a time (jobs/demo.yaml cold: 36.6 s
 #: with 1, 29 s with 2; docs/RESULTS.md "Speed")
 RENDER_JOBS = 2
+#: where jobs write (--out-root of run, status, video, validate, study build): out/<job>/
+OUT_ROOT = "out"
 #: most generate tasks of a job that share one sampler run (`flowreel run --batch N`; same
 #: checkpoint, length and sampler settings). 1 on this CPU, by measurement: a batch costs what its
 #: rows cost alone (32 vs 37 ms per clip-evaluation), and while it runs the render workers wait, so

@@ -39,6 +39,17 @@ def add_model_options(p: argparse.ArgumentParser, defaults: Any = None) -> None:
                         "prompt; the job keys' defaults, see docs/JOBS.md) and print how to view them")
 
 
+DATA_ROOT_HELP = "folder for ${data_root} in the job (default: $FLOWREEL_DATA_ROOT or ../shared/data)"
+
+
+def add_root_options(p: argparse.ArgumentParser, out_help: str = "output root") -> None:
+    """--out-root and --data-root, as every command that reads a job file takes them."""
+    from flowcore.base.defaults import OUT_ROOT
+
+    p.add_argument("--out-root", type=Path, default=Path(OUT_ROOT), help=f"{out_help} (default: {OUT_ROOT})")
+    p.add_argument("--data-root", type=Path, default=None, help=DATA_ROOT_HELP)
+
+
 def set_threads(n: int | None) -> None:
     """torch's intra-op thread count for this process (flowcore.base.defaults.THREADS unless given).
     Where torch is not imported yet it is not imported here (1.8 s: most of a Slurm member's start
@@ -216,7 +227,9 @@ def default_out(command: str, name: str) -> str:
     for suf in (".gz", ".bvh", ".npz"):
         stem = stem[: -len(suf)] if stem.endswith(suf) else stem
     safe = re.sub(r"[^A-Za-z0-9._-]+", "-", stem).strip("-.")[:60] or "motion"
-    return str(Path("out") / f"{command}-{safe}")
+    from flowcore.base.defaults import OUT_ROOT
+
+    return str(Path(OUT_ROOT) / f"{command}-{safe}")
 
 
 def write_outputs(motions: list, out: str, order: str, render: bool = False) -> list[dict]:

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from flowcore.base import defaults as D
-from flowcore.cli.common import check_number, set_threads
+from flowcore.cli.common import add_root_options, check_number, set_threads
 
 
 def register(subparsers) -> None:
@@ -17,9 +17,7 @@ def register(subparsers) -> None:
                     "writes out/<job>/index.html, comparison pages, study packages and run.json. Unchanged "
                     "tasks are skipped (content-addressed cache); an interrupted run resumes where it stopped.")
     p.add_argument("job", type=Path, help="job file (YAML)")
-    p.add_argument("--out-root", type=Path, default=Path("out"), help="output root (default: out)")
-    p.add_argument("--data-root", type=Path, default=None,
-                   help="folder for ${data_root} in the job (default: $FLOWREEL_DATA_ROOT or ../shared/data)")
+    add_root_options(p)
     p.add_argument("--jobs", "-j", type=int, default=D.RENDER_JOBS, metavar="N",
                    help=f"render worker processes (default {D.RENDER_JOBS}; 1 = render in this process)")
     p.add_argument("--batch", type=int, default=D.BATCH_TASKS, metavar="N",

@@ -10,6 +10,8 @@ import argparse
 import json
 from pathlib import Path
 
+from flowcore.cli.common import add_root_options
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -18,9 +20,7 @@ def register(subparsers) -> None:
                     "a job submitted with --executor slurm; lists each failure with its log and last line. "
                     "Exit status 0 when nothing failed, 1 when something did.")
     p.add_argument("job", type=Path, help="job file (YAML)")
-    p.add_argument("--out-root", type=Path, default=Path("out"), help="output root (default: out)")
-    p.add_argument("--data-root", type=Path, default=None,
-                   help="folder for ${data_root} in the job (default: $FLOWREEL_DATA_ROOT or ../shared/data)")
+    add_root_options(p)
     p.add_argument("--json", action="store_true", help="print the status as JSON")
     p.set_defaults(func=run)
 

@@ -14,6 +14,8 @@ import json
 import sys
 from pathlib import Path
 
+from flowcore.cli.common import add_root_options
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -41,9 +43,7 @@ def register(subparsers) -> None:
                                    "decides order and sides is reused from private/key.json unless "
                                    "--new-secret is given.")
     b.add_argument("job", type=Path, help="job file (YAML)")
-    b.add_argument("--out-root", type=Path, default=Path("out"), help="output root of the run (default: out)")
-    b.add_argument("--data-root", type=Path, default=None, help="data root for ${data_root} (default: "
-                   "$FLOWREEL_DATA_ROOT or ../shared/data)")
+    add_root_options(b, "output root of the run")
     b.add_argument("--study", action="append", default=None, help="only this study id (repeatable)")
     b.add_argument("--new-secret", action="store_true",
                    help="draw a new secret (new order and sides; earlier responses no longer match the key)")

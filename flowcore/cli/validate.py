@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from flowcore.cli.common import add_root_options
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -15,10 +17,7 @@ def register(subparsers) -> None:
                     "duplicate ids, unreadable files and unsafe output paths are reported with file:line:column. "
                     "Prints the expanded plan (sweeps and samples resolved, defaults applied) in run order.")
     p.add_argument("jobs", nargs="+", type=Path, metavar="JOB", help="job file(s) (YAML)")
-    p.add_argument("--data-root", type=Path, default=None,
-                   help="folder that ${data_root} in job files stands for (default: $FLOWREEL_DATA_ROOT, "
-                        "else ../shared/data beside the repository)")
-    p.add_argument("--out-root", type=Path, default=Path("out"), help="output root, for display (default: out)")
+    add_root_options(p, "output root, for display")
     p.add_argument("--json", action="store_true", help="print the resolved plan(s) as JSON")
     p.set_defaults(func=run)
 

@@ -8,6 +8,8 @@ import argparse
 import json
 from pathlib import Path
 
+from flowcore.cli.common import add_root_options
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -19,9 +21,7 @@ def register(subparsers) -> None:
     p.add_argument("job", type=Path, help="job file (YAML)")
     p.add_argument("--only", "--id", nargs="+", default=None, metavar="ID", dest="only",
                    help="build only these videos (ids of the job's `videos:` list)")
-    p.add_argument("--out-root", type=Path, default=Path("out"), help="output root (default: out)")
-    p.add_argument("--data-root", type=Path, default=None,
-                   help="folder for ${data_root} in the job (default: $FLOWREEL_DATA_ROOT or ../shared/data)")
+    add_root_options(p)
     p.add_argument("--json", action="store_true", help="print the videos' records (as in run.json) as JSON")
     p.set_defaults(func=run)
 

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from flowcore.base.atomic import atomic_write_text
+from flowcore.base.defaults import OUT_ROOT
 from flowcore.base.errors import FlowreelError, InputError
 from flowcore.batch.executors.base import JobExecutor, Outcome, RunOptions
 from flowcore.batch.executors.local import EXIT_REQUEUE, EXIT_TERMINATED
@@ -158,7 +159,7 @@ class SlurmExecutor(JobExecutor):
             lines = [f"submitted to Slurm: {len(sub['stages'])} job(s) for member(s) "
                      f"{', '.join(str(k + 1) for k in sub['indices']) or '-'} of {sub['members']}: "
                      + ", ".join(f"{s['name']}={s['job_id']}" for s in sub["stages"]),
-                     f"follow with: flowreel status {job.file}" + (f" --out-root {out_root}" if str(out_root) != "out"
+                     f"follow with: flowreel status {job.file}" + (f" --out-root {out_root}" if str(out_root) != OUT_ROOT
                                                                     else "")]
             return Outcome(code=0, lines=lines, summary={"submission": sub})
         return self.follow(job, out_root, layout, sub, options)

@@ -221,7 +221,9 @@ def safe_output_path(root: str | Path, *parts: str) -> Path:
 
 def plan_text(job: Job, output_root: str | Path | None = None) -> str:
     """The resolved plan as text (what `flowreel validate` prints)."""
-    out_dir = Path(output_root or "out") / job.output
+    from flowcore.base.defaults import OUT_ROOT
+
+    out_dir = Path(output_root or OUT_ROOT) / job.output
     lines = [f"job {job.name!r} ({job.file}) -> {out_dir}/",
              f"  data root: {job.data_root}",
              f"  {len(job.tasks)} task(s) in run order:"]
