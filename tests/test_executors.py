@@ -28,14 +28,6 @@ REPO = Path(__file__).resolve().parents[1]
 WALK = "${data_root}/bandai2/data/dataset-2_walk_normal_001.bvh.gz"
 
 
-@pytest.fixture(scope="module")
-def data_root() -> Path:
-    root = Path(os.environ.get("FLOWREEL_DATA_ROOT", REPO.parent / "shared" / "data"))
-    if not (root / "bandai2" / "data" / "dataset-2_walk_normal_001.bvh.gz").is_file():
-        pytest.skip(f"no mocap under {root} (set FLOWREEL_DATA_ROOT to the shared data folder)")
-    return root
-
-
 def chain_job(n: int = 4, seconds: float = 0.5, extra: str = "") -> str:
     """n imports (depth 0) and n copy retargets of them (depth 1): no model, no video."""
     starts = ", ".join(str(round(k * (8.5 - seconds) / n, 2)) for k in range(n))  # the clip is 9.1 s

@@ -46,14 +46,6 @@ def slurm() -> None:
         pytest.skip(why)
 
 
-@pytest.fixture(scope="module")
-def data_root() -> Path:
-    root = Path(os.environ.get("FLOWREEL_DATA_ROOT", REPO.parent / "shared" / "data"))
-    if not (root / "bandai2" / "data" / "dataset-2_walk_normal_001.bvh.gz").is_file():
-        pytest.skip(f"no mocap under {root} (set FLOWREEL_DATA_ROOT to the shared data folder)")
-    return root
-
-
 def flowreel(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "flowcore.cli.main", *args], cwd=REPO, capture_output=True,
                           text=True, timeout=timeout, env={**os.environ, "OMP_NUM_THREADS": "1"})
