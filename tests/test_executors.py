@@ -47,15 +47,16 @@ def write(tmp: Path, text: str, name: str = "ex.yaml") -> Path:
 
 # ---- the executor block --------------------------------------------------------------------------
 
-def test_executor_block_is_validated_with_its_line(tmp_path):
+def test_executor_block_is_validated_with_its_line(tmp_path, data_root):
     text = chain_job() + "executor: {kind: slurm, members: 3, time: 'soon', stages: {render: {gpus: 1}}}\n"
     with pytest.raises(JobError) as e:
-        parse_job(text, tmp_path / "j.yaml")
+        parse_job(text, tmp_path / "j.yaml", data_root)
     assert "executor.time" in str(e.value) and "Slurm time" in str(e.value) and "j.yaml:" in str(e.value)
     with pytest.raises(JobError) as e:
-        parse_job(text.replace("'soon'", "'1:00:00'").replace("render:", "paint:"), tmp_path / "j.yaml")
+        parse_job(text.replace("'soon'", "'1:00:00'").replace("render:", "paint:"), tmp_path / "j.yaml",
+                  data_root)
     assert "paint" in str(e.value)
-    job = parse_job(text.replace("'soon'", "'1:00:00'") + "", tmp_path / "j.yaml")
+    job = parse_job(text.replace("'soon'", "'1:00:00'") + "", tmp_path / "j.yaml", data_root)
     b = job.executor
     assert (b.kind, b.members, b.retries) == ("slurm", 3, 1)
     assert sbatch_resources(b.resources("render")) == ["--time=1:00:00", "--gres=gpu:1"]
