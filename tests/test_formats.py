@@ -43,6 +43,9 @@ from flowcore.motion.formats.kit import NAMES as KIT_NAMES
 from flowcore.motion.formats.kit import PARENTS as KIT_PARENTS
 from flowcore.motion.formats.positions import smpl22_joints_m
 
+# These tests check the guessed-format notice that pyproject.toml silences elsewhere.
+pytestmark = pytest.mark.filterwarnings("always::flowcore.base.errors.InputWarning")
+
 F32 = 2.0 ** -24
 FIT_TOL_MM = 0.01
 RT_TOL_M = 1e-4  # issue 22: joints -> 263 -> joints

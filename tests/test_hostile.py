@@ -418,6 +418,7 @@ def test_zero_frames_are_refused_where_motion_is_needed(tmp_path, capsys):
 @pytest.mark.parametrize("key,value,msg", [("fps", 1e300, r"key 'fps' is 1e\+300; expected 1 to 1000"),
                                            ("fps", 1e-300, "expected 1 to 1000 frames per second"),
                                            ("root_pos", 1e300, "key 'root_pos' holds non-finite values")])
+@pytest.mark.filterwarnings("ignore:.*character height")  # the 3-joint test skeleton is tiny on purpose
 def test_motion_files_with_absurd_values_are_refused(tmp_path, key, value, msg):
     from flowcore.motion.motion import Motion
     from flowcore.motion.loading import load_motion
@@ -594,6 +595,7 @@ def test_killed_study_build_leftovers_are_removed(tmp_path, data_root):
     assert not work.exists()
 
 
+@pytest.mark.filterwarnings("ignore:.*character height")  # the 3-joint test skeleton is tiny on purpose
 def test_zero_frame_import_fails_naming_the_file(tmp_path):
     from flowcore.motion.loading import load_motion
     from flowcore.batch.runner import Runner

@@ -177,7 +177,7 @@ def _quadruped(path: Path) -> None:
 def test_non_humanoid_refused_with_started_map(tmp_path: Path) -> None:
     path = tmp_path / "dog.bvh"
     _quadruped(path)
-    with pytest.raises(InputError, match=r"dog\.bvh: rig not recognised.*not humanoid.*(spine does not point up|no chest)"
+    with pytest.warns(InputWarning, match="looks Z-up"), pytest.raises(InputError, match=r"dog\.bvh: rig not recognised.*not humanoid.*(spine does not point up|no chest)"
                                          r".*wrote the map to .*dog\.map\.yaml"):
         load_motion(path, topology="flowreel22", up="y")
     started = (tmp_path / "dog.map.yaml").read_text()

@@ -235,24 +235,50 @@ def test_a_member_killed_mid_task_leaves_nothing_taken_as_done(tmp_path, slurm, 
     assert not [f for f in (lay.root / "tasks").rglob("*") if ".tmp" in f.name or f.name.startswith(".flowreel-tmp")]
 
 
+def member_pid(job_file: Path, timeout: float = 300) -> int:
+    """The pid of the member's `flowreel run JOB_FILE ... --shard` process (this one-node cluster runs
+    it on this machine), once it exists."""
+    t0 = time.monotonic()
+    while True:
+        for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+            try:
+                args = cmdline.read_bytes().split(b"\0")
+            except OSError:   # gone meanwhile
+                continue
+            if str(job_file).encode() in args and b"--shard" in args and b"run" in args:
+                return int(cmdline.parent.name)
+        assert time.monotonic() - t0 < timeout, "the member never started"
+        time.sleep(0.05)
+
+
 def test_sigusr1_before_the_time_limit_requeues_the_member_which_then_finishes(tmp_path, slurm, data_root):
-    jf, job, out, lay, stage = submit_imports(tmp_path, "rq", 6, 1.5, "{kind: slurm, members: 1, retries: 0, cpus: 1}",
+    jf, job, out, lay, stage = submit_imports(tmp_path, "rq", 12, 1.5, "{kind: slurm, members: 1, retries: 0, cpus: 1}",
                                               data_root)
     member = f"{stage['job_id']}_0"
+    pid = member_pid(jf)
     t0 = time.monotonic()
     while not lay.task_json(job.groups["w"][0]).is_file():
         assert time.monotonic() - t0 < 300
-        time.sleep(0.2)
-    subprocess.run(["scancel", "--signal=USR1", "--batch", member], check=True)  # as --signal=B:USR1@120 does
+        time.sleep(0.02)
+    # Held still (SIGSTOP) while the signal travels, so it lands mid-job however fast the tasks are:
+    # a fast machine finished every task before scancel's signal arrived otherwise.
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        subprocess.run(["scancel", "--signal=USR1", "--batch", member], check=True)  # as --signal=B:USR1@120 does
+        time.sleep(1)   # the batch shell's trap forwards it to the (stopped) member: pending there
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    assert not all(lay.task_json(t).is_file() for t in job.groups["w"]), "every task was done before the stop"
     t0 = time.monotonic()
     while True:  # requeued: pending again (Slurm holds a requeued job back a while; release it now)
         v = slurm_states([stage["job_id"]]).get((stage["job_id"], 0), {})
         if v.get("state") == "PENDING" and v.get("restarts") == "1":
             break
-        assert v.get("state") in ACTIVE | {"COMPLETED"} and time.monotonic() - t0 < 300, v
-        if v.get("state") == "COMPLETED":
-            pytest.fail("the member finished before the signal came: make its tasks longer")
+        assert v.get("state") in ACTIVE and time.monotonic() - t0 < 300, v
         time.sleep(0.2)
+    # Started again in the same second as the requeue, slurmd refuses the job ("Job credential
+    # revoked": it compares whole seconds) and Slurm marks it FAILED; Slurm's own delay avoids that.
+    time.sleep(2)
     subprocess.run(["scontrol", "update", f"JobId={member}", "StartTime=now"], check=True)
     wait_gone([stage["job_id"]])
     logf = lay.root / "slurm" / "logs" / "model-0-0.log"
