@@ -18,7 +18,7 @@ import pytest
 from flowcore.base.errors import JobError
 from flowcore.batch.executors import RunOptions, get_executor
 from flowcore.batch.executors.local import EXIT_REQUEUE
-from flowcore.batch.executors.slurm import member_script, plan_stages, sbatch_resources
+from flowcore.batch.executors.slurm import fuse_stages, member_script, plan_stages, sbatch_resources
 from flowcore.batch.jobs import load_job, parse_job
 from flowcore.batch.layout import Layout
 from flowcore.batch.runner import Runner, default_executor, parse_stage, run_job, task_depths
@@ -72,10 +72,19 @@ def test_stages_follow_dependency_depth(tmp_path, data_root):
     runner = Runner(job, tmp_path / "out", default_executor())
     recs = runner.survey()
     assert {r.status for r in recs.values()} == {"missing", "blocked"}
-    assert plan_stages(job, runner.selected, recs, depth) == ["model:0", "model:1", "render"]
-    assert parse_stage("model:1") == (1, False) and parse_stage("render") == (-1, True)
-    with pytest.raises(Exception, match="model:K or render"):
-        parse_stage("paint")
+    stages = plan_stages(job, runner.selected, recs, depth)
+    assert stages == ["model:0", "model:1", "render"]
+    assert parse_stage("model:1") == ({1}, False) and parse_stage("render") == (set(), True)
+    assert parse_stage("model:0+model:1+render") == ({0, 1}, True) and parse_stage(None) == (None, True)
+    for bad in ("paint", "model:0+paint", "model:"):
+        with pytest.raises(Exception, match="model:K or render"):
+            parse_stage(bad)
+    # one array for stages that ask for the same resources; a GPU for rendering only splits it there
+    same = parse_job(chain_job(1, extra="executor: {kind: slurm, cpus: 2}\n"), tmp_path / "s.yaml", data_root)
+    assert fuse_stages(stages, same.executor.resources) == ["model:0+model:1+render"]
+    gpu = parse_job(chain_job(1, extra="executor: {kind: slurm, stages: {render: {gpus: 1}}}\n"),
+                    tmp_path / "g.yaml", data_root)
+    assert fuse_stages(stages, gpu.executor.resources) == ["model:0+model:1", "render"]
 
 
 def test_model_stages_then_render_stage_give_the_local_result(tmp_path, data_root):
@@ -86,10 +95,38 @@ def test_model_stages_then_render_stage_give_the_local_result(tmp_path, data_roo
     for stage in ("model:0", "model:1", "render"):
         res = run_job(job, tmp_path / "st", RunOptions(stage=stage, shard=(1, 1), pages=False))
         assert res.code == 0, res.lines
-    a, b = Layout(job.output_dir(tmp_path / "ref")), Layout(job.output_dir(tmp_path / "st"))
-    for tid in job.tasks:
-        assert a.motion_npz(tid).read_bytes() == b.motion_npz(tid).read_bytes()
-        assert a.motion_bvh(tid).read_bytes() == b.motion_bvh(tid).read_bytes()
+    for k in (1, 2):  # the stages fused, as a member of a one-array submission runs them
+        res = run_job(job, tmp_path / "fused", RunOptions(stage="model:0+model:1+render", shard=(k, 2), pages=False))
+        assert res.code == 0, res.lines
+    a = Layout(job.output_dir(tmp_path / "ref"))
+    for b in (Layout(job.output_dir(tmp_path / "st")), Layout(job.output_dir(tmp_path / "fused"))):
+        for tid in job.tasks:
+            assert a.motion_npz(tid).read_bytes() == b.motion_npz(tid).read_bytes()
+            assert a.motion_bvh(tid).read_bytes() == b.motion_bvh(tid).read_bytes()
+            assert b.task_json(tid).is_file()
+
+
+def test_members_render_their_slices_comparison_rows_and_the_merge_reuses_them(tmp_path, data_root):
+    """A row of one source and what was made from it is one member's work; a row across slices is the
+    merge's. Whoever makes them, the row renders are the local run's, byte for byte."""
+    text = ("name: rows\ndefaults: {render: {video: true, width: 48, height: 48, filmstrip: 0, shadows: false}}\n"
+            f'tasks:\n  - {{id: v, kind: import, source: "{WALK}", prompt: walk, seconds: 0.5, sweep: {{start: [0, 4]}}}}\n'
+            "  - {id: cv, kind: retarget, source: v, target_skeleton: short, method: copy}\n"
+            "comparisons:\n  - {id: cmp, rows: [['v[start 0]', 'cv[start 0]'], ['v[start 4]', 'cv[start 4]'], [v]]}\n")
+    job = load_job(write(tmp_path, text), data_root)
+    assert run_job(job, tmp_path / "ref", RunOptions(executor="local")).code == 0
+    ref = Layout(job.output_dir(tmp_path / "ref")).compare_dir("cmp")
+    want = {p.name: p.read_bytes() for p in ref.iterdir()}
+    assert {n.split("-")[0] for n in want} == {"r0", "r1", "r2"}
+    for k in (1, 2):
+        assert run_job(job, tmp_path / "o", RunOptions(stage="model:0+model:1+render", shard=(k, 2),
+                                                       pages=False)).code == 0
+    d = Layout(job.output_dir(tmp_path / "o")).compare_dir("cmp")
+    made = {p.name: p.stat().st_mtime_ns for p in d.iterdir()}
+    assert {n.split("-")[0] for n in made} == {"r0", "r1"}  # row 2 spans both slices: the merge's
+    assert run_job(job, tmp_path / "o", RunOptions(merge=True)).code == 0
+    assert {p.name: p.read_bytes() for p in d.iterdir()} == want
+    assert all((d / n).stat().st_mtime_ns == m for n, m in made.items())  # found, not rendered again
 
 
 def test_a_stage_does_not_redo_a_failed_earlier_stage(tmp_path, data_root):

@@ -213,7 +213,7 @@ def test_page_in_chromium_plays_videos_in_sync_without_errors(tmp_path):
         rates = page.evaluate("Array.from(document.querySelectorAll('#row-0 video')).map(v => v.playbackRate)")
         assert rates == [2, 2, 2], rates  # one speed control drives the whole row
         _click(page, "#row-0 [data-act='play']")
-        fast = until(lambda vs: vs[0]["t"] > 1.95)  # a and b run on past c's end (2 s)
+        fast = until(lambda vs: vs[0]["t"] > 2.0 + 3 * frame)  # a and b run on past c's end (2 s)
         _click(page, "#row-0 [data-act='play']")
         assert spread(fast[:2]) <= frame, fast
         assert abs(fast[2]["t"] - (2.0 - 0.5 * frame)) <= frame, fast  # the shorter clip c holds its last frame

@@ -72,6 +72,22 @@ def submit_imports(tmp_path: Path, name: str, n: int, seconds: float, executor: 
     return jf, job, out, lay, stage
 
 
+def member_pid(job_file: Path, timeout: float = 300) -> int:
+    """The pid of the member's `flowreel run JOB_FILE ... --shard` process (this one-node cluster runs
+    it on this machine), once it exists."""
+    t0 = time.monotonic()
+    while True:
+        for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+            try:
+                args = cmdline.read_bytes().split(b"\0")
+            except OSError:   # gone meanwhile
+                continue
+            if str(job_file).encode() in args and b"--shard" in args and b"run" in args:
+                return int(cmdline.parent.name)
+        assert time.monotonic() - t0 < timeout, "the member never started"
+        time.sleep(0.05)
+
+
 def wait_gone(ids: list[str], timeout: float = 600) -> None:
     t0 = time.monotonic()
     while any(v["state"] in ACTIVE for v in slurm_states(ids).values()):
@@ -107,7 +123,8 @@ def test_a_job_through_slurm_matches_a_local_run_and_reports_its_failure(tmp_pat
             "  - {id: bad, kind: import, source: bad.bvh, prompt: broken}\n"
             "comparisons:\n  - {id: cmp, columns: [a, b], rows: [['v[start 0]', 'cv[start 0]']]}\n"
             "study: {id: st, sets: 1, seed: 1, items: [{source: src, a: ed, b: gen}]}\n"
-            "executor: {kind: slurm, members: 2, max_parallel: 2, retries: 0, cpus: 1}\n")
+            # a time limit of its own for rendering: the model stages are one array, render another after it
+            "executor: {kind: slurm, members: 2, max_parallel: 2, retries: 0, cpus: 1, stages: {render: {time: '0:30:00'}}}\n")
     jf = tmp_path / "sl.yaml"
     jf.write_text(text)
     job = load_job(jf, data_root)
@@ -120,7 +137,7 @@ def test_a_job_through_slurm_matches_a_local_run_and_reports_its_failure(tmp_pat
     assert res.returncode == 1, res.stdout + res.stderr
     a, b = Layout(job.output_dir(tmp_path / "local")), Layout(job.output_dir(tmp_path / "sl"))
     sub = read_submission(b)
-    assert [s["name"] for s in sub["stages"]] == ["model:0", "model:1", "render", "pages"]
+    assert [s["name"] for s in sub["stages"]] == ["model:0+model:1", "render", "pages"]
     assert sub["indices"] == [0, 1]
     for tid in job.tasks:
         if tid == "bad":
@@ -159,7 +176,7 @@ def test_a_job_through_slurm_matches_a_local_run_and_reports_its_failure(tmp_pat
     assert "unexpected end of HIERARCHY" in bad["error"] and bad["file"].endswith("tasks/bad/error.txt")
     assert bad["log"].endswith(".log") and Path(bad["log"]).is_file()
     assert "bad: failed" in bad["last_line"] and "unexpected end of HIERARCHY" in bad["last_line"]
-    assert [j["stage"] for j in s["slurm"]["jobs"]] == ["model:0", "model:1", "render", "pages"]
+    assert [j["stage"] for j in s["slurm"]["jobs"]] == ["model:0+model:1", "render", "pages"]
     assert all(j["states"] == {"completed": 1 if j["stage"] == "pages" else 2} for j in s["slurm"]["jobs"])
     text_st = flowreel("status", str(jf), "--out-root", str(tmp_path / "sl"), "--data-root", str(data_root))
     assert "23 done, 1 failed" in text_st.stdout and "bad: " in text_st.stdout
@@ -190,10 +207,12 @@ def test_a_member_killed_mid_task_leaves_nothing_taken_as_done(tmp_path, slurm, 
     jf, job, out, lay, stage = submit_imports(tmp_path, "kl", 6, 1.5, "{kind: slurm, members: 1, retries: 2, cpus: 1}",
                                               data_root)
     ws = job.groups["w"]
+    pid = member_pid(jf)
     t0 = time.monotonic()
     while not lay.task_dir(ws[1]).is_dir():  # the member is on its second task
         assert time.monotonic() - t0 < 300
         time.sleep(0.02)
+    os.kill(pid, signal.SIGSTOP)  # held there (a fast machine would otherwise finish the slice first)
     # SIGKILL to every process of the member (its script and its flowreel run), as the kernel's OOM
     # killer or a lost node does: nothing can be caught, no retry. (`scancel --signal=KILL` would be a
     # cancel: SIGTERM first, which the member answers by finishing its task.)
@@ -233,22 +252,6 @@ def test_a_member_killed_mid_task_leaves_nothing_taken_as_done(tmp_path, slurm, 
         assert lay.motion_npz(tid).read_bytes() == rl.motion_npz(tid).read_bytes(), tid
         assert lay.motion_bvh(tid).read_bytes() == rl.motion_bvh(tid).read_bytes(), tid
     assert not [f for f in (lay.root / "tasks").rglob("*") if ".tmp" in f.name or f.name.startswith(".flowreel-tmp")]
-
-
-def member_pid(job_file: Path, timeout: float = 300) -> int:
-    """The pid of the member's `flowreel run JOB_FILE ... --shard` process (this one-node cluster runs
-    it on this machine), once it exists."""
-    t0 = time.monotonic()
-    while True:
-        for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
-            try:
-                args = cmdline.read_bytes().split(b"\0")
-            except OSError:   # gone meanwhile
-                continue
-            if str(job_file).encode() in args and b"--shard" in args and b"run" in args:
-                return int(cmdline.parent.name)
-        assert time.monotonic() - t0 < timeout, "the member never started"
-        time.sleep(0.05)
 
 
 def test_sigusr1_before_the_time_limit_requeues_the_member_which_then_finishes(tmp_path, slurm, data_root):

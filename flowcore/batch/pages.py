@@ -172,6 +172,18 @@ class Pages:
             out[k] = (video, poster)
         return out, specs, start
 
+    def slice_rows(self, tasks: set[str]) -> list[dict]:
+        """The missing renders of every comparison row whose cells are all in `tasks` (a cluster
+        member's or a shard's slice, just made): that member makes them, so the merge finds them
+        cached instead of rendering every row alone. A comparison's usual row, one source with the
+        methods made from it, is one source-linked group and so always in one slice."""
+        reqs: list[dict] = []
+        for c in self.job.comparisons:
+            for r, (_, cells) in enumerate(c.rows):
+                if any(cells) and all(tid is None or tid in tasks for tid in cells):
+                    self.row_renders(c, r, cells, set(), pending=reqs)
+        return reqs
+
     def prerender_rows(self) -> list[cf.Future]:
         """With render workers (`jobs` > 1), start every comparison row's missing renders on them
         (futures). A render that fails there is retried inline by `row_renders`, which reports it."""

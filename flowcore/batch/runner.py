@@ -16,7 +16,8 @@ How it runs:
   come last.
 - Stages (for cluster executors, flowcore.batch.executors): `stage="model:K"` makes only the motions of
   the tasks at dependency depth K (those below must be cached) and renders nothing; `stage="render"`
-  makes no motion and renders. `should_stop` is asked before each task: a member told to stop by
+  makes no motion and renders; parts joined by "+" (`model:0+model:1+render`, what a member runs
+  when the stages ask for the same resources) do each in turn, in one process. `should_stop` is asked before each task: a member told to stop by
   SIGTERM / SIGUSR1 (flowcore.batch.executors.member) finishes the task it is on and returns.
 - `run_job` runs a job through the executor chosen on the command line or in the job file.
 
@@ -67,16 +68,23 @@ def task_depths(job: Job) -> dict[str, int]:
     return depth
 
 
-def parse_stage(stage: str | None) -> tuple[int | None, bool]:
-    """'model:K' -> (K, no renders); 'render' -> (-1: no motions made, renders); None -> (None, True)."""
+def parse_stage(stage: str | None) -> tuple[frozenset[int] | None, bool]:
+    """(the dependency depths whose motions this run makes, None for all; whether it renders):
+    'model:K' -> ({K}, False); 'render' -> ({}, True); 'model:0+model:1+render' -> ({0, 1}, True);
+    None -> (None, True)."""
     if stage is None:
         return None, True
-    if stage == "render":
-        return -1, True
-    kind, _, k = stage.partition(":")
-    if kind != "model" or not k.isdigit():
-        raise FlowreelError(f"--stage expects model:K or render, got {stage!r}")
-    return int(k), False
+    depths: set[int] = set()
+    render = False
+    for part in stage.split("+"):
+        kind, _, k = part.partition(":")
+        if part == "render":
+            render = True
+        elif kind == "model" and k.isdigit():
+            depths.add(int(k))
+        else:
+            raise FlowreelError(f"--stage expects model:K or render, or such parts joined by '+', got {stage!r}")
+    return frozenset(depths), render
 
 
 def run_job(job: Job, out_root: str | Path, options: Any) -> Any:
@@ -130,9 +138,9 @@ class Runner:
         self.force = set(expand_ids(job, force or []))
         self.selected = select_tasks(job, only, shard, merge)
         self.depth = task_depths(job)
-        self.model_depth, self.render_on = parse_stage(stage)
-        if self.model_depth is not None and self.model_depth >= 0:
-            self.selected = [t for t in self.selected if self.depth[t] <= self.model_depth]
+        self.model_depths, self.render_on = parse_stage(stage)
+        if self.model_depths and not self.render_on:  # a model stage: nothing deeper than its depths
+            self.selected = [t for t in self.selected if self.depth[t] <= max(self.model_depths)]
         self.should_stop = should_stop
         self.stopped = False  # set when should_stop() answered True: the rest of the slice is left undone
 
@@ -281,7 +289,7 @@ class Runner:
 
     def _cache_only(self, t: PlannedTask) -> bool:
         """Whether this run may only find `t`'s motion in the cache (an earlier stage makes it)."""
-        return self.model_depth is not None and self.depth[t.id] != self.model_depth
+        return self.model_depths is not None and self.depth[t.id] not in self.model_depths
 
     def _not_made(self, t: PlannedTask, rec: TaskRecord) -> None:
         """A cache-only task whose motion is not there: failed (its error.txt) or missing."""
@@ -410,6 +418,8 @@ class Runner:
                     else:
                         self._render_inline(t, rec, req, bar)
                 self._collect(pending, bar, block=True)
+                if self.shard is not None and self.render_on and not self.stopped:
+                    self._slice_rows()
             except BaseException:
                 self._pool.close(cancel=True)
                 raise
@@ -439,6 +449,20 @@ class Runner:
             finally:
                 self._pool.close(cancel=sys.exc_info()[0] is not None)
         return RunResult(out_dir=lay.root, index=index, records=self.records, manifest=manifest)
+
+    def _slice_rows(self) -> None:
+        """A slice's comparison-row renders (Pages.slice_rows), on the render workers or inline. One
+        that fails is left to the merge, which tries it again and reports it on the page."""
+        if self.executor is None or self.executor.render is None or not self.job.comparisons:
+            return
+        reqs = self._pages().slice_rows(set(self.selected))
+        if self.jobs > 1:
+            futures = [self._pool.submit(self.executor.render, q) for q in reqs]
+            cf.wait(futures)
+            return
+        for q in reqs:
+            with contextlib.suppress(Exception):
+                self.executor.render(q)
 
     def _remove_stale_temps(self) -> None:
         """Temporaries of a killed earlier run (see flowcore.base.atomic). Under the exclusive lock the

@@ -30,12 +30,12 @@ class RunOptions:
     shard: tuple[int, int] | None = None
     merge: bool = False
     pages: bool = True
-    stage: str | None = None  # a cluster member's stage: model:K | render
+    stage: str | None = None  # a cluster member's stage: model:K | render, or parts joined by "+"
     data_root: Path | None = None
     wait: bool = False  # slurm: block until the merge is done, showing progress
     members: int | None = None  # slurm: override the job file's executor.members
     progress: bool | None = None
-    poll_s: float = 2.0  # slurm --wait: seconds between looks at the queue
+    poll_s: float = 1.0  # slurm --wait: seconds between looks at the queue
 
 
 @dataclass

@@ -6,10 +6,14 @@ from `sacct` (which needs slurmdbd; a small cluster or this project's test clust
 no job arrays that depend member-to-member on another array (`aftercorr`). A member here is a plain
 `flowreel run --shard I/N --stage S` in a short bash script anyone can read and resubmit by hand.
 
-Stages: one array per dependency depth of the tasks (`model:0` imports and generations, `model:1`
-edits and retargets of those, ...; no renders), then `render`, each of `members` slices (the
-existing --shard I/N: whole source-linked groups of tasks per slice, so member i of a stage needs
-only member i of the stage before: `--dependency=aftercorr`), then one `pages` job
+Stages: one per dependency depth of the tasks (`model:0` imports and generations, `model:1` edits
+and retargets of those, ...; no renders), then `render`, each of `members` slices (the existing
+--shard I/N: whole source-linked groups of tasks per slice, so member i of a stage needs only member
+i of the stage before). Consecutive stages that ask for the same resources are one array whose
+members do them in turn (`model:0+model:1+render` by default: one process start and one queue wait
+per member instead of three); stages that differ (a GPU for the model, none for rendering) are
+arrays of their own, member i after member i of the one before: `--dependency=aftercorr`. Then one
+`pages` job
 (`--dependency=afterany` on all arrays: pages and run.json from every member, failed or not). A
 member goes through its whole slice; a task that fails is recorded (error.txt, run.json) and the
 member still exits 0. A member that crashes is requeued `retries` times; one stopped by SIGUSR1
@@ -29,7 +33,7 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from flowcore.base.atomic import atomic_write_text
 from flowcore.base.defaults import OUT_ROOT
@@ -69,11 +73,32 @@ def plan_stages(job: Any, selected: list[str], records: dict, depth: dict[str, i
     return stages
 
 
+def fuse_stages(stages: list[str], resources: Callable[[str], dict[str, Any]]) -> list[str]:
+    """Consecutive stages whose resources (`resources(kind)`, kind 'model' or 'render') are equal,
+    joined by '+' into one: ['model:0', 'model:1', 'render'] -> ['model:0+model:1+render'], or
+    ['model:0+model:1', 'render'] when rendering asks for other resources than the model."""
+    out: list[str] = []
+    last: dict[str, Any] | None = None
+    for st in stages:
+        res = resources(st.split(":")[0])
+        if out and res == last:
+            out[-1] += "+" + st
+        else:
+            out.append(st)
+        last = res
+    return out
+
+
+def stage_file(stage: str) -> str:
+    """The file name part of a stage's script, logs and failure records: 'model:0+render' -> 'model-0+render'."""
+    return stage.replace(":", "-")
+
+
 def member_script(stage: str, cmd: list[str], n: int, retries: int, layout: Layout) -> str:
     """The bash script of one stage's members: runs `cmd` (the member's `flowreel run`) for slice
     SLURM_ARRAY_TASK_ID+1 of n, forwards SIGUSR1 / SIGTERM to it, requeues it after SIGUSR1 or a
     crash (up to `retries`), and records a final failure in slurm/failed/ for status and run.json."""
-    file = stage.replace(":", "-")
+    file = stage_file(stage)
     failed = layout.root / "slurm" / "failed"
     log = layout.root / "slurm" / "logs" / f"{file}-"
     q = shlex.quote
@@ -175,7 +200,7 @@ class SlurmExecutor(JobExecutor):
         records = runner.survey()
         assign = shard_assignment(job, n)
         indices = sorted({assign[t] - 1 for t in runner.selected if records[t].status != "cached"})
-        stages = plan_stages(job, runner.selected, records, runner.depth)
+        stages = fuse_stages(plan_stages(job, runner.selected, records, runner.depth), block.resources)
         sdir = layout.root / "slurm"
         (sdir / "logs").mkdir(parents=True, exist_ok=True)
         for f in (sdir / "failed").glob("*.json"):  # this submission's members record their own
@@ -199,12 +224,12 @@ class SlurmExecutor(JobExecutor):
         name = f"flowreel-{job.name}"[:40]
         try:
             for stage in stages:
-                res = block.resources(stage.split(":")[0])
+                res = block.resources(stage.split(":")[0])  # a fused stage's parts all ask for these
                 cpus = int(res.get("cpus", 1))
                 cmd = base + ["--stage", stage, "--no-pages", "--jobs", str(cpus), "--threads", str(cpus)] + extra
                 if options.force:  # forced tasks: recomputed in their own stage
                     cmd += ["--force", *options.force]
-                file = stage.replace(":", "-")
+                file = stage_file(stage)
                 script = sdir / f"{file}.sh"
                 atomic_write_text(script, member_script(stage, cmd, n, block.retries, layout))
                 args = [f"--job-name={name}-{file}", f"--array={array}{throttle}", "--requeue",
@@ -218,7 +243,8 @@ class SlurmExecutor(JobExecutor):
                                          "script": str(script)})
             if options.pages:
                 script = sdir / "pages.sh"
-                cmd = base + ["--merge"]
+                cpus = int(block.resources("pages").get("cpus", 1))  # the row renders go to that many workers
+                cmd = base + ["--merge", "--jobs", str(cpus), "--threads", str(cpus)]
                 atomic_write_text(script, pages_script(cmd, layout))
                 args = [f"--job-name={name}-pages", "--open-mode=append", f"--chdir={os.getcwd()}",
                         f"--output={sdir / 'logs' / 'pages-0.log'}", *sbatch_resources(block.resources("pages"))]

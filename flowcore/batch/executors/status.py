@@ -39,7 +39,8 @@ def job_status(job: Any, out_root: str | Path) -> dict[str, Any]:
             if err.is_file():
                 info["file"] = str(err)
             if sub:
-                stage = f"model:{runner.depth[tid]}" if "render" not in (rec.error or "") else "render"
+                part = f"model:{runner.depth[tid]}" if "render" not in (rec.error or "") else "render"
+                stage = next((s["name"] for s in sub["stages"] if part in s["name"].split("+")), part)
                 log = logs.get((stage, assign[tid] - 1))
                 if log is not None and log.is_file():
                     info["log"], info["last_line"] = str(log), last_line(log, about=tid)
@@ -70,20 +71,19 @@ def _queue_state(sub: dict, states: dict, k: int, depth: int, why: str | None) -
     """'running' / 'queued' when the member that makes this task (its model stage, else render), or
     one before it, is in Slurm's queue; None when Slurm has nothing for it."""
     want = "render" if why == "not rendered yet" else f"model:{depth}"
-    found = False
     for s in sub.get("stages", []):
         if s["name"] == "pages":
             continue
-        found = found or s["name"] == want
+        mine = want in s["name"].split("+")  # the stage, or the fused stages, that make it
         v = states.get((str(s["job_id"]), k))
         if v is None or v["state"] not in ACTIVE:
-            if s["name"] == want:
+            if mine:
                 return None
             continue
-        if s["name"] == want:
+        if mine:
             return "running" if v["state"] in RUNNING else "queued"
         return "queued"  # an earlier stage of its member is still to finish
-    return None if not found else None
+    return None
 
 
 def status_lines(st: dict[str, Any]) -> list[str]:
