@@ -4,8 +4,11 @@ The same 32-task job (16 imports of mocap clips and 16 copy retargets of them, e
 small video, then the pages), run twice in this one run from cold output folders:
 
   local   flowreel run JOB --executor local --jobs 2      (model phase in-process, 2 render workers)
-  slurm   flowreel run JOB --executor slurm --wait         (members: 2, max_parallel: 2, cpus: 1 each;
-                                                           stages model:0 -> model:1 -> render -> pages)
+  slurm   flowreel run JOB --executor slurm --wait         (members: 2, max_parallel: 2, cpus: 1 each,
+                                                           stages model:0+model:1+render (one array:
+                                                           they ask for the same resources), then the
+                                                           pages merge with the node's 2 CPUs, as the
+                                                           local run has for its pages)
 
 on the one-node test cluster (bash scripts/cluster.sh up). Printed: both walls, the executor's
 overhead per task ((slurm - local) / tasks) and as a share of the local wall (goal: under 15 %), each
@@ -49,7 +52,7 @@ def job_text(n_imports: int, seconds: float, size: int) -> str:
             f'  - {{id: w, kind: import, source: "{WALK}", prompt: walk, seconds: {seconds}, sweep: {{start: [{starts}]}}}}\n'
             "  - {id: c, kind: retarget, source: w, target_skeleton: tall, method: copy}\n"
             "comparisons:\n  - {id: all, rows: [[w], [c]]}\n"
-            "executor: {kind: slurm, members: 2, max_parallel: 2, retries: 0, cpus: 1}\n")
+            "executor: {kind: slurm, members: 2, max_parallel: 2, retries: 0, cpus: 1, stages: {pages: {cpus: 2}}}\n")
 
 
 def flowreel(args: list[str], env: dict) -> float:
@@ -100,7 +103,7 @@ def main() -> None:
         sub = json.loads((tmp / "slurm" / "bench-slurm" / "slurm" / "submission.json").read_text())
         # one member's fixed cost: a stage run over a made slice (nothing left to do)
         start_cost = flowreel(["run", str(jf), "--out-root", str(tmp / "slurm"), "--executor", "local", "--stage",
-                               "model:0", "--shard", "1/2", "--no-pages", "--jobs", "1", *common], env)
+                               sub["stages"][0]["name"], "--shard", "1/2", "--no-pages", "--jobs", "1", *common], env)
         a, b = tmp / "local" / "bench-slurm" / "tasks", tmp / "slurm" / "bench-slurm" / "tasks"
         same = all((a / t.name / f).read_bytes() == (b / t.name / f).read_bytes()
                    for t in a.iterdir() for f in ("motion.npz", "video.mp4"))

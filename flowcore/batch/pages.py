@@ -195,6 +195,36 @@ class Pages:
                 self.row_renders(c, r, cells, set(), pending=reqs)
         return [self.pool.submit(self.render, q) for q in reqs]
 
+    # ---- comparison-row plots
+    def row_plots(self, c, r: int, cells: Sequence[str | None], page_dir: Path) -> list:
+        """The row's plots (`c.plots`: foot contacts, root trajectory, joint speed of its cells), made
+        unless their PNGs, named by content, are there: [renderer.report.Plot]."""
+        from renderer import report
+
+        lay = self.layout
+        ok = [tid for tid in cells if self._ok(tid)]
+        if not (c.plots and ok):
+            return []
+        key = sha256_bytes(canonical([c.plots, [(tid, self.records[tid].motion_key, self.job.tasks[tid].label)
+                                                for tid in ok]]))[:12]
+        name = f"{c.id}-r{r}-{key}"
+        existing = {k: lay.plots / f"{name}-{k}.png" for k in c.plots}
+        if all(p.is_file() for p in existing.values()):
+            titles = {"contacts": "Foot contacts", "trajectory": "Root trajectory", "speed": "Joint speed"}
+            return [report.Plot(titles[k], report.relpath(p, page_dir), titles[k]) for k, p in existing.items()]
+        arrays = []
+        for tid in ok:
+            a = motion_file_arrays(lay.motion_npz(tid))
+            arrays.append((self.job.tasks[tid].label, a["positions"], a.get("contacts"), float(a["fps"])))
+        return report.row_plots(lay.plots, page_dir, name, arrays, c.plots)
+
+    def prerender_plots(self) -> None:
+        """Every comparison row's plots, made here while the render workers draw the row videos
+        (prerender_rows); build() then finds them."""
+        for c in self.job.comparisons:
+            for r, (_, cells) in enumerate(c.rows):
+                self.row_plots(c, r, cells, self.layout.compare_page(c.id).parent)
+
     # ---- pages
     def build(self) -> Path:
         """Index page and one page per comparison (plots are cached by content)."""
@@ -211,24 +241,8 @@ class Pages:
             for r, (label, cells) in enumerate(c.rows):
                 row, specs, start = self.row_renders(c, r, cells, used_rows)
                 clips = [self.clip(tid, page_path.parent, row.get(k), specs.get(k)) for k, tid in enumerate(cells)]
-                plots = []
-                ok = [tid for tid in cells if self._ok(tid)]
-                if c.plots and ok:
-                    key = sha256_bytes(canonical([c.plots, [(tid, self.records[tid].motion_key,
-                                                             self.job.tasks[tid].label) for tid in ok]]))[:12]
-                    name = f"{c.id}-r{r}-{key}"
-                    arrays = []
-                    for tid in ok:
-                        a = motion_file_arrays(lay.motion_npz(tid))
-                        arrays.append((self.job.tasks[tid].label, a["positions"], a.get("contacts"), float(a["fps"])))
-                    existing = {k: lay.plots / f"{name}-{k}.png" for k in c.plots}
-                    if all(p.is_file() for p in existing.values()):
-                        titles = {"contacts": "Foot contacts", "trajectory": "Root trajectory", "speed": "Joint speed"}
-                        plots = [report.Plot(titles[k], report.relpath(p, page_path.parent), titles[k])
-                                 for k, p in existing.items()]
-                    else:
-                        plots = report.row_plots(lay.plots, page_path.parent, name, arrays, c.plots)
-                    used_plots |= {Path(p.src).name for p in plots}
+                plots = self.row_plots(c, r, cells, page_path.parent)
+                used_plots |= {Path(p.src).name for p in plots}
                 rows.append(report.Row(label=label, clips=clips, plots=plots, start=start))
             page = report.ComparisonPage(title=c.title, columns=c.columns, rows=rows, description=c.description,
                                          job_title=self.job.title, index_href="../index.html",

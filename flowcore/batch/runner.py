@@ -430,11 +430,13 @@ class Runner:
             index = None
             try:
                 if self.shard is None and self.pages:
-                    # comparison-row renders go to the render workers first; the study clips are
-                    # composed meanwhile, then the pages wait for the renders
+                    # comparison-row renders go to the render workers first; the study clips and the
+                    # row plots are made meanwhile, then the pages wait for the renders
                     pages = self._pages()
                     renders = pages.prerender_rows()
                     self.build_studies()
+                    if renders:  # the plots, meanwhile, in this process
+                        pages.prerender_plots()
                     for f in renders:
                         with contextlib.suppress(Exception):
                             f.result()
@@ -538,9 +540,10 @@ class Runner:
 
     # ---- pages and studies
     def _pages(self) -> Pages:
+        # A merge has no model executor, but its row renders still go to the workers (render_task)
+        render = self.executor.render if self.executor is not None else render_task
         return Pages(self.job, self.layout, self.records, self.codes, self._floor, self.render_key,
-                     render=self.executor.render if self.executor is not None else None, pool=self._pool,
-                     jobs=self.jobs)
+                     render=render, pool=self._pool, jobs=self.jobs)
 
     def build_pages(self) -> Path:
         """Index page and one page per comparison (flowcore.batch.pages)."""

@@ -35,7 +35,7 @@ class RunOptions:
     wait: bool = False  # slurm: block until the merge is done, showing progress
     members: int | None = None  # slurm: override the job file's executor.members
     progress: bool | None = None
-    poll_s: float = 1.0  # slurm --wait: seconds between looks at the queue
+    poll_s: float = 0.5  # slurm --wait: seconds between looks at the queue (scontrol: ~10 ms each)
 
 
 @dataclass
