@@ -1,7 +1,8 @@
 """What running a job through Slurm costs over the local pool, and what it scales to on paper.
 
 The same 32-task job (16 imports of mocap clips and 16 copy retargets of them, each task rendering a
-small video, then the pages), run twice in this one run from cold output folders:
+small video, then the pages), run both ways from cold output folders, in `--repeat` rounds (the order
+alternating, so a drift of the shared machine's load falls on both), medians reported:
 
   local   flowreel run JOB --executor local --jobs 2      (model phase in-process, 2 render workers)
   slurm   flowreel run JOB --executor slurm --wait         (members: 2, max_parallel: 2, cpus: 1 each,
@@ -10,20 +11,20 @@ small video, then the pages), run twice in this one run from cold output folders
                                                            pages merge with the node's 2 CPUs, as the
                                                            local run has for its pages)
 
-on the one-node test cluster (bash scripts/cluster.sh up). Printed: both walls, the executor's
-overhead per task ((slurm - local) / tasks) and as a share of the local wall (goal: under 15 %), each
-stage's queue latency (the stage before it ended -> its first member started, from `scontrol show job`,
-1 s resolution) and member durations, and one member's fixed start cost (a `flowreel run --stage` on
-the made output: interpreter, imports, job load, cache survey). From those, on paper: the wall on N
-nodes of 2 members each, every stage paying its latency and one start cost and its work divided
-over 2N members, plus the submitting run's own time (client: its start, survey, sbatch calls and the
---wait polling, i.e. the slurm wall outside the Slurm jobs):
+on the one-node test cluster (bash scripts/cluster.sh up). Printed per round and as medians: both
+walls, the executor's overhead per task ((slurm - local) / tasks) and as a share of the local wall
+(goal: under 15 %), that share less Slurm's own queue latency (the stage before ended, or the
+submission was made -> the first member started, from `scontrol show job`, 1 s resolution: the
+scheduler's, not flowreel's), the member durations, one member's fixed start cost (a `flowreel run
+--stage` on the made output: interpreter, imports, job load, cache survey) and the submitting run's
+own time (client: its start, survey, sbatch calls and the --wait polling, i.e. the slurm wall outside
+the Slurm jobs). From the median round, on paper, the wall on N nodes of 2 members each:
   T(N) = client + sum over stages (latency + start + (work - members * start) / (2N)) + pages.
 
-    python benchmarks/slurm_overhead.py                 # ~20 min on the 2 shared cores of the test machine
-    python benchmarks/slurm_overhead.py --json out/bench_slurm.json
+    python benchmarks/slurm_overhead.py                 # 5 rounds, ~4 min on a quiet 2-core test machine
+    python benchmarks/slurm_overhead.py --repeat 9 --json docs/results/bench_slurm.json
 
-The load average is printed; the two runs of one invocation are comparable, runs on other days are not.
+The load average is printed; rounds of one invocation are comparable, runs on other days are not.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import json
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -77,28 +79,20 @@ def slurm_times(job_id: str) -> list[dict]:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--imports", type=int, default=16, help="imports (the job has twice as many tasks)")
-    ap.add_argument("--seconds", type=float, default=2.0, help="clip length")
-    ap.add_argument("--size", type=int, default=160, help="video width and height")
-    ap.add_argument("--data-root", default=os.environ.get("FLOWREEL_DATA_ROOT", str(REPO.parent / "shared" / "data")))
-    ap.add_argument("--json", default=None)
-    args = ap.parse_args()
-    if shutil.which("sbatch") is None:
-        raise SystemExit("no Slurm here: bash scripts/cluster.sh up")
+def one_round(args: argparse.Namespace, env: dict, slurm_first: bool) -> dict:
+    """Both runs of the job from cold output folders (in the order given), their walls, the
+    stages' Slurm times and one member's start cost."""
     n = 2 * args.imports
-    env = dict(os.environ, OMP_NUM_THREADS="1")
     with tempfile.TemporaryDirectory(prefix="bench-slurm-", dir=os.environ.get("TMPDIR", "/tmp")) as tmp:
         tmp = Path(tmp)
         jf = tmp / "bench.yaml"
         jf.write_text(job_text(args.imports, args.seconds, args.size))
         common = ["--data-root", args.data_root]
         load0 = os.getloadavg()
-        local = flowreel(["run", str(jf), "--out-root", str(tmp / "local"), "--executor", "local", "--jobs", "2",
-                          *common], env)
-        slurm = flowreel(["run", str(jf), "--out-root", str(tmp / "slurm"), "--executor", "slurm", "--wait", *common],
-                         env)
+        runs = {"local": ["run", str(jf), "--out-root", str(tmp / "local"), "--executor", "local", "--jobs", "2",
+                          *common],
+                "slurm": ["run", str(jf), "--out-root", str(tmp / "slurm"), "--executor", "slurm", "--wait", *common]}
+        walls = {k: flowreel(runs[k], env) for k in (("slurm", "local") if slurm_first else ("local", "slurm"))}
         load1 = os.getloadavg()
         sub = json.loads((tmp / "slurm" / "bench-slurm" / "slurm" / "submission.json").read_text())
         # one member's fixed cost: a stage run over a made slice (nothing left to do)
@@ -119,41 +113,84 @@ def main() -> None:
         stages.append({"stage": s["name"], "members": len(times), "latency_s": latency, "member_s": durs,
                        "wall_s": last - first})
         prev_end = last
+    local, slurm = walls["local"], walls["slurm"]
     overhead = slurm - local
+    queue = sum(s["latency_s"] for s in stages)  # Slurm's own scheduling, not the executor's
     client = slurm - (prev_end - first_submit)  # the submitting flowreel run: start, survey, sbatch, --wait
-    row = {"tasks": n, "local_jobs2_s": local, "slurm_2members_s": slurm, "overhead_per_task_s": overhead / n,
-           "overhead_vs_local": overhead / local, "member_start_s": start_cost, "client_s": client,
-           "outputs_identical": same,
-           "stages": stages, "load_before": load0, "load_after": load1, "cpus": os.cpu_count()}
+    return {"tasks": n, "order": "slurm first" if slurm_first else "local first", "local_jobs2_s": local,
+            "slurm_2members_s": slurm, "overhead_per_task_s": overhead / n, "overhead_vs_local": overhead / local,
+            "queue_latency_s": queue, "overhead_less_queue_vs_local": (overhead - queue) / local,
+            "member_start_s": start_cost, "client_s": client, "outputs_identical": same, "stages": stages,
+            "load_before": load0, "load_after": load1}
+
+
+def on_paper(row: dict) -> dict[int, float]:
+    """The wall on N nodes of 2 members each: every stage pays its latency and one start, its
+    work divided over 2N members; the pages and the submitting run stay serial."""
     paper = {}
     for nodes in (1, 2, 4, 8, 16):
-        t = client
-        for s in stages:
+        t = row["client_s"]
+        for s in row["stages"]:
             if s["stage"] == "pages":
                 t += s["latency_s"] + s["wall_s"]
                 continue
-            work = max(0.0, sum(s["member_s"]) - s["members"] * start_cost)
-            t += s["latency_s"] + start_cost + work / (2 * nodes)
+            work = max(0.0, sum(s["member_s"]) - s["members"] * row["member_start_s"])
+            t += s["latency_s"] + row["member_start_s"] + work / (2 * nodes)
         paper[nodes] = t
-    row["paper_wall_s"] = paper
-    print(json.dumps(row, indent=1))
-    print(f"\n{n} tasks ({args.imports} imports + {args.imports} copy retargets, {args.seconds} s clips, "
-          f"{args.size}x{args.size} videos), {os.cpu_count()} CPUs, load {load0[0]:.2f} -> {load1[0]:.2f}")
-    print(f"local --jobs 2: {local:.1f} s; slurm, 1 node, 2 members: {slurm:.1f} s; outputs identical: {same}")
-    print(f"executor overhead: {overhead / n:+.2f} s per task = {100 * overhead / local:+.1f} % of the local wall "
-          f"(goal: under 15 %)")
-    print(f"a member's start (interpreter, imports, job, survey): {start_cost:.1f} s; the submitting run "
-          f"(start, survey, sbatch, following the queue) outside the Slurm jobs: {client:.1f} s")
-    print("| stage | queue latency s | members | member s | stage wall s |")
+    return paper
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--imports", type=int, default=16, help="imports (the job has twice as many tasks)")
+    ap.add_argument("--seconds", type=float, default=2.0, help="clip length")
+    ap.add_argument("--size", type=int, default=160, help="video width and height")
+    ap.add_argument("--repeat", type=int, default=5,
+                    help="rounds, the order of the two runs alternating; medians are reported (default 5)")
+    ap.add_argument("--data-root", default=os.environ.get("FLOWREEL_DATA_ROOT", str(REPO.parent / "shared" / "data")))
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    if shutil.which("sbatch") is None:
+        raise SystemExit("no Slurm here: bash scripts/cluster.sh up")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    rounds = []
+    for k in range(args.repeat):
+        row = one_round(args, env, slurm_first=k % 2 == 1)
+        rounds.append(row)
+        print(f"round {k + 1}/{args.repeat} ({row['order']}, load {row['load_before'][0]:.2f}): local "
+              f"{row['local_jobs2_s']:.1f} s, slurm {row['slurm_2members_s']:.1f} s: "
+              f"{100 * row['overhead_vs_local']:+.1f} % ({100 * row['overhead_less_queue_vs_local']:+.1f} % without "
+              f"Slurm's queue latency {row['queue_latency_s']:.0f} s); stages " + ", ".join(
+                  f"{s['stage']} {s['latency_s']:.0f}+{s['wall_s']:.0f} s" for s in row["stages"])
+              + f"; client {row['client_s']:.1f} s; identical: {row['outputs_identical']}", flush=True)
+    med = lambda key: statistics.median(r[key] for r in rounds)  # noqa: E731
+    mid = sorted(rounds, key=lambda r: r["overhead_vs_local"])[len(rounds) // 2]  # the median round, in detail
+    summary = {"rounds": rounds, "median": {k: med(k) for k in ("local_jobs2_s", "slurm_2members_s",
+                                                                "overhead_per_task_s", "overhead_vs_local",
+                                                                "queue_latency_s", "overhead_less_queue_vs_local",
+                                                                "member_start_s", "client_s")},
+               "paper_wall_s_median_round": on_paper(mid), "cpus": os.cpu_count(),
+               "all_outputs_identical": all(r["outputs_identical"] for r in rounds)}
+    m = summary["median"]
+    print(f"\n{mid['tasks']} tasks ({args.imports} imports + {args.imports} copy retargets, {args.seconds} s clips, "
+          f"{args.size}x{args.size} videos), {os.cpu_count()} CPUs, {args.repeat} rounds; medians:")
+    print(f"local --jobs 2: {m['local_jobs2_s']:.1f} s; slurm, 1 node, 2 members: {m['slurm_2members_s']:.1f} s; "
+          f"outputs identical in every round: {summary['all_outputs_identical']}")
+    print(f"executor overhead: {m['overhead_per_task_s']:+.2f} s per task = {100 * m['overhead_vs_local']:+.1f} % of "
+          f"the local wall (goal: under 15 %); less Slurm's own queue latency ({m['queue_latency_s']:.0f} s): "
+          f"{100 * m['overhead_less_queue_vs_local']:+.1f} %")
+    print(f"a member's start (interpreter, imports, job, survey): {m['member_start_s']:.1f} s; the submitting run "
+          f"(start, survey, sbatch, following the queue) outside the Slurm jobs: {m['client_s']:.1f} s")
+    print("the median round:\n| stage | queue latency s | members | member s | stage wall s |")
     print("|---|---|---|---|---|")
-    for s in stages:
+    for s in mid["stages"]:
         print(f"| {s['stage']} | {s['latency_s']:.0f} | {s['members']} | "
               f"{', '.join(f'{d:.0f}' for d in s['member_s'])} | {s['wall_s']:.0f} |")
     print("on paper, N nodes x 2 members (members = 2N): " + ", ".join(
-        f"N={k}: {v:.0f} s ({local / v:.1f}x local)" for k, v in paper.items()))
+        f"N={k}: {v:.0f} s ({mid['local_jobs2_s'] / v:.1f}x local)" for k, v in summary["paper_wall_s_median_round"].items()))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(row, indent=1))
+        Path(args.json).write_text(json.dumps(summary, indent=1))
 
 
 if __name__ == "__main__":
