@@ -17,8 +17,10 @@ How it runs:
 - Stages (for cluster executors, flowcore.batch.executors): `stage="model:K"` makes only the motions of
   the tasks at dependency depth K (those below must be cached) and renders nothing; `stage="render"`
   makes no motion and renders; parts joined by "+" (`model:0+model:1+render`, what a member runs
-  when the stages ask for the same resources) do each in turn, in one process. `should_stop` is asked before each task: a member told to stop by
-  SIGTERM / SIGUSR1 (flowcore.batch.executors.member) finishes the task it is on and returns.
+  when the stages ask for the same resources) do each in turn, in one process. A slice that renders
+  also renders the comparison rows whose cells are all in it. `should_stop` is asked before each
+  task: a member told to stop by SIGTERM / SIGUSR1 (flowcore.batch.executors.member) finishes the
+  task it is on and returns.
 - `run_job` runs a job through the executor chosen on the command line or in the job file.
 
 Output layout under `<out root>/<job output>/`: flowcore.batch.layout.
