@@ -13,8 +13,8 @@ i of the stage before). Consecutive stages that ask for the same resources are o
 members do them in turn (`model:0+model:1+render` by default: one process start and one queue wait
 per member instead of three); stages that differ (a GPU for the model, none for rendering) are
 arrays of their own, member i after member i of the one before: `--dependency=aftercorr`. Then one
-`pages` job
-(`--dependency=afterany` on all arrays: pages and run.json from every member, failed or not). A
+`pages` job (`--dependency=afterany` on all arrays: pages and run.json from every member, failed or
+not; the comparison rows no member could render alone, on its `cpus` as render workers). A
 member goes through its whole slice; a task that fails is recorded (error.txt, run.json) and the
 member still exits 0. A member that crashes is requeued `retries` times; one stopped by SIGUSR1
 (`--signal=B:USR1@120`, before its time limit) requeues itself; SIGTERM (preemption with
