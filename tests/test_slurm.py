@@ -227,7 +227,7 @@ def test_a_member_killed_mid_task_leaves_nothing_taken_as_done(tmp_path, slurm, 
         except ProcessLookupError:
             pass
     wait_gone([stage["job_id"]])
-    log = (lay.root / "slurm" / "logs" / "model-0-0.log").read_text()
+    log = (lay.root / "slurm" / "logs" / f"{stage['file']}-0.log").read_text()
     assert "finishing the current task" not in log and "failed with exit" not in log  # killed, not stopped
     recs = Runner(job, out, default_executor()).survey()
     for tid, r in recs.items():  # done exactly where task.json was written (last, by rename)
@@ -242,7 +242,7 @@ def test_a_member_killed_mid_task_leaves_nothing_taken_as_done(tmp_path, slurm, 
     res = flowreel("run", str(jf), "--out-root", str(out), "--data-root", str(data_root), "--no-pages", "--wait")
     assert res.returncode == 0, res.stdout + res.stderr
     assert all(lay.motion_npz(t).stat().st_mtime_ns == m for t, m in kept.items())  # not redone
-    log = (lay.root / "slurm" / "logs" / "model-0-0.log").read_text()
+    log = (lay.root / "slurm" / "logs" / f"{stage['file']}-0.log").read_text()
     assert f"tasks: {len(done)} cached, {len(ws) - len(done)} done" in log
     ref = flowreel("run", str(jf), "--out-root", str(tmp_path / "ref"), "--data-root", str(data_root),
                    "--executor", "local", "--no-pages", "--jobs", "1")
@@ -284,7 +284,7 @@ def test_sigusr1_before_the_time_limit_requeues_the_member_which_then_finishes(t
     time.sleep(2)
     subprocess.run(["scontrol", "update", f"JobId={member}", "StartTime=now"], check=True)
     wait_gone([stage["job_id"]])
-    logf = lay.root / "slurm" / "logs" / "model-0-0.log"
+    logf = lay.root / "slurm" / "logs" / f"{stage['file']}-0.log"
     t0 = time.monotonic()   # under load scontrol can report the job gone before the restart's log lands
     while not logf.read_text().rstrip().endswith("done") and time.monotonic() - t0 < 300:
         if time.monotonic() - t0 > 10:
@@ -294,5 +294,5 @@ def test_sigusr1_before_the_time_limit_requeues_the_member_which_then_finishes(t
     log = logf.read_text()
     log += f"\n[test: slurm says {slurm_states([stage['job_id']])}]"
     assert "SIGUSR1: finishing the current task" in log and "exit 75: requeued" in log
-    assert "(restart 1)" in log and "stage model:0: done" in log, log
+    assert "(restart 1)" in log and f"stage {stage['name']}: done" in log, log
     assert all(lay.task_json(t).is_file() for t in job.tasks)

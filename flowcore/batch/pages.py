@@ -32,13 +32,15 @@ class Pages:
 
     render_key(task, motion key, spec): the render key of a task's motion with a render dict
     (flowcore.batch.planning.render_key with the run's code versions); render / pool: the run's
-    render function and workers (comparison-row renders go to the pool when `jobs` > 1)."""
+    render function (render_task unless given: a merge has no model executor) and workers
+    (comparison-row renders go to the pool when `jobs` > 1)."""
 
     def __init__(self, job: Job, layout: Layout, records: Mapping[str, TaskRecord], codes: Mapping[str, str],
                  floors: Floors, render_key: Callable[[PlannedTask, str, Mapping[str, Any]], str],
                  render: Callable[[dict], dict] | None = None, pool: RenderPool | None = None, jobs: int = 1):
         self.job, self.layout, self.records, self.codes = job, layout, records, codes
-        self.floors, self.render_key, self.render, self.pool, self.jobs = floors, render_key, render, pool, jobs
+        self.floors, self.render_key, self.pool, self.jobs = floors, render_key, pool, jobs
+        self.render = render or render_task
 
     def _ok(self, tid: str | None) -> bool:
         return bool(tid) and self.records[tid].status in OK
@@ -163,7 +165,7 @@ class Pages:
                     pending.append(req)
                     continue
                 try:
-                    render_task(req)
+                    self.render(req)
                 except Exception as exc:  # noqa: BLE001 - the cell falls back to the task's own video
                     print(f"flowreel run: comparison {c.id} row {r + 1}: render of {tid} for the page failed "
                           f"({exc}); showing its own video", file=sys.stderr)
@@ -172,22 +174,28 @@ class Pages:
             out[k] = (video, poster)
         return out, specs, start
 
-    def slice_rows(self, tasks: set[str]) -> list[dict]:
-        """The missing renders of every comparison row whose cells are all in `tasks` (a cluster
-        member's or a shard's slice, just made): that member makes them, so the merge finds them
-        cached instead of rendering every row alone. A comparison's usual row, one source with the
-        methods made from it, is one source-linked group and so always in one slice."""
+    def render_slice_rows(self, tasks: set[str]) -> None:
+        """Make the missing renders of every comparison row whose cells are all in `tasks` (a cluster
+        member's or a shard's slice, just made), on the workers or inline, so that the merge finds
+        them cached instead of rendering every row alone. A comparison's usual row, one source with
+        the methods made from it, is one source-linked group and so always in one slice. One that
+        fails is left to the merge, which tries it again and reports it on the page."""
         reqs: list[dict] = []
         for c in self.job.comparisons:
             for r, (_, cells) in enumerate(c.rows):
                 if any(cells) and all(tid is None or tid in tasks for tid in cells):
                     self.row_renders(c, r, cells, set(), pending=reqs)
-        return reqs
+        if self.jobs > 1 and self.pool is not None:
+            cf.wait([self.pool.submit(self.render, q) for q in reqs])
+            return
+        for q in reqs:
+            with contextlib.suppress(Exception):
+                self.render(q)
 
     def prerender_rows(self) -> list[cf.Future]:
         """With render workers (`jobs` > 1), start every comparison row's missing renders on them
         (futures). A render that fails there is retried inline by `row_renders`, which reports it."""
-        if self.jobs <= 1 or self.render is None or self.pool is None:
+        if self.jobs <= 1 or self.pool is None:
             return []
         reqs: list[dict] = []
         for c in self.job.comparisons:

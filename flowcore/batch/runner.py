@@ -420,8 +420,8 @@ class Runner:
                     else:
                         self._render_inline(t, rec, req, bar)
                 self._collect(pending, bar, block=True)
-                if self.shard is not None and self.render_on and not self.stopped:
-                    self._slice_rows()
+                if self.shard is not None and self.render_on and not self.stopped and self.job.comparisons:
+                    self._pages().render_slice_rows(set(self.selected))  # the merge then finds them
             except BaseException:
                 self._pool.close(cancel=True)
                 raise
@@ -453,20 +453,6 @@ class Runner:
             finally:
                 self._pool.close(cancel=sys.exc_info()[0] is not None)
         return RunResult(out_dir=lay.root, index=index, records=self.records, manifest=manifest)
-
-    def _slice_rows(self) -> None:
-        """A slice's comparison-row renders (Pages.slice_rows), on the render workers or inline. One
-        that fails is left to the merge, which tries it again and reports it on the page."""
-        if self.executor is None or self.executor.render is None or not self.job.comparisons:
-            return
-        reqs = self._pages().slice_rows(set(self.selected))
-        if self.jobs > 1:
-            futures = [self._pool.submit(self.executor.render, q) for q in reqs]
-            cf.wait(futures)
-            return
-        for q in reqs:
-            with contextlib.suppress(Exception):
-                self.executor.render(q)
 
     def _remove_stale_temps(self) -> None:
         """Temporaries of a killed earlier run (see flowcore.base.atomic). Under the exclusive lock the
@@ -542,10 +528,9 @@ class Runner:
 
     # ---- pages and studies
     def _pages(self) -> Pages:
-        # A merge has no model executor, but its row renders still go to the workers (render_task)
-        render = self.executor.render if self.executor is not None else render_task
         return Pages(self.job, self.layout, self.records, self.codes, self._floor, self.render_key,
-                     render=render, pool=self._pool, jobs=self.jobs)
+                     render=self.executor.render if self.executor is not None else None, pool=self._pool,
+                     jobs=self.jobs)
 
     def build_pages(self) -> Path:
         """Index page and one page per comparison (flowcore.batch.pages)."""
